@@ -1,0 +1,139 @@
+"""`armtrack`: one command, many subcommands. Errors a user can fix are printed as one
+clear message (file, field, what was expected) with exit code 2, never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from tracker.errors import ConfigError, DataError
+from tracker.rig import CalibrationFileError
+
+log = logging.getLogger("armtrack")
+
+DEFAULT_SIM_CONFIG = "configs/sim.yaml"
+
+
+def _methods(s: str) -> list[str]:
+    from tracker.fusion import METHODS
+
+    ms = [m.strip() for m in s.split(",") if m.strip()]
+    bad = [m for m in ms if m not in METHODS]
+    if bad or not ms:
+        raise argparse.ArgumentTypeError(f"--method: expected a comma-separated list of {', '.join(METHODS)}, got {s!r}")
+    return ms
+
+
+def cmd_sim(a: argparse.Namespace) -> int:
+    from tracker.config import default_sim_settings, load_config
+    from tracker.sim.dataset import write_dataset
+
+    if a.config:
+        cfg = load_config(a.config)
+        if cfg.sim is None:
+            raise ConfigError(f"{a.config}: no 'sim' block")
+        sim = cfg.sim
+    else:
+        sim = default_sim_settings()
+    updates = {}
+    if a.frames is not None:
+        updates["frames"] = a.frames
+    if a.seed is not None:
+        updates["seed"] = a.seed
+    if updates:
+        sim = sim.model_copy(update=updates)
+    out = write_dataset(sim, a.out, with_calib=not a.no_calib)
+    print(f"data set written to {out}/ (frames/, calib/, scene.json, gt.csv); true rig: {out / 'rig_true.yaml'}")
+    return 0
+
+
+def cmd_track(a: argparse.Namespace) -> int:
+    from tracker.config import load_config
+    from tracker.track import track_config, track_dataset
+
+    if a.dataset:
+        if not a.rig:
+            raise ConfigError("--rig: required with --dataset (a rig YAML, e.g. from `armtrack calibrate --dataset`)")
+        summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet)
+    elif a.config:
+        cfg = load_config(a.config)
+        rig = None
+        if a.rig:
+            from tracker.rig import read_rig
+
+            rig = read_rig(a.rig)
+        methods = a.method if a.method_given else [cfg.fusion.method]
+        summary, scene = track_config(cfg, a.out, methods, progress=not a.quiet, rig=rig)
+    else:
+        raise ConfigError("armtrack track: give --dataset DIR --rig rig.yaml, or --config FILE")
+    for line in summary.lines([j.name for j in scene.joints]):
+        print(line)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="armtrack", description="Multi-camera AprilTag tracking of robot-arm joints.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("sim", help="write a simulated data set (frames, board views, scene.json, gt.csv, true rig)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--config", help="config YAML with a 'sim' block (default: the built-in three-camera rig)")
+    s.add_argument("--frames", type=int, help="number of frame sets")
+    s.add_argument("--seed", type=int)
+    s.add_argument("--no-calib", action="store_true", help="skip the calibration board views")
+    s.set_defaults(func=cmd_sim)
+
+    t = sub.add_parser("track", help="offline tracking of a data set or configured files -> poses JSON Lines")
+    t.add_argument("--dataset", help="data-set folder (frames/, scene.json)")
+    t.add_argument("--config", help="config YAML (cameras with file sources, rig, scene)")
+    t.add_argument("--rig", help="rig YAML")
+    t.add_argument("--out", required=True, help="poses JSON Lines file")
+    t.add_argument("--method", type=_methods, default=None,
+                   help="nview | pairwise_centroid, or both comma-separated (one file each); default nview")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_track)
+
+    for register in _extra_commands():
+        register(sub)
+    return p
+
+
+def _extra_commands():
+    """Subcommands of the packages beside the core (calibration, server), found through the
+    "armtrack.commands" entry points so that tracker never imports them."""
+    from importlib.metadata import entry_points
+
+    regs = []
+    for ep in sorted(entry_points(group="armtrack.commands"), key=lambda e: e.name):
+        try:
+            regs.append(ep.load())
+        except ImportError as exc:  # a broken optional part must not take the CLI down
+            log.warning("armtrack: subcommand %s unavailable (%s)", ep.name, exc)
+    return regs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if getattr(a, "command", None) is None:
+        parser.print_help()
+        return 0
+    if hasattr(a, "method"):
+        a.method_given = a.method is not None
+        if a.method is None:
+            a.method = ["nview"]
+    try:
+        return int(a.func(a) or 0)
+    except (ConfigError, DataError, CalibrationFileError) as exc:
+        print(f"armtrack {a.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

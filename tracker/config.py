@@ -1,0 +1,229 @@
+"""Configuration files (YAML), validated by pydantic. Every field is documented here and in
+configs/*.yaml; an error names the file, the field path and what was expected."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+
+from tracker.errors import ConfigError, format_validation_error
+from tracker.scene import BoardSpec, JointSpec, SceneSpec, WorldTagSpec
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------------------- simulator
+class SimCameraSpec(_Strict):
+    name: str = Field(min_length=1)
+    position_m: tuple[float, float, float] = Field(description="optical centre in the world, metres")
+    look_at_m: tuple[float, float, float] = Field(default=(0.0, 0.25, 0.2), description="world point on the optical axis")
+    fx_px: float = Field(default=1050.0, gt=0)
+    fy_px: float = Field(default=1050.0, gt=0)
+    cx_px: float | None = Field(default=None, description="principal point x; default the image centre")
+    cy_px: float | None = None
+    distortion: list[float] = Field(default_factory=lambda: [-0.12, 0.06, 0.0004, -0.0003, 0.0],
+                                    description="OpenCV k1 k2 p1 p2 k3")
+
+
+class SimArmSpec(_Strict):
+    base_m: tuple[float, float, float] = (0.0, 0.35, 0.0)
+    base_height_m: float = Field(default=0.18, gt=0, description="height of joint 1 above the table")
+    link_lengths_m: list[float] = Field(default_factory=lambda: [0.16, 0.14, 0.12])
+    joint_min_rad: tuple[float, float, float, float] = (-0.5, -0.3, -0.2, -0.3)
+    joint_max_rad: tuple[float, float, float, float] = (0.5, 0.5, 0.9, 0.6)
+    tag_tilt_rad: float = Field(default=0.45, description="tag faces tilted up from vertical")
+
+
+class SimOcclusion(_Strict):
+    camera: str
+    tag_id: int
+    distance_m: float = Field(default=0.4, gt=0, description="card distance from the camera")
+    size_m: float = Field(default=0.12, gt=0)
+
+
+class SimWorldTag(WorldTagSpec):
+    pass
+
+
+class SimSettings(_Strict):
+    """The simulated rig and session (`armtrack sim`, the `sim` camera source, the demo)."""
+
+    seed: int = 0
+    fps: float = Field(default=30.0, gt=0)
+    frames: int = Field(default=120, ge=1)
+    image_size: tuple[int, int] = (1280, 720)
+    tag_family: str = "tag36h11"
+    cameras: list[SimCameraSpec] = Field(min_length=1)
+    world_tags: list[SimWorldTag] = Field(min_length=1)
+    joints: list[JointSpec] = Field(min_length=1)
+    arm: SimArmSpec = Field(default_factory=SimArmSpec)
+    n_hold_poses: int = Field(default=3, ge=1)
+    hold_frames: int = Field(default=15, ge=1)
+    move_frames: int = Field(default=25, ge=0)
+    noise_sigma_dn: float = Field(default=2.0, ge=0, description="sensor noise, grey levels")
+    blur_sigma_px: float = Field(default=0.6, ge=0, description="optical blur, Gaussian sigma in pixels")
+    supersample: int = Field(default=4, ge=1, le=8)
+    table_size_m: float = Field(default=1.2, ge=0)
+    occlusions: list[SimOcclusion] = Field(default_factory=list)
+    board: BoardSpec | None = Field(default_factory=lambda: BoardSpec(type="chessboard", squares_x=12, squares_y=9, square_m=0.03))
+    calib_views: int = Field(default=20, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self):
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        ids = {j.tag_id for j in self.joints}
+        for o in self.occlusions:
+            if o.camera not in names:
+                raise ValueError(f"occlusions: camera {o.camera!r} is not one of {names}")
+            if o.tag_id not in ids:
+                raise ValueError(f"occlusions: tag_id {o.tag_id} is not a joint tag {sorted(ids)}")
+        if len(self.arm.link_lengths_m) < len(self.joints) - 1:
+            raise ValueError(f"arm.link_lengths_m: need {len(self.joints) - 1} links for {len(self.joints)} joints")
+        return self
+
+
+# ---------------------------------------------------------------------------- tracking
+class DetectorConfig(_Strict):
+    family: str = "tag36h11"
+    nthreads: int = Field(default=1, ge=1)
+    quad_decimate: float = Field(default=2.0, ge=1.0)
+    quad_sigma: float = Field(default=0.0, ge=0.0)
+    refine_edges: bool = True
+    decode_sharpening: float = Field(default=0.25, ge=0.0)
+    max_hamming: int = Field(default=0, ge=0, le=3)
+    min_decision_margin: float = Field(default=20.0, ge=0.0)
+    subpixel_refine: bool = False
+    subpixel_window_px: int = Field(default=3, ge=2)
+
+
+class FusionConfig(_Strict):
+    method: Literal["nview", "pairwise_centroid"] = "nview"
+    gate_px: float = Field(default=3.0, gt=0)
+    min_ray_angle_deg: float = Field(default=2.0, ge=0)
+    max_position_sigma_m: float = Field(default=0.05, gt=0)
+    use_corners: bool = True
+    allow_mono: bool = True
+
+
+class CameraSourceConfig(_Strict):
+    source: str = Field(description="image folder, video file, device index ('0'), URL (rtsp://, http://), or 'sim'")
+    width: int | None = None
+    height: int | None = None
+
+
+class ServerConfig(_Strict):
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    token: str | None = Field(default=None, description="bearer token; env ARMTRACK_TOKEN overrides")
+    history_s: float = Field(default=60.0, gt=0)
+    cors_origins: list[str] = Field(default_factory=list)
+
+
+class SyncConfig(_Strict):
+    max_skew_s: float = Field(default=0.02, gt=0, description="cameras within this of each other form one frame set")
+    timeout_s: float = Field(default=0.1, gt=0, description="wait this long for late cameras")
+
+
+class ArmtrackConfig(_Strict):
+    """The config of `armtrack track --config` and `armtrack serve --config`.
+
+    Relative paths are resolved against the config file's folder.
+    """
+
+    rig: str | None = Field(default=None, description="rig YAML; omitted with a sim block = the simulator's true rig")
+    scene: SceneSpec | None = Field(default=None, description="tags and joints, as in scene.json")
+    scene_file: str | None = None
+    cameras: dict[str, CameraSourceConfig] = Field(default_factory=dict)
+    fps: float | None = Field(default=None, gt=0, description="frame rate of file sources (timestamps = frame / fps)")
+    detector: DetectorConfig = Field(default_factory=DetectorConfig)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    sync: SyncConfig = Field(default_factory=SyncConfig)
+    server: ServerConfig = Field(default_factory=ServerConfig)
+    sim: SimSettings | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.scene is None and self.scene_file is None and self.sim is None:
+            raise ValueError("one of 'scene', 'scene_file' or 'sim' must be given (tags and joints)")
+        if not self.cameras and self.sim is None:
+            raise ValueError("'cameras' must name at least one camera source (or give a 'sim' block)")
+        return self
+
+    _base_dir: Path = PrivateAttr(default_factory=Path.cwd)
+
+    @property
+    def base_dir(self) -> Path:
+        return self._base_dir
+
+    def resolve(self, p: str) -> Path:
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else self.base_dir / q
+
+    def scene_spec(self) -> SceneSpec:
+        from tracker.scene import read_scene
+
+        if self.scene is not None:
+            return self.scene
+        if self.scene_file is not None:
+            return read_scene(self.resolve(self.scene_file))
+        return SceneSpec.from_sim(self.sim)
+
+
+def load_yaml(path: str | Path) -> object:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: invalid YAML: {exc}") from None
+
+
+def load_config(path: str | Path) -> ArmtrackConfig:
+    path = Path(path)
+    data = load_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    try:
+        cfg = ArmtrackConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(path, exc)) from None
+    cfg._base_dir = path.parent.resolve()
+    return cfg
+
+
+def default_sim_settings(**overrides) -> SimSettings:
+    """The three-camera rig of configs/sim.yaml, for tests and benchmarks."""
+    base = dict(
+        cameras=[
+            SimCameraSpec(name="cam0", position_m=(1.05, -0.85, 0.95)),
+            SimCameraSpec(name="cam1", position_m=(0.0, -1.3, 1.2), fx_px=1100, fy_px=1100, cx_px=645.0, cy_px=355.0),
+            SimCameraSpec(name="cam2", position_m=(-1.2, -1.0, 0.85), distortion=[-0.1, 0.04, -0.0003, 0.0005, 0.0]),
+        ],
+        world_tags=[
+            SimWorldTag(id=0, size_m=0.2),
+            SimWorldTag(id=10, size_m=0.12, T_world_tag=[[1, 0, 0, 0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]),
+            SimWorldTag(id=11, size_m=0.12, T_world_tag=[[1, 0, 0, -0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]),
+        ],
+        joints=[
+            JointSpec(name="joint1", tag_id=1, size_m=0.06),
+            JointSpec(name="joint2", tag_id=2, size_m=0.06),
+            JointSpec(name="joint3", tag_id=3, size_m=0.06),
+        ],
+    )
+    base.update(overrides)
+    return SimSettings(**base)
+
+
+__all__ = [
+    "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "ServerConfig",
+    "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
+    "default_sim_settings", "load_config", "np",
+]

@@ -1,0 +1,66 @@
+"""The plain value types on the pipeline's arrows: detections, frame sets, joint estimates."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TagDetection:
+    """One tag seen by one camera.
+
+    corners_px: (4, 2) distorted pixels, OpenCV convention (centre of pixel (0,0) at 0,0),
+    order bottom-left, bottom-right, top-right, top-left of the upright tag.
+    center_px: (2,) distorted pixels (the detector's homography centre).
+    """
+
+    camera: str
+    frame: int
+    tag_id: int
+    corners_px: np.ndarray
+    center_px: np.ndarray
+    decision_margin: float = 0.0
+    hamming: int = 0
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.corners_px, dtype=np.float64).reshape(4, 2)
+        m = np.asarray(self.center_px, dtype=np.float64).reshape(2)
+        object.__setattr__(self, "corners_px", c)
+        object.__setattr__(self, "center_px", m)
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """The detections of every camera at one instant.
+
+    timestamp: seconds (mean capture time of the cameras present).
+    detections: camera name -> list of that camera's detections (empty list: seen, no tags).
+    missing: cameras expected but absent from this set (late, failed or dropped frames).
+    """
+
+    frame: int
+    timestamp: float
+    detections: dict[str, list[TagDetection]]
+    missing: tuple[str, ...] = ()
+    capture_times: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class JointEstimate:
+    """A fused joint position. position_w: (3,) metres in the world frame.
+
+    covariance_m2: (3, 3) m^2 position covariance (None when unknown);
+    quat_xyzw_w: (4,) tag orientation in the world frame, where >= 2 views saw its corners.
+    """
+
+    name: str
+    tag_id: int
+    position_w: np.ndarray
+    views: tuple[str, ...]
+    reprojection_error_px: float
+    method: str
+    covariance_m2: np.ndarray | None = None
+    quat_xyzw_w: np.ndarray | None = None
+    rejected_views: tuple[str, ...] = ()

@@ -1,0 +1,79 @@
+"""Tag detection at the camera edge: pupil-apriltags in, TagDetection (OpenCV pixels) out.
+
+Pixel convention. AprilTag places the *corner* of the top-left pixel at (0, 0), so a pixel's
+centre is at (i + 0.5, j + 0.5); OpenCV (and every other part of ArmTrack) puts the centre
+at (i, j). ``APRILTAG_TO_OPENCV_PX`` is added to every coordinate the detector returns. It
+was measured on rendered tags with exact truth (tests/test_detection.py pins it):
+-0.5 px from the convention itself, with no further bias above 0.02 px at quad_decimate=1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pupil_apriltags
+
+from tracker.datatypes import TagDetection
+
+APRILTAG_TO_OPENCV_PX = -0.5
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    family: str = "tag36h11"
+    nthreads: int = 1
+    quad_decimate: float = 2.0
+    quad_sigma: float = 0.0
+    refine_edges: bool = True
+    decode_sharpening: float = 0.25
+    max_hamming: int = 0
+    min_decision_margin: float = 20.0
+    subpixel_refine: bool = False  # cv2.cornerSubPix on the corners (see benchmarks/results.md)
+    subpixel_window_px: int = 3
+
+
+class TagDetector:
+    """One pupil-apriltags detector; give each camera worker its own (not thread-safe)."""
+
+    def __init__(self, settings: DetectorSettings = DetectorSettings()):
+        self.settings = settings
+        self._det = pupil_apriltags.Detector(
+            families=settings.family,
+            nthreads=settings.nthreads,
+            quad_decimate=settings.quad_decimate,
+            quad_sigma=settings.quad_sigma,
+            refine_edges=int(settings.refine_edges),
+            decode_sharpening=settings.decode_sharpening,
+        )
+
+    def detect_raw(self, gray: np.ndarray):
+        """The library's detections, in its own pixel convention (for convention tests)."""
+        if gray.ndim == 3:
+            gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
+        return self._det.detect(np.ascontiguousarray(gray, dtype=np.uint8))
+
+    def detect(self, image: np.ndarray, camera: str = "", frame: int = 0) -> list[TagDetection]:
+        """image: (H, W) uint8 grey or (H, W, 3) BGR -> detections in OpenCV pixels."""
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        s = self.settings
+        out = []
+        for d in self.detect_raw(gray):
+            if d.hamming > s.max_hamming or d.decision_margin < s.min_decision_margin:
+                continue
+            corners = np.asarray(d.corners, dtype=np.float64) + APRILTAG_TO_OPENCV_PX
+            center = np.asarray(d.center, dtype=np.float64) + APRILTAG_TO_OPENCV_PX
+            if s.subpixel_refine:
+                corners = refine_corners_subpix(gray, corners, s.subpixel_window_px)
+            out.append(TagDetection(camera, frame, int(d.tag_id), corners, center,
+                                    float(d.decision_margin), int(d.hamming)))
+        return out
+
+
+def refine_corners_subpix(gray: np.ndarray, corners_px: np.ndarray, window_px: int) -> np.ndarray:
+    """cv2.cornerSubPix on (4, 2) OpenCV pixels (the sub-pixel paper's refinement)."""
+    pts = corners_px.astype(np.float32).reshape(-1, 1, 2).copy()
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001)
+    cv2.cornerSubPix(gray, pts, (window_px, window_px), (-1, -1), crit)
+    return pts.reshape(-1, 2).astype(np.float64)

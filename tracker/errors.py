@@ -1,0 +1,28 @@
+"""Errors a user sees: each names the file, field or parameter and what was expected."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import ValidationError
+
+
+class ConfigError(ValueError):
+    """A configuration or data-set file is invalid."""
+
+
+class DataError(ValueError):
+    """Input data (images, videos, poses, truth) is missing or unusable."""
+
+
+def format_validation_error(path: str | Path, exc: ValidationError) -> str:
+    """One line per problem: 'FILE: field.path: what was expected (got VALUE)'."""
+    lines = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        got = e.get("input")
+        got_s = repr(got)
+        if len(got_s) > 60:
+            got_s = got_s[:57] + "..."
+        lines.append(f"{path}: {loc}: {e['msg']} (got {got_s})")
+    return "\n".join(lines)

@@ -1,0 +1,190 @@
+"""Fusion: one joint's detections in several cameras -> one JointEstimate.
+
+Methods (the "method" key of the poses schema):
+- "pairwise_centroid": the paper's. Every camera pair gives a least-squares point from the
+  tag centres; the centroid of the pair points is the answer.
+- "nview": ours. DLT over all views, views chosen by reprojection gating over every subset,
+  then a robust fit minimising the reprojection error of the tag's four corners as a
+  square of the known size (or of its centre alone, ``use_corners=False``).
+- "mono": the fallback when one camera sees the tag: PnP from the known tag size.
+A joint that no camera sees is not estimated at all (the caller leaves it out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+from tracker.camera import Camera
+from tracker.datatypes import JointEstimate, TagDetection
+from tracker.geometry import matrix_to_quat_xyzw, tag_corners_local
+from tracker.mono import mono_position
+from tracker.triangulation import (
+    camera_centers,
+    depths,
+    fit_tag_square,
+    kabsch,
+    max_ray_angle_deg,
+    pairwise_centroid,
+    point_covariance,
+    refine_point,
+    reprojection_residuals,
+    select_views,
+    triangulate_points_dlt,
+)
+
+METHODS = ("nview", "pairwise_centroid")
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """gate_px: a view whose reprojection residual exceeds this is an outlier (pixels).
+    min_ray_angle_deg: camera pairs whose rays meet at less than this are degenerate.
+    max_position_sigma_m: an estimate whose largest standard deviation exceeds this is not
+    reported (metres). use_corners: nview fits the tag square to its corners."""
+
+    gate_px: float = 3.0
+    min_ray_angle_deg: float = 2.0
+    max_position_sigma_m: float = 0.05
+    use_corners: bool = True
+    robust_f_scale_px: float = 1.0
+    allow_mono: bool = True
+
+
+@dataclass(frozen=True)
+class _Views:
+    names: tuple[str, ...]
+    Ms: np.ndarray  # (V, 3, 4)
+    centers_uv: np.ndarray  # (V, 2) ideal pixels
+    corners_uv: np.ndarray  # (V, 4, 2) ideal pixels
+    cam_centers: np.ndarray  # (V, 3) metres
+
+    def take(self, idx) -> _Views:
+        idx = list(idx)
+        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx],
+                      self.corners_uv[idx], self.cam_centers[idx])
+
+
+def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera]) -> _Views:
+    """Undistort one tag's centre and corners in every camera that saw it (sorted by name)."""
+    names = tuple(sorted(dets))
+    Ms, cen, cor = [], [], []
+    for n in names:
+        cam = cameras[n]
+        d = dets[n]
+        pts = cam.undistort_pixels(np.vstack([d.center_px[None], d.corners_px]))
+        Ms.append(cam.projection_matrix)
+        cen.append(pts[0])
+        cor.append(pts[1:])
+    Ms_a = np.array(Ms).reshape(-1, 3, 4)
+    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2),
+                  camera_centers(Ms_a) if len(names) else np.zeros((0, 3)))
+
+
+def _orientation_from_corners(v: _Views, local: np.ndarray) -> np.ndarray | None:
+    X = triangulate_points_dlt(v.Ms, v.corners_uv)
+    if not np.all(np.isfinite(X)):
+        return None
+    R, _ = kabsch(local, X)
+    return matrix_to_quat_xyzw(R)
+
+
+def _confident(cov: np.ndarray, settings: FusionSettings) -> bool:
+    if not np.all(np.isfinite(cov)):
+        return False
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0))) <= settings.max_position_sigma_m
+
+
+def _mono(name: str, tag_id: int, v: _Views, cameras: dict[str, Camera], local: np.ndarray,
+          settings: FusionSettings, rejected: tuple[str, ...]) -> JointEstimate | None:
+    """One view left: the camera whose tag looks largest (best depth from size)."""
+    if not settings.allow_mono or len(v.names) == 0:
+        return None
+    spans = [np.ptp(c, axis=0).max() for c in v.corners_uv]
+    i = int(np.argmax(spans))
+    cam = cameras[v.names[i]]
+    try:
+        pos, R_wt, cov, rms = mono_position(v.corners_uv[i], cam.K, cam.R, cam.t, local)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    if not np.all(np.isfinite(pos)) or not _confident(cov, settings):
+        return None
+    others = tuple(n for n in v.names if n != v.names[i])
+    return JointEstimate(name, tag_id, pos, (v.names[i],), rms, "mono", cov, matrix_to_quat_xyzw(R_wt),
+                         rejected + others)
+
+
+def _usable_pairs(v: _Views, X: np.ndarray, settings: FusionSettings) -> list[tuple[int, int]]:
+    pairs = []
+    for i, j in combinations(range(len(v.names)), 2):
+        if max_ray_angle_deg(v.cam_centers[[i, j]], X) >= settings.min_ray_angle_deg:
+            pairs.append((i, j))
+    return pairs
+
+
+def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
+                           cameras: dict[str, Camera]) -> JointEstimate | None:
+    """The paper's method on the views given (no outlier rejection, as in the paper)."""
+    if len(v.names) < 2:
+        return _mono(name, tag_id, v, cameras, local, settings, ())
+    X_all, _ = pairwise_centroid(v.Ms, v.centers_uv)
+    pairs = _usable_pairs(v, X_all, settings)
+    if not pairs:
+        return _mono(name, tag_id, v, cameras, local, settings, ())
+    X, _ = pairwise_centroid(v.Ms, v.centers_uv, pairs)
+    used = sorted({i for p in pairs for i in p})
+    u = v.take(used)
+    if np.any(depths(u.Ms, X) <= 0):
+        return _mono(name, tag_id, v, cameras, local, settings, ())
+    cov, _ = point_covariance(u.Ms, u.centers_uv, X)
+    rms = float(np.sqrt(np.mean(reprojection_residuals(u.Ms, u.centers_uv, X) ** 2)))
+    if not _confident(cov, settings):
+        return None
+    rejected = tuple(n for n in v.names if n not in u.names)
+    return JointEstimate(name, tag_id, X, u.names, rms, "pairwise_centroid", cov,
+                         _orientation_from_corners(u, local), rejected)
+
+
+def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
+               cameras: dict[str, Camera]) -> JointEstimate | None:
+    """Gate views on the centre's DLT residuals, then fit (corners as a square, or centre)."""
+    if len(v.names) < 2:
+        return _mono(name, tag_id, v, cameras, local, settings, ())
+    idx, X0 = select_views(v.Ms, v.centers_uv, settings.gate_px)
+    if idx.size < 2:
+        return _mono(name, tag_id, v, cameras, local, settings, ())
+    u = v.take(idx)
+    rejected = tuple(n for n in v.names if n not in u.names)
+    if max_ray_angle_deg(u.cam_centers, X0) < settings.min_ray_angle_deg:
+        return _mono(name, tag_id, u, cameras, local, settings, rejected)
+    quat = None
+    if settings.use_corners:
+        try:
+            R_wt, X, cov, rms = fit_tag_square(u.Ms, u.corners_uv, local, f_scale_px=settings.robust_f_scale_px)
+            quat = matrix_to_quat_xyzw(R_wt)
+        except ValueError:
+            X = None
+    if not settings.use_corners or X is None:
+        X = refine_point(u.Ms, u.centers_uv, X0, f_scale_px=settings.robust_f_scale_px)
+        cov, rms = point_covariance(u.Ms, u.centers_uv, X)
+        quat = _orientation_from_corners(u, local)
+    if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
+        return None
+    return JointEstimate(name, tag_id, X, u.names, rms, "nview", cov, quat, rejected)
+
+
+def fuse_joint(name: str, tag_id: int, size_m: float, dets: dict[str, TagDetection],
+               cameras: dict[str, Camera], method: str = "nview",
+               settings: FusionSettings = FusionSettings()) -> JointEstimate | None:
+    """dets: camera name -> this tag's detection in that camera. None when nothing can be said."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if not dets:
+        return None
+    v = undistorted_views(dets, cameras)
+    local = tag_corners_local(size_m)
+    if method == "pairwise_centroid":
+        return fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras)
+    return fuse_nview(name, tag_id, v, local, settings, cameras)

@@ -1,0 +1,66 @@
+"""Small rigid-body helpers: rotations, quaternions, 4x4 transforms, tag corner models."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# AprilTag corner order as the detector returns them for an upright tag:
+# bottom-left, bottom-right, top-right, top-left (conventions.md).
+_UNIT_SQUARE = np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [1.0, 1.0, 0.0], [-1.0, 1.0, 0.0]])
+
+
+def tag_corners_local(size_m: float) -> np.ndarray:
+    """(4, 3) metres: a tag's black-square corners in its own frame, in detector order."""
+    return _UNIT_SQUARE * (size_m / 2.0)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """T: (4, 4); points: (N, 3) -> (N, 3)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t).reshape(3)
+    return T
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return make_transform(R.T, -R.T @ t)
+
+
+def rotvec_to_matrix(rvec: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(rvec, dtype=np.float64).reshape(3)).as_matrix()
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (4,) unit quaternion (x, y, z, w) with w >= 0."""
+    q = Rotation.from_matrix(R).as_quat()
+    return q if q[3] >= 0 else -q
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of R_a^T R_b in degrees."""
+    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def validate_transform(T: np.ndarray, what: str) -> np.ndarray:
+    """Check a 4x4 rigid transform: rotation block orthonormal with det +1, last row 0 0 0 1."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{what}: expected a 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6:
+        raise ValueError(f"{what}: the upper-left 3x3 block is not a rotation")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what}: the last row must be [0, 0, 0, 1]")
+    return T

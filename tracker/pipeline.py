@@ -1,0 +1,121 @@
+"""The tracking step shared by `track`, `serve` and `demo`: images -> detections (one
+detector per camera) -> FrameSet -> fused joints -> the poses object."""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tracker.config import DetectorConfig, FusionConfig
+from tracker.datatypes import FrameSet, JointEstimate, TagDetection
+from tracker.detection import DetectorSettings, TagDetector
+from tracker.fusion import FusionSettings, fuse_joint
+from tracker.poses import PosesFrame, poses_frame
+from tracker.rig import CameraRig
+from tracker.scene import SceneSpec
+
+log = logging.getLogger("armtrack.pipeline")
+
+
+def detector_settings(cfg: DetectorConfig) -> DetectorSettings:
+    return DetectorSettings(**cfg.model_dump())
+
+
+def fusion_settings(cfg: FusionConfig) -> FusionSettings:
+    return FusionSettings(
+        gate_px=cfg.gate_px, min_ray_angle_deg=cfg.min_ray_angle_deg, max_position_sigma_m=cfg.max_position_sigma_m,
+        use_corners=cfg.use_corners, allow_mono=cfg.allow_mono,
+    )
+
+
+def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, settings: FusionSettings) -> list[JointEstimate]:
+    """Every joint of the scene that at least one camera saw, in scene order."""
+    by_tag: dict[int, dict[str, TagDetection]] = {}
+    for cam, dets in fs.detections.items():
+        if cam not in rig.cameras:
+            continue
+        ids = [d.tag_id for d in dets]
+        for d in dets:
+            # a tag seen twice in one image (a reflection, a duplicate print) is ambiguous: drop it
+            if ids.count(d.tag_id) == 1:
+                by_tag.setdefault(d.tag_id, {})[cam] = d
+    out = []
+    for j in scene.joints:
+        dets = by_tag.get(j.tag_id)
+        if not dets:
+            continue
+        est = fuse_joint(j.name, j.tag_id, j.size_m, dets, rig.cameras, method, settings)
+        if est is not None:
+            out.append(est)
+    return out
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage, accumulated (for stats and benchmarks)."""
+
+    detect_s: float = 0.0
+    fuse_s: float = 0.0
+    frames: int = 0
+    per_camera_detect_s: dict[str, float] = field(default_factory=dict)
+
+
+class Tracker:
+    """Detection + fusion for a rig and a scene. Thread-safe per camera: each camera has its
+    own detector, and detect() for different cameras may run concurrently."""
+
+    def __init__(self, rig: CameraRig, scene: SceneSpec, detector: DetectorConfig = DetectorConfig(),
+                 fusion: FusionConfig = FusionConfig(), methods: list[str] | None = None):
+        self.rig = rig
+        self.scene = scene
+        self.methods = methods or [fusion.method]
+        self.fusion = fusion_settings(fusion)
+        ds = detector_settings(detector)
+        if detector.family != scene.tag_family:
+            ds = DetectorSettings(**{**ds.__dict__, "family": scene.tag_family})
+        self.detectors = {name: TagDetector(ds) for name in rig.names}
+        self.times = StageTimes()
+        self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+
+    def detect(self, camera: str, image: np.ndarray, frame: int) -> list[TagDetection]:
+        t0 = time.perf_counter()
+        dets = self.detectors[camera].detect(image, camera, frame)
+        self.times.per_camera_detect_s[camera] = self.times.per_camera_detect_s.get(camera, 0.0) + time.perf_counter() - t0
+        return dets
+
+    def detect_all(self, frame: int, images: dict[str, np.ndarray | None]) -> dict[str, list[TagDetection]]:
+        """Detect in every camera's image concurrently; None images are left out."""
+        t0 = time.perf_counter()
+        futures = {cam: self._pool.submit(self.detect, cam, img, frame)
+                   for cam, img in images.items() if img is not None and cam in self.detectors}
+        out = {}
+        for cam, fut in futures.items():
+            try:
+                out[cam] = fut.result()
+            except Exception as exc:  # one camera's bad image must not stop the frame set
+                log.warning("camera %s frame %d: detection failed (%s); camera left out", cam, frame, exc)
+        self.times.detect_s += time.perf_counter() - t0
+        return out
+
+    def fuse(self, fs: FrameSet) -> dict[str, PosesFrame]:
+        t0 = time.perf_counter()
+        out = {}
+        for m in self.methods:
+            est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion)
+            out[m] = poses_frame(fs.frame, fs.timestamp, est, fs.missing)
+        self.times.fuse_s += time.perf_counter() - t0
+        self.times.frames += 1
+        return out
+
+    def process(self, frame: int, timestamp: float, images: dict[str, np.ndarray | None]) -> tuple[FrameSet, dict[str, PosesFrame]]:
+        dets = self.detect_all(frame, images)
+        missing = tuple(c for c in self.rig.names if c not in dets)
+        fs = FrameSet(frame, timestamp, dets, missing)
+        return fs, self.fuse(fs)

@@ -1,0 +1,106 @@
+"""The poses schema (conventions.md), defined once: JSON Lines files, REST responses,
+WebSocket messages and recordings all use these models."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from tracker.datatypes import JointEstimate
+from tracker.errors import DataError
+
+
+class JointPose(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str
+    tag_id: int
+    position_m: tuple[float, float, float] = Field(description="tag centre in the world frame, metres")
+    views: list[str] = Field(description="cameras whose detections were used")
+    reprojection_error_px: float = Field(description="RMS reprojection error of the used views, pixels")
+    method: str = Field(description="nview | pairwise_centroid | mono")
+    # extra keys (allowed by the conventions)
+    covariance_m2: list[list[float]] | None = Field(default=None, description="3x3 position covariance, m^2")
+    orientation_xyzw: tuple[float, float, float, float] | None = Field(
+        default=None, description="tag orientation in the world frame, unit quaternion x y z w")
+    rejected_views: list[str] | None = Field(default=None, description="cameras that saw the tag but were gated out")
+
+
+class PosesFrame(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    frame: int = Field(ge=0, description="frame-set counter from 0")
+    timestamp: float = Field(description="capture time, seconds")
+    joints: list[JointPose]
+    missing_cameras: list[str] | None = Field(default=None, description="cameras absent from this frame set")
+
+
+def joint_pose(e: JointEstimate) -> JointPose:
+    return JointPose(
+        name=e.name,
+        tag_id=e.tag_id,
+        position_m=tuple(round(float(v), 7) for v in e.position_w),
+        views=list(e.views),
+        reprojection_error_px=round(float(e.reprojection_error_px), 4),
+        method=e.method,
+        covariance_m2=None if e.covariance_m2 is None else [[float(f"{v:.4g}") for v in row] for row in e.covariance_m2],
+        orientation_xyzw=None if e.quat_xyzw_w is None else tuple(round(float(v), 6) for v in e.quat_xyzw_w),
+        rejected_views=list(e.rejected_views) or None,
+    )
+
+
+def poses_frame(frame: int, timestamp: float, estimates: list[JointEstimate], missing: tuple[str, ...] = ()) -> PosesFrame:
+    return PosesFrame(frame=frame, timestamp=round(float(timestamp), 6), joints=[joint_pose(e) for e in estimates],
+                      missing_cameras=list(missing) or None)
+
+
+def to_json_line(p: PosesFrame) -> str:
+    return json.dumps(p.model_dump(exclude_none=True), separators=(",", ":"))
+
+
+class PosesWriter:
+    """Append-only JSON Lines writer; each line is flushed so a crash loses nothing written."""
+
+    def __init__(self, path: str | Path, fsync: bool = False):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a", encoding="utf-8")
+        self._fsync = fsync
+        self.count = 0
+
+    def write(self, p: PosesFrame) -> None:
+        self._fh.write(to_json_line(p) + "\n")
+        self._fh.flush()
+        if self._fsync:
+            import os
+
+            os.fsync(self._fh.fileno())
+        self.count += 1
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> PosesWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_poses(path: str | Path) -> Iterator[PosesFrame]:
+    """Read a poses JSON Lines file. A malformed line is an error naming file and line; a
+    truncated last line (a crash mid-write) is skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: poses file not found")
+    lines = path.read_text(encoding="utf-8").split("\n")
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            yield PosesFrame.model_validate_json(line)
+        except ValidationError as exc:
+            if i == len(lines) and not line.endswith("}"):
+                return  # the last line was cut by a crash
+            raise DataError(f"{path}: line {i}: not a poses object ({exc.errors()[0]['msg']})") from None

@@ -1,0 +1,159 @@
+"""The simulator as a camera: rendered frames, board views for calibration, and the data-set
+folder of conventions.md (frames/, calib/, scene.json, gt.csv) plus the true rig."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from tracker.camera import Camera
+from tracker.config import SimSettings
+from tracker.geometry import make_transform, rotvec_to_matrix
+from tracker.rig import write_rig
+from tracker.scene import write_scene
+from tracker.sim.render import TexturedQuad, distortion_maps, finish_image, render_ideal
+from tracker.sim.scene import SimWorld
+
+BOARD_TEXELS_PER_SQUARE = 16
+
+
+class SimRenderer:
+    """Renders frame f of camera c, deterministically (the noise seed depends on both)."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+        self._maps: dict[str, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    def _maps_for(self, cam: Camera):
+        if cam.name not in self._maps:
+            self._maps[cam.name] = distortion_maps(cam.intrinsics) if np.any(cam.intrinsics.dist) else None
+        return self._maps[cam.name]
+
+    def render(self, camera: str, frame: int) -> np.ndarray:
+        """(H, W) uint8 grey image of camera `camera` at frame `frame`."""
+        sim = self.world.sim
+        cam = self.world.rig[camera]
+        ideal = render_ideal(self.world.quads(frame, camera), cam.K, cam.R, cam.t, cam.image_size, ss=sim.supersample)
+        rng = np.random.default_rng([sim.seed, frame, self.world.rig.names.index(camera)])
+        return finish_image(ideal, self._maps_for(cam), sim.blur_sigma_px, sim.noise_sigma_dn, rng)
+
+
+# ---------------------------------------------------------------------------- calibration boards
+def chessboard_quad(squares_x: int, squares_y: int, square_m: float, T_cam_board: np.ndarray) -> TexturedQuad:
+    """A printed chessboard with a one-square white margin. The board frame's origin is the
+    board centre; x along the squares_x direction, y up."""
+    cells = np.where(np.add.outer(np.arange(squares_y), np.arange(squares_x)) % 2 == 0, 0, 255).astype(np.uint8)
+    page = np.full((squares_y + 2, squares_x + 2), 255, np.uint8)
+    page[1:-1, 1:-1] = cells
+    tex = np.kron(page, np.ones((BOARD_TEXELS_PER_SQUARE,) * 2, np.uint8))
+    return TexturedQuad(tex, T_cam_board, ((squares_x + 2) * square_m, (squares_y + 2) * square_m))
+
+
+def board_poses(cam: Camera, squares_x: int, squares_y: int, square_m: float, n: int, seed: int) -> list[np.ndarray]:
+    """n board poses T_cam_board (4, 4) that keep the whole board in view, spread over the image
+    (a coarse 3 x 3 grid of targets, cycled) and tilted up to ~40 degrees."""
+    rng = np.random.default_rng(seed)
+    w, h = cam.image_size
+    K = cam.K
+    W, H = (squares_x + 2) * square_m, (squares_y + 2) * square_m
+    outline = np.array([[-W / 2, -H / 2, 0], [W / 2, -H / 2, 0], [W / 2, H / 2, 0], [-W / 2, H / 2, 0]])
+    targets = [(gx, gy) for gy in (0.25, 0.5, 0.75) for gx in (0.22, 0.5, 0.78)]
+    poses: list[np.ndarray] = []
+    tries = 0
+    while len(poses) < n and tries < 20000:
+        tries += 1
+        gx, gy = targets[len(poses) % len(targets)]
+        z = rng.uniform(0.55, 0.95)
+        u = (gx + rng.uniform(-0.08, 0.08)) * w
+        v = (gy + rng.uniform(-0.08, 0.08)) * h
+        c = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        tilt = rng.uniform(-0.7, 0.7, size=2)
+        # board faces the camera (its +z toward -z_cam), then tilted about x and y
+        R = rotvec_to_matrix([np.pi, 0, 0]) @ rotvec_to_matrix([tilt[0], 0, 0]) @ rotvec_to_matrix([0, tilt[1], 0])
+        R = rotvec_to_matrix([0, 0, rng.uniform(-0.3, 0.3)]) @ R
+        T = make_transform(R, c)
+        pts = outline @ R.T + c
+        if np.any(pts[:, 2] < 0.2):
+            continue
+        px = cam.intrinsics.K @ (pts.T / pts[:, 2])
+        if px[0].min() < 10 or px[0].max() > w - 10 or px[1].min() < 10 or px[1].max() > h - 10:
+            continue
+        poses.append(T)
+    return poses
+
+
+def render_board_views(world: SimWorld, camera: str) -> Iterator[np.ndarray]:
+    sim = world.sim
+    b = sim.board
+    cam = world.rig[camera]
+    renderer = SimRenderer(world)
+    maps = renderer._maps_for(cam)
+    idx = world.rig.names.index(camera)
+    for k, T in enumerate(board_poses(cam, b.squares_x, b.squares_y, b.square_m, sim.calib_views, sim.seed * 1000 + idx)):
+        q = chessboard_quad(b.squares_x, b.squares_y, b.square_m, T)
+        ideal = render_ideal([q], cam.K, np.eye(3), np.zeros(3), cam.image_size, ss=sim.supersample, background_dn=90)
+        rng = np.random.default_rng([sim.seed, 99991, idx, k])
+        yield finish_image(ideal, maps, sim.blur_sigma_px, sim.noise_sigma_dn, rng, background_dn=90)
+
+
+# ---------------------------------------------------------------------------- the data set
+def write_dataset(sim: SimSettings, out: str | Path, with_calib: bool = True, progress: bool = True) -> Path:
+    """Write a data set in the layout of conventions.md, plus ``rig_true.yaml`` beside it
+    (inside the folder, for tests and comparisons) and ``truth_points.yaml`` for the holds."""
+    out = Path(out)
+    world = SimWorld(sim)
+    renderer = SimRenderer(world)
+    for cam in world.rig:
+        (out / "frames" / cam.name).mkdir(parents=True, exist_ok=True)
+    total = sim.frames * len(world.rig)
+    bar = tqdm(total=total, desc="rendering frames", unit="img", disable=not progress)
+    for f in range(sim.frames):
+        for cam in world.rig:
+            img = renderer.render(cam.name, f)
+            cv2.imwrite(str(out / "frames" / cam.name / f"{f:06d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            bar.update(1)
+    bar.close()
+    if with_calib and sim.board is not None and sim.calib_views > 0:
+        for cam in tqdm(list(world.rig), desc="rendering board views", unit="cam", disable=not progress):
+            d = out / "calib" / cam.name
+            d.mkdir(parents=True, exist_ok=True)
+            for k, img in enumerate(render_board_views(world, cam.name)):
+                cv2.imwrite(str(d / f"{k:03d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    write_scene(out / "scene.json", world.scene_spec())
+    write_gt(out / "gt.csv", world)
+    write_rig(out / "rig_true.yaml", world.rig)
+    write_truth_points(out / "truth_points.yaml", world)
+    return out
+
+
+def write_gt(path: Path, world: SimWorld) -> None:
+    sim = world.sim
+    with open(path, "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["frame", "timestamp_s", "tag_id", "joint", "x_m", "y_m", "z_m"])
+        for f in range(sim.frames):
+            centres = world.true_centers(f)
+            for j in sim.joints:
+                x, y, z = centres[j.tag_id]
+                wr.writerow([f, f"{f / sim.fps:.6f}", j.tag_id, j.name, f"{x:.7f}", f"{y:.7f}", f"{z:.7f}"])
+
+
+def write_truth_points(path: Path, world: SimWorld) -> None:
+    """The holds as fixed truth points (the paper's Table 1 form), in metres."""
+    import yaml
+
+    sim = world.sim
+    poses = []
+    for n, (k, first, last) in enumerate(world.holds):
+        centres = world.true_centers(first)
+        poses.append({
+            "name": f"pose{n + 1}",
+            "frames": [first, last],
+            "joints": {j.name: [round(float(v), 7) for v in centres[j.tag_id]] for j in sim.joints},
+        })
+    path.write_text(yaml.safe_dump({"units": "m", "poses": poses}, sort_keys=False))

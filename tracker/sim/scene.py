@@ -1,0 +1,209 @@
+"""The simulated world: a three-joint arm carrying one tag per joint, world and anchor tags
+on the table, cameras around it, and the exact truth of every tag in every frame.
+
+Everything here is deterministic from ``SimSettings.seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tracker.camera import Camera, Intrinsics, look_at
+from tracker.config import SimCameraSpec, SimSettings
+from tracker.geometry import make_transform
+from tracker.rig import CameraRig
+from tracker.scene import SceneSpec
+from tracker.sim.render import TexturedQuad
+from tracker.tags import black_cells, tag_bitmap
+
+TEXELS_PER_CELL = 8  # nearest-sampled texture: keeps texel rounding far below a pixel
+PLATE_BORDER_CELLS = 2  # white quiet zone around each printed tag
+
+
+def camera_from_spec(spec: SimCameraSpec, image_size: tuple[int, int]) -> Camera:
+    w, h = image_size
+    cx = spec.cx_px if spec.cx_px is not None else (w - 1) / 2
+    cy = spec.cy_px if spec.cy_px is not None else (h - 1) / 2
+    K = np.array([[spec.fx_px, 0, cx], [0, spec.fy_px, cy], [0, 0, 1.0]])
+    intr = Intrinsics(K, np.array(spec.distortion), (w, h))
+    R, t = look_at(np.array(spec.position_m), np.array(spec.look_at_m))
+    return Camera(spec.name, intr, R, t)
+
+
+def true_rig(sim: SimSettings) -> CameraRig:
+    return CameraRig.from_cameras([camera_from_spec(c, tuple(sim.image_size)) for c in sim.cameras])
+
+
+def tag_quad(tag_id: int, size_m: float, T_world_tag: np.ndarray, family: str = "tag36h11",
+             border_cells: int = PLATE_BORDER_CELLS, layer: int = 0) -> TexturedQuad:
+    cells = tag_bitmap(tag_id, family, border_cells)
+    tex = np.kron(cells, np.ones((TEXELS_PER_CELL, TEXELS_PER_CELL), np.uint8))
+    n = cells.shape[0]
+    plate_m = size_m * n / black_cells(family)
+    return TexturedQuad(tex, T_world_tag, (plate_m, plate_m), layer)
+
+
+def plain_quad(width_m: float, height_m: float, T_world_quad: np.ndarray, grey: int = 128, layer: int = 0) -> TexturedQuad:
+    return TexturedQuad(np.full((2, 2), grey, np.uint8), T_world_quad, (width_m, height_m), layer)
+
+
+# ---------------------------------------------------------------------------- arm kinematics
+@dataclass(frozen=True)
+class ArmPose:
+    """Joint angles (radians): base yaw, shoulder pitch, elbow pitch, wrist pitch."""
+
+    q: np.ndarray
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def arm_tag_transforms(sim: SimSettings, q: np.ndarray) -> list[np.ndarray]:
+    """(4, 4) T_world_tag for each joint tag, in config order, at joint angles q (4,) rad.
+
+    The arm stands at ``arm.base_m``; joint k's tag centre is the k-th joint of a planar
+    chain in the vertical plane turned by the base yaw q[0]. Each tag faces the cameras
+    (tilted by ``arm.tag_tilt_rad`` out of the vertical, toward -y before yaw) and also
+    pitches with its link, so orientation varies along the trajectory.
+    """
+    arm = sim.arm
+    base = np.array(arm.base_m, dtype=np.float64)
+    Rz = _rot_z(q[0])
+    p = base + np.array([0, 0, arm.base_height_m])
+    positions = [p.copy()]
+    pitch = 0.0
+    for k, L in enumerate(arm.link_lengths_m[: len(sim.joints) - 1]):
+        pitch += q[k + 1]
+        # planar chain in the base's y-z plane; q = 0 points straight up
+        d = np.array([0.0, np.sin(pitch), np.cos(pitch)])
+        p = p + L * (Rz @ d)
+        positions.append(p.copy())
+    out = []
+    pitch = 0.0
+    for k, pos in enumerate(positions):
+        if k > 0:
+            pitch += q[k]
+        # tag frame: x = world x (turned by yaw), face normal toward -y and up
+        tilt = arm.tag_tilt_rad + 0.35 * pitch
+        R_face = np.array([[1, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]).T  # columns: x, y, z of the tag
+        R = Rz @ _rot_x(-tilt) @ R_face
+        out.append(make_transform(R, pos))
+    return out
+
+
+def trajectory(sim: SimSettings) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
+    """Joint angles for every frame and the holds.
+
+    Returns (q (n_frames, 4) rad, holds [(pose_index, first_frame, last_frame)]). The arm
+    holds each of ``n_hold_poses`` poses for ``hold_frames`` and swings smoothly between
+    them (cosine blend plus a gentle sinusoid, so no two frames are alike).
+    """
+    rng = np.random.default_rng(sim.seed)
+    arm = sim.arm
+    lo = np.array(arm.joint_min_rad)
+    hi = np.array(arm.joint_max_rad)
+    n_poses = max(sim.n_hold_poses, 1)
+    poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(n_poses, 4))
+    n = sim.frames
+    q = np.zeros((n, 4))
+    holds: list[tuple[int, int, int]] = []
+    seg = sim.hold_frames + sim.move_frames
+    for i in range(n):
+        k = (i // seg) % n_poses
+        j = i % seg
+        if j < sim.hold_frames:
+            q[i] = poses[k]
+            if j == 0:
+                holds.append((k, i, min(i + sim.hold_frames - 1, n - 1)))
+        else:
+            s = (j - sim.hold_frames + 1) / (sim.move_frames + 1)
+            w = 0.5 - 0.5 * np.cos(np.pi * s)
+            nxt = poses[(k + 1) % n_poses]
+            wiggle = 0.12 * np.sin(np.pi * s) * np.sin(2 * np.pi * s * np.array([1, 1.5, 2, 2.5]))
+            q[i] = (1 - w) * poses[k] + w * nxt + wiggle * (hi - lo)
+    return q, holds
+
+
+# ---------------------------------------------------------------------------- the whole scene
+@dataclass(frozen=True)
+class SimFrameTruth:
+    frame: int
+    timestamp_s: float
+    T_world_tags: dict[int, np.ndarray]  # joint tag id -> (4, 4)
+
+
+class SimWorld:
+    """The simulated scene for a SimSettings: rig, static quads and per-frame truth."""
+
+    def __init__(self, sim: SimSettings):
+        self.sim = sim
+        self.rig = true_rig(sim)
+        self.q, self.holds = trajectory(sim)
+        self.static_quads = [
+            tag_quad(t.id, t.size_m, np.array(t.T_world_tag), sim.tag_family) for t in sim.world_tags
+        ]
+        if sim.table_size_m > 0:
+            # a grey table top just below the tags, so world tags lie on something
+            self.static_quads.insert(0, plain_quad(sim.table_size_m, sim.table_size_m,
+                                                   make_transform(np.eye(3), [0, 0.3, -0.002]), grey=150, layer=-1))
+
+    def scene_spec(self) -> SceneSpec:
+        return SceneSpec.from_sim(self.sim)
+
+    def truth(self, frame: int) -> SimFrameTruth:
+        Ts = arm_tag_transforms(self.sim, self.q[frame])
+        return SimFrameTruth(frame, frame / self.sim.fps, {j.tag_id: T for j, T in zip(self.sim.joints, Ts)})
+
+    def quads(self, frame: int, camera: str | None = None) -> list[TexturedQuad]:
+        tr = self.truth(frame)
+        quads = list(self.static_quads)
+        for j in self.sim.joints:
+            # layer 1: mounted on the links' front faces, so never behind a link
+            quads.append(tag_quad(j.tag_id, j.size_m, tr.T_world_tags[j.tag_id], self.sim.tag_family, layer=1))
+        # arm links: grey bars behind the tags (tags are mounted on the links' front faces)
+        Ts = [tr.T_world_tags[j.tag_id] for j in self.sim.joints]
+        for a, b in zip(Ts[:-1], Ts[1:]):
+            mid = (a[:3, 3] + b[:3, 3]) / 2 - 0.03 * a[:3, 2]
+            axis = b[:3, 3] - a[:3, 3]
+            L = float(np.linalg.norm(axis))
+            y = axis / L
+            z = a[:3, 2] - (a[:3, 2] @ y) * y
+            z /= np.linalg.norm(z)
+            R = np.column_stack([np.cross(y, z), y, z])
+            quads.append(plain_quad(0.035, L, make_transform(R, mid), grey=90))
+        if camera is not None:
+            quads.extend(self._occluders(camera, tr))
+        return quads
+
+    def _occluders(self, camera: str, tr: SimFrameTruth) -> list[TexturedQuad]:
+        """A grey card in front of the camera on its ray to each tag listed for it."""
+        cam = self.rig[camera]
+        out = []
+        for occ in self.sim.occlusions:
+            if occ.camera != camera:
+                continue
+            target = tr.T_world_tags[occ.tag_id][:3, 3]
+            c = cam.center_w
+            ray = target - c
+            dist = float(np.linalg.norm(ray))
+            ray /= dist
+            pos = c + ray * occ.distance_m
+            up = np.array([0, 0, 1.0])
+            x = np.cross(up, -ray)
+            x /= np.linalg.norm(x)
+            y = np.cross(-ray, x)
+            R = np.column_stack([x, y, -ray])
+            out.append(plain_quad(occ.size_m, occ.size_m, make_transform(R, pos), grey=70, layer=2))
+        return out
+
+    def true_centers(self, frame: int) -> dict[int, np.ndarray]:
+        return {tid: T[:3, 3].copy() for tid, T in self.truth(frame).T_world_tags.items()}

@@ -1,0 +1,188 @@
+"""Offline tracking: per-camera file sources synchronised by frame index -> poses JSON Lines.
+
+One bad frame never stops the run: it is logged and that camera is left out of the set.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from tracker.accuracy import error_stats_mm, position_errors, read_gt
+from tracker.config import ArmtrackConfig, DetectorConfig, FusionConfig
+from tracker.errors import DataError
+from tracker.pipeline import Tracker
+from tracker.poses import PosesFrame, PosesWriter
+from tracker.rig import CameraRig, read_rig
+from tracker.scene import SceneSpec, read_scene
+from tracker.sources import VIDEO_SUFFIXES, FolderSource, VideoSource, open_file_source
+
+log = logging.getLogger("armtrack.track")
+
+
+@dataclass
+class TrackSummary:
+    frame_sets: int = 0
+    wall_s: float = 0.0
+    skipped_images: int = 0
+    coverage: dict[str, dict[str, int]] = field(default_factory=dict)  # method -> joint -> frames
+    outputs: dict[str, Path] = field(default_factory=dict)
+    errors: dict[str, dict[str, float]] = field(default_factory=dict)  # method -> stats (mm)
+
+    @property
+    def fps(self) -> float:
+        return self.frame_sets / self.wall_s if self.wall_s > 0 else 0.0
+
+    def lines(self, joints: list[str]) -> list[str]:
+        out = [f"{self.frame_sets} frame sets in {self.wall_s:.1f} s ({self.fps:.1f} frame sets/s), "
+               f"{self.skipped_images} unreadable or mismatched images skipped"]
+        for m, cov in self.coverage.items():
+            parts = ", ".join(f"{j} {100.0 * cov.get(j, 0) / max(self.frame_sets, 1):.0f}%" for j in joints)
+            out.append(f"[{m}] coverage: {parts} -> {self.outputs.get(m)}")
+            if m in self.errors and self.errors[m].get("n"):
+                e = self.errors[m]
+                out.append(f"[{m}] error vs truth: median {e['median_mm']:.2f} mm, p96 {e['p96_mm']:.2f} mm, "
+                           f"max {e['max_mm']:.2f} mm, {e['pct_under_3mm']:.1f}% under 3 mm (n={e['n']})")
+        return out
+
+
+def output_paths(out: str | Path, methods: list[str]) -> dict[str, Path]:
+    """The first method writes `out`; each further one `out` with `.<method>` before the suffix."""
+    out = Path(out)
+    paths = {methods[0]: out}
+    for m in methods[1:]:
+        paths[m] = out.with_name(f"{out.stem}.{m}{out.suffix or '.jsonl'}")
+    return paths
+
+
+def check_image_size(camera: str, img: np.ndarray, rig: CameraRig, where: str) -> None:
+    w, h = rig[camera].image_size
+    if img.shape[1] != w or img.shape[0] != h:
+        raise DataError(f"{where}: camera {camera!r} frames are {img.shape[1]}x{img.shape[0]} px but the rig "
+                        f"calibration is for {w}x{h} px; calibrate this camera at this resolution")
+
+
+def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
+                 out: str | Path, methods: list[str], detector: DetectorConfig = DetectorConfig(),
+                 fusion: FusionConfig = FusionConfig(), gt_path: Path | None = None,
+                 progress: bool = True, max_frames: int | None = None) -> TrackSummary:
+    missing = [c for c in sources if c not in rig.cameras]
+    if missing:
+        raise DataError(f"cameras {missing} have frames but are not in the rig (rig has {rig.names})")
+    tracker = Tracker(rig.subset(list(sources)), scene, detector, fusion, methods)
+    paths = output_paths(out, methods)
+    for p in paths.values():
+        if p.exists():
+            p.unlink()
+    writers = {m: PosesWriter(p) for m, p in paths.items()}
+    indices = sorted(set().union(*[set(s.indices) for s in sources.values()]))
+    videos_open_ended = any(isinstance(s, VideoSource) and not s.indices for s in sources.values())
+    if not indices and not videos_open_ended:
+        raise DataError("no frames found in any camera source")
+    if max_frames is not None:
+        indices = indices[:max_frames]
+    summary = TrackSummary(outputs=paths, coverage={m: {} for m in methods})
+    checked: set[str] = set()
+    results: dict[str, list[PosesFrame]] = {m: [] for m in methods}
+    t0 = time.perf_counter()
+    bar = tqdm(indices, desc="tracking", unit="frame set", disable=not progress)
+    try:
+        for n, idx in enumerate(bar):
+            images: dict[str, np.ndarray | None] = {}
+            for cam, src in sources.items():
+                img = src.read(idx)
+                if img is not None:
+                    if cam not in checked:
+                        check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
+                        checked.add(cam)
+                    else:
+                        try:
+                            check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
+                        except DataError as exc:
+                            log.warning("frame %d: %s; frame skipped", idx, exc)
+                            img = None
+                if img is None:
+                    summary.skipped_images += 1
+                images[cam] = img
+            if all(v is None for v in images.values()) and videos_open_ended:
+                break
+            _, poses = tracker.process(n, idx / fps, images)
+            for m, p in poses.items():
+                p.frame = n
+                writers[m].write(p)
+                results[m].append(p)
+                for j in p.joints:
+                    summary.coverage[m][j.name] = summary.coverage[m].get(j.name, 0) + 1
+            summary.frame_sets += 1
+    finally:
+        bar.close()
+        for w in writers.values():
+            w.close()
+        tracker.close()
+    summary.wall_s = time.perf_counter() - t0
+    if gt_path is not None and gt_path.is_file():
+        gt = read_gt(gt_path)
+        for m, ps in results.items():
+            errs = position_errors(ps, gt)
+            allv = np.concatenate(list(errs.values())) if errs else np.zeros(0)
+            summary.errors[m] = error_stats_mm(allv)
+    return summary
+
+
+def dataset_sources(dataset: Path, cameras: list[str]) -> dict[str, FolderSource | VideoSource]:
+    out = {}
+    for cam in cameras:
+        d = dataset / "frames" / cam
+        if d.is_dir():
+            out[cam] = FolderSource(d)
+            continue
+        vids = [dataset / "video" / f"{cam}{s}" for s in sorted(VIDEO_SUFFIXES)]
+        vid = next((v for v in vids if v.is_file()), None)
+        if vid is None:
+            log.warning("%s: camera %s has neither frames/%s/ nor video/%s.mp4; left out", dataset, cam, cam, cam)
+            continue
+        out[cam] = VideoSource(vid)
+    if not out:
+        raise DataError(f"{dataset}: no frames/<camera>/ folders or video/<camera>.mp4 files for cameras {cameras}")
+    return out
+
+
+def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, methods: list[str],
+                  detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
+                  progress: bool = True) -> tuple[TrackSummary, SceneSpec]:
+    dataset = Path(dataset)
+    scene = read_scene(dataset / "scene.json")
+    rig = read_rig(rig_path)
+    cams = [c for c in scene.cameras if c in rig.cameras]
+    absent = [c for c in scene.cameras if c not in rig.cameras]
+    if absent:
+        log.warning("cameras %s of scene.json are not in the rig %s; they are left out", absent, rig_path)
+    if not cams:
+        raise DataError(f"{rig_path}: none of the data set's cameras {scene.cameras} is in the rig ({rig.names})")
+    sources = dataset_sources(dataset, cams)
+    summary = run_tracking(rig, scene, sources, scene.fps, out, methods, detector, fusion,
+                           gt_path=dataset / "gt.csv", progress=progress)
+    return summary, scene
+
+
+def track_config(cfg: ArmtrackConfig, out: str | Path, methods: list[str], progress: bool = True,
+                 rig: CameraRig | None = None) -> tuple[TrackSummary, SceneSpec]:
+    scene = cfg.scene_spec()
+    if rig is None:
+        if cfg.rig is None:
+            raise DataError("config: 'rig' (a rig YAML file) is required for offline tracking")
+        rig = read_rig(cfg.resolve(cfg.rig))
+    sources = {}
+    for cam, sc in cfg.cameras.items():
+        if sc.source == "sim" or sc.source.isdigit() or "://" in sc.source:
+            raise DataError(f"config: cameras.{cam}.source: offline tracking needs an image folder or video file, "
+                            f"got {sc.source!r} (use `armtrack serve` for live sources)")
+        sources[cam] = open_file_source(cfg.resolve(sc.source))
+    fps = cfg.fps or scene.fps
+    summary = run_tracking(rig, scene, sources, fps, out, methods, cfg.detector, cfg.fusion, progress=progress)
+    return summary, scene

@@ -1,0 +1,244 @@
+"""Triangulation: pure functions over numpy arrays, no I/O.
+
+Every function here works in *ideal* pixels (distortion already removed with the camera's
+own model, same K), so that a camera is fully described by its projection matrix
+M = K [R | t] (3, 4). Shapes: V views, P points.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from tracker.geometry import matrix_to_rotvec, rotvec_to_matrix
+
+
+# ---------------------------------------------------------------------------- linear methods
+def _paper_rows(M: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two rows of the paper's eqs. 4-7 for one camera: C (2, 3), D (2,).
+
+    (u m3 - m1) . X = m14 - u m34 ;  (v m3 - m2) . X = m24 - v m34
+    with m1, m2, m3 the first three entries of rows 1-3 of M.
+    """
+    u, v = uv
+    C = np.array([u * M[2, :3] - M[0, :3], v * M[2, :3] - M[1, :3]])
+    D = np.array([M[0, 3] - u * M[2, 3], M[1, 3] - v * M[2, 3]])
+    return C, D
+
+
+def triangulate_lsq(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """The paper's linear least squares X = (C^T C)^-1 C^T D over the given views.
+
+    Ms: (V, 3, 4) projection matrices; uvs: (V, 2) ideal pixels -> (3,) metres.
+    With V = 2 this is exactly the paper's two-view solution.
+    """
+    rows = [_paper_rows(M, uv) for M, uv in zip(Ms, uvs)]
+    C = np.vstack([r[0] for r in rows])
+    D = np.concatenate([r[1] for r in rows])
+    return np.linalg.solve(C.T @ C, C.T @ D)
+
+
+def pairwise_centroid(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's method: one least-squares point per camera pair, fused by their centroid.
+
+    Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; pairs: index pairs to use (default: all).
+    Returns (X (3,) metres, pair_points (len(pairs), 3) metres).
+    """
+    if pairs is None:
+        pairs = list(combinations(range(len(Ms)), 2))
+    if not pairs:
+        raise ValueError("pairwise_centroid needs at least one camera pair")
+    P = np.array([triangulate_lsq(Ms[[i, j]], uvs[[i, j]]) for i, j in pairs])
+    # Eqs. 10-12: argmin_X sum ||X - P_k||^2 is the centroid.
+    return P.mean(axis=0), P
+
+
+def triangulate_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """Homogeneous linear triangulation (DLT, smallest singular vector) over all views.
+
+    Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (3,) metres (NaN if the point is at infinity).
+    Rows are normalised per view so that distant cameras are not under-weighted.
+    """
+    A = np.empty((2 * len(Ms), 4))
+    A[0::2] = uvs[:, 0:1] * Ms[:, 2] - Ms[:, 0]
+    A[1::2] = uvs[:, 1:2] * Ms[:, 2] - Ms[:, 1]
+    A /= np.linalg.norm(A, axis=1, keepdims=True)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[-1]
+    if abs(X[3]) < 1e-12:
+        return np.full(3, np.nan)
+    return X[:3] / X[3]
+
+
+def triangulate_points_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """Ms: (V, 3, 4); uvs: (V, P, 2) ideal pixels -> (P, 3) metres, one DLT per point."""
+    return np.array([triangulate_dlt(Ms, uvs[:, p]) for p in range(uvs.shape[1])])
+
+
+# ---------------------------------------------------------------------------- projection
+def project_points(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """M: (3, 4); X: (P, 3) metres -> (P, 2) ideal pixels."""
+    h = X @ M[:, :3].T + M[:, 3]
+    return h[:, :2] / h[:, 2:3]
+
+
+def reprojection_residuals(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Ms: (V, 3, 4); uvs: (V, 2); X: (3,) -> (V,) pixel distances."""
+    h = Ms[:, :, :3] @ X + Ms[:, :, 3]
+    proj = h[:, :2] / h[:, 2:3]
+    return np.linalg.norm(proj - uvs, axis=1)
+
+
+def depths(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(V,) the third homogeneous coordinate of M X: > 0 means in front of the camera
+    (for M = K [R | t] with K[2] = (0, 0, 1) it is the depth in metres)."""
+    return Ms[:, 2, :3] @ X + Ms[:, 2, 3]
+
+
+def camera_centers(Ms: np.ndarray) -> np.ndarray:
+    """Ms: (V, 3, 4) -> (V, 3) optical centres, the right null vectors of M."""
+    return np.array([-np.linalg.solve(M[:, :3], M[:, 3]) for M in Ms])
+
+
+def max_ray_angle_deg(centers: np.ndarray, X: np.ndarray) -> float:
+    """Largest angle (degrees) between any two viewing rays through X. Small means the
+    rays are near-parallel and depth along them is poorly determined."""
+    rays = X - centers
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    best = 0.0
+    for i, j in combinations(range(len(rays)), 2):
+        best = max(best, float(np.degrees(np.arccos(np.clip(rays[i] @ rays[j], -1.0, 1.0)))))
+    return best
+
+
+# ---------------------------------------------------------------------------- nonlinear refinement
+def _point_residuals_and_jacobian(X: np.ndarray, Ms: np.ndarray, uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    h = Ms[:, :, :3] @ X + Ms[:, :, 3]  # (V, 3)
+    w = h[:, 2:3]
+    r = (h[:, :2] / w - uvs).reshape(-1)
+    # d(h_k / w)/dX = (M_k - (h_k / w) M_3) / w
+    J = (Ms[:, :2, :3] - (h[:, :2] / w)[:, :, None] * Ms[:, 2:3, :3]) / w[:, :, None]
+    return r, J.reshape(-1, 3)
+
+
+def refine_point(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, loss: str = "huber", f_scale_px: float = 1.0) -> np.ndarray:
+    """Minimise the reprojection error of one point over all views.
+
+    Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; X0: (3,) metres start -> (3,) metres.
+    A robust loss down-weights a view whose residual is far above f_scale_px.
+    """
+    res = least_squares(
+        lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[0],
+        X0,
+        jac=lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[1],
+        loss=loss,
+        f_scale=f_scale_px,
+        method="trf",
+        x_scale="jac",
+        xtol=1e-12,
+        ftol=1e-12,
+        max_nfev=50,
+    )
+    return res.x
+
+
+def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor_px: float = 0.1) -> tuple[np.ndarray, float]:
+    """First-order position covariance of a triangulated point.
+
+    Returns (cov (3, 3) m^2, rms_px). The pixel noise is estimated from the residuals
+    (with the degrees of freedom left), never below sigma_floor_px, the detector's noise.
+    """
+    r, J = _point_residuals_and_jacobian(X, Ms, uvs)
+    dof = max(r.size - 3, 1)
+    sigma2 = max(float(r @ r) / dof, sigma_floor_px**2)
+    rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+    JtJ = J.T @ J
+    try:
+        cov = sigma2 * np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    return cov, rms
+
+
+# ---------------------------------------------------------------------------- view gating
+def select_views(
+    Ms: np.ndarray, uvs: np.ndarray, gate_px: float, min_views: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Choose the largest subset of views whose DLT point reprojects within gate_px in every
+    view of the subset; among equally large subsets the lowest RMS wins.
+
+    Ms: (V, 3, 4); uvs: (V, 2). Returns (inlier indices (k,), X (3,) metres); k == 0 if no
+    subset of at least min_views passes. Every subset is tried, so with up to 6 cameras a
+    single bad view can never pull the result the way it spoils pairs in the centroid.
+    """
+    V = len(Ms)
+    for k in range(V, min_views - 1, -1):
+        best: tuple[float, tuple[int, ...], np.ndarray] | None = None
+        for subset in combinations(range(V), k):
+            idx = list(subset)
+            X = triangulate_dlt(Ms[idx], uvs[idx])
+            if not np.all(np.isfinite(X)) or np.any(depths(Ms[idx], X) <= 0):
+                continue
+            r = reprojection_residuals(Ms[idx], uvs[idx], X)
+            if r.max() > gate_px:
+                continue
+            rms = float(np.sqrt(np.mean(r**2)))
+            if best is None or rms < best[0]:
+                best = (rms, subset, X)
+        if best is not None:
+            return np.array(best[1]), best[2]
+    return np.array([], dtype=int), np.full(3, np.nan)
+
+
+# ---------------------------------------------------------------------------- tag square fit
+def kabsch(local: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising ||R local + t - world||: local, world (P, 3) -> R (3, 3), t (3,)."""
+    cl, cw = local.mean(axis=0), world.mean(axis=0)
+    H = (local - cl).T @ (world - cw)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cw - R @ cl
+
+
+def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray) -> np.ndarray:
+    R = rotvec_to_matrix(params[:3])
+    Xw = local @ R.T + params[3:]
+    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]
+    return (h[..., :2] / h[..., 2:3] - corners_uv).reshape(-1)
+
+
+def fit_tag_square(
+    Ms: np.ndarray,
+    corners_uv: np.ndarray,
+    local: np.ndarray,
+    loss: str = "huber",
+    f_scale_px: float = 1.0,
+    sigma_floor_px: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Fit a square of known size to its corners seen in several views (multi-view PnP).
+
+    Ms: (V, 3, 4); corners_uv: (V, 4, 2) ideal pixels; local: (4, 3) metres, the corners in
+    the tag frame. Returns (R_world_tag (3, 3), t (3,) metres = the tag centre,
+    cov_t (3, 3) m^2, rms_px).
+    """
+    X0 = triangulate_points_dlt(Ms, corners_uv)
+    if not np.all(np.isfinite(X0)):
+        raise ValueError("fit_tag_square: corners could not be triangulated")
+    R0, t0 = kabsch(local, X0)
+    p0 = np.concatenate([matrix_to_rotvec(R0), t0])
+    res = least_squares(
+        _square_residuals, p0, args=(Ms, corners_uv, local), loss=loss, f_scale=f_scale_px,
+        method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100,
+    )
+    r = _square_residuals(res.x, Ms, corners_uv, local)
+    dof = max(r.size - 6, 1)
+    sigma2 = max(float(r @ r) / dof, sigma_floor_px**2)
+    rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+    try:
+        cov = sigma2 * np.linalg.inv(res.jac.T @ res.jac)
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    return rotvec_to_matrix(res.x[:3]), res.x[3:].copy(), cov[3:, 3:], rms
