@@ -43,7 +43,7 @@ class SimOcclusion(_Strict):
     camera: str
     tag_id: int
     distance_m: float = Field(default=0.4, gt=0, description="card distance from the camera")
-    size_m: float = Field(default=0.12, gt=0)
+    size_m: float = Field(default=0.11, gt=0, description="width of the card's shadow at the tag, metres")
 
 
 class SimWorldTag(WorldTagSpec):

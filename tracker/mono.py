@@ -16,8 +16,11 @@ def tag_pose_pnp(corners_uv: np.ndarray, K: np.ndarray, local: np.ndarray) -> tu
     Returns (R_cam_tag, t_cam_tag metres, rms_px of the best solution, rms_px of the other
     IPPE solution): when the two errors are close the pose is ambiguous.
     """
+    # IPPE_SQUARE wants the corners as (-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2):
+    # top-left first, clockwise; the detector's order is bottom-left first, counter-clockwise.
+    order = [3, 2, 1, 0]
     n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
-        local.astype(np.float64), corners_uv.reshape(4, 1, 2).astype(np.float64), K, None,
+        local[order].astype(np.float64), corners_uv[order].reshape(4, 1, 2).astype(np.float64), K, None,
         flags=cv2.SOLVEPNP_IPPE_SQUARE,
     )
     if n == 0:

@@ -202,7 +202,8 @@ class SimWorld:
             x /= np.linalg.norm(x)
             y = np.cross(-ray, x)
             R = np.column_stack([x, y, -ray])
-            out.append(plain_quad(occ.size_m, occ.size_m, make_transform(R, pos), grey=70, layer=2))
+            card_m = occ.size_m * occ.distance_m / dist  # its shadow on the tag is size_m wide
+            out.append(plain_quad(card_m, card_m, make_transform(R, pos), grey=70, layer=2))
         return out
 
     def true_centers(self, frame: int) -> dict[int, np.ndarray]:

@@ -1,0 +1,76 @@
+# ArmTrack: the default simulated three-camera rig (what `make demo` runs).
+# Units: metres, radians, seconds, pixels (px) and grey levels (dn) as the names say.
+# Every field is optional unless marked; defaults shown. Validated on load: an error names
+# this file, the field path and what was expected.
+
+# rig: rig.yaml          # calibrated rig (conventions.md). Omitted here: the simulator's true rig.
+# scene_file: scene.json # tags and joints as in a data set's scene.json. Omitted: taken from `sim`.
+
+detector:                # pupil-apriltags, one detector per camera worker
+  family: tag36h11
+  nthreads: 1            # threads inside one detector (workers already run one per camera)
+  quad_decimate: 2.0     # quad search on a 2x-decimated image; edges refined at full resolution
+  quad_sigma: 0.0
+  refine_edges: true     # needed for sub-pixel corners at quad_decimate > 1
+  decode_sharpening: 0.25
+  max_hamming: 0         # bit errors accepted when decoding
+  min_decision_margin: 20.0  # weaker detections are rejected
+  subpixel_refine: false # cv2.cornerSubPix on the corners (measured: no gain, see benchmarks/results.md)
+  subpixel_window_px: 3
+
+fusion:
+  method: nview          # nview (ours) | pairwise_centroid (the paper's)
+  gate_px: 3.0           # a view reprojecting worse than this is gated out (nview)
+  min_ray_angle_deg: 2.0 # camera pairs whose rays meet at a smaller angle are degenerate
+  max_position_sigma_m: 0.05  # estimates less certain than this are not reported
+  use_corners: true      # nview fits the tag square (4 corners) rather than the centre alone
+  allow_mono: true       # one view left: monocular PnP from the tag size, flagged "mono"
+
+sync:
+  max_skew_s: 0.02       # cameras within this of each other form one frame set
+  timeout_s: 0.1         # how long to wait for a late camera before fusing without it
+
+server:
+  host: 127.0.0.1        # 0.0.0.0 exposes the API to the network: set a token
+  port: 8000
+  token: null            # bearer token for every endpoint; env ARMTRACK_TOKEN overrides
+  history_s: 60.0        # per-joint history kept for /v1/joints/{name}/history
+  cors_origins: []       # allowed browser origins; none by default
+
+sim:
+  seed: 0
+  fps: 30.0
+  frames: 120            # frame sets in one pass of the trajectory (the live demo loops)
+  image_size: [1280, 720]
+  tag_family: tag36h11
+  cameras:               # name, optical centre, the point it looks at, intrinsics, distortion
+    - {name: cam0, position_m: [1.05, -0.85, 0.95]}
+    - {name: cam1, position_m: [0.0, -1.3, 1.2], fx_px: 1100.0, fy_px: 1100.0, cx_px: 645.0, cy_px: 355.0}
+    - {name: cam2, position_m: [-1.2, -1.0, 0.85], distortion: [-0.1, 0.04, -0.0003, 0.0005, 0.0]}
+  # defaults of each camera: look_at_m [0.0, 0.25, 0.2], fx_px = fy_px = 1050, principal point
+  # at the image centre, distortion [-0.12, 0.06, 0.0004, -0.0003, 0.0] (k1 k2 p1 p2 k3)
+  world_tags:            # id 0 is the world origin; the others are anchors with known poses
+    - {id: 0, size_m: 0.2}
+    - {id: 10, size_m: 0.12, T_world_tag: [[1, 0, 0, 0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]}
+    - {id: 11, size_m: 0.12, T_world_tag: [[1, 0, 0, -0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]}
+  joints:                # one tag per joint, in arm order (size = black square edge)
+    - {name: joint1, tag_id: 1, size_m: 0.06}
+    - {name: joint2, tag_id: 2, size_m: 0.06}
+    - {name: joint3, tag_id: 3, size_m: 0.06}
+  arm:
+    base_m: [0.0, 0.35, 0.0]
+    base_height_m: 0.18
+    link_lengths_m: [0.16, 0.14, 0.12]
+    joint_min_rad: [-0.5, -0.3, -0.2, -0.3]   # base yaw, shoulder, elbow, wrist
+    joint_max_rad: [0.5, 0.5, 0.9, 0.6]
+    tag_tilt_rad: 0.45   # tags face the cameras, tilted up from vertical
+  n_hold_poses: 3        # fixed poses the arm holds (the paper's truth points)
+  hold_frames: 15
+  move_frames: 25        # frames of smooth swing between holds
+  noise_sigma_dn: 2.0    # Gaussian sensor noise, grey levels
+  blur_sigma_px: 0.6     # optical blur, Gaussian sigma
+  supersample: 4         # anti-aliasing factor of the renderer
+  table_size_m: 1.2
+  occlusions: []         # e.g. [{camera: cam2, tag_id: 3, distance_m: 0.4, size_m: 0.11}]
+  board: {type: chessboard, squares_x: 12, squares_y: 9, square_m: 0.03}  # squares as printed
+  calib_views: 20        # board views rendered per camera into calib/<camera>/

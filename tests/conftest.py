@@ -1,0 +1,33 @@
+"""Shared fixtures. Simulated data sets are rendered once per session (they are the camera)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def shared_data_dir() -> Path:
+    return Path(os.environ.get("ARMTRACK_SHARED", REPO.parent / "shared")) / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    d = shared_data_dir()
+    if not d.is_dir():
+        pytest.skip(f"real photographs not found at {d} (set ARMTRACK_SHARED to the shared/ folder)")
+    return d
+
+
+@pytest.fixture(scope="session")
+def nominal_dataset(tmp_path_factory) -> Path:
+    """60 frame sets of the default three-camera rig: holds and swings, no occlusion."""
+    from tracker.config import default_sim_settings
+    from tracker.sim.dataset import write_dataset
+
+    out = tmp_path_factory.mktemp("nominal")
+    write_dataset(default_sim_settings(frames=60, seed=1), out, with_calib=False, progress=False)
+    return out

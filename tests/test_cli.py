@@ -1,0 +1,54 @@
+"""The armtrack command as a user runs it (a real subprocess)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent / "armtrack"
+
+
+def run(*args, cwd=None):
+    return subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_help_lists_every_subcommand():
+    r = run("--help")
+    assert r.returncode == 0
+    for cmd in ("sim", "track", "calibrate"):
+        assert cmd in r.stdout
+
+
+def test_sim_then_track_prints_error_against_truth(tmp_path):
+    r = run("sim", "--out", tmp_path / "ds", "--frames", 6, "--no-calib")
+    assert r.returncode == 0, r.stderr
+    ds = tmp_path / "ds"
+    assert (ds / "scene.json").is_file() and (ds / "gt.csv").is_file()
+    assert len(list((ds / "frames" / "cam0").glob("*.png"))) == 6
+    r = run("track", "--dataset", ds, "--rig", ds / "rig_true.yaml", "--out", tmp_path / "p.jsonl", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "6 frame sets" in r.stdout and "error vs truth: median" in r.stdout and "mm" in r.stdout
+    lines = (tmp_path / "p.jsonl").read_text().splitlines()
+    assert [json.loads(x)["frame"] for x in lines] == list(range(6))
+
+
+def test_track_skips_an_unreadable_frame_and_goes_on(tmp_path):
+    r = run("sim", "--out", tmp_path / "ds", "--frames", 4, "--no-calib")
+    assert r.returncode == 0
+    bad = tmp_path / "ds" / "frames" / "cam1" / "000002.png"
+    bad.write_bytes(b"not a png")
+    r = run("track", "--dataset", tmp_path / "ds", "--rig", tmp_path / "ds" / "rig_true.yaml", "--out", tmp_path / "p.jsonl",
+            "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "000002.png: unreadable image, skipped" in r.stderr
+    frames = [json.loads(x) for x in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert len(frames) == 4
+    assert frames[2]["missing_cameras"] == ["cam1"] and all("cam1" not in j["views"] for j in frames[2]["joints"])
+    assert len(frames[2]["joints"]) == 3
+
+
+def test_user_errors_are_one_clear_line(tmp_path):
+    r = run("track", "--dataset", tmp_path, "--rig", tmp_path / "rig.yaml", "--out", tmp_path / "p.jsonl")
+    assert r.returncode == 2 and "scene.json: scene file not found" in r.stderr and "Traceback" not in r.stderr
+    r = run("track", "--dataset", tmp_path, "--out", tmp_path / "p.jsonl", "--method", "centroid")
+    assert r.returncode == 2 and "--method: expected" in r.stderr

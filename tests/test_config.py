@@ -1,0 +1,40 @@
+from pathlib import Path
+
+import pytest
+
+from tracker.config import default_sim_settings, load_config
+from tracker.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_sim_yaml_is_the_default_rig():
+    cfg = load_config(REPO / "configs" / "sim.yaml")
+    assert cfg.sim == default_sim_settings()
+    assert cfg.fusion.method == "nview"
+
+
+def test_every_example_config_loads():
+    for p in sorted((REPO / "configs").glob("*.yaml")):
+        load_config(p)
+
+
+def test_errors_name_file_field_and_expectation(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text((REPO / "configs" / "sim.yaml").read_text().replace("gate_px: 3.0", "gate_px: -1"))
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    msg = str(e.value)
+    assert "bad.yaml" in msg and "fusion.gate_px" in msg and "greater than 0" in msg
+    p.write_text((REPO / "configs" / "sim.yaml").read_text().replace("method: nview", "method: centroid"))
+    with pytest.raises(ConfigError, match=r"fusion.method: Input should be 'nview' or 'pairwise_centroid'"):
+        load_config(p)
+    p.write_text("sim:\n  cameras: []\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: sim.cameras"):
+        load_config(p)
+    p.write_text("fusion: {gate_pix: 2}\nsim: null\n")
+    with pytest.raises(ConfigError, match=r"fusion.gate_pix: Extra inputs are not permitted"):
+        load_config(p)
+    p.write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match="bad.yaml: invalid YAML"):
+        load_config(p)

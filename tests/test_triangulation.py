@@ -1,0 +1,149 @@
+"""Triangulation and fusion against exact synthetic projections (no images)."""
+
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from tracker.config import default_sim_settings
+from tracker.datatypes import TagDetection
+from tracker.fusion import FusionSettings, fuse_joint
+from tracker.geometry import make_transform, matrix_to_quat_xyzw, rotvec_to_matrix, tag_corners_local, transform_points
+from tracker.sim.scene import true_rig
+from tracker.triangulation import pairwise_centroid, triangulate_dlt, triangulate_lsq
+
+RIG = true_rig(default_sim_settings())
+SIZE = 0.06
+
+
+def tag_pose(rng):
+    R = rotvec_to_matrix([np.pi / 2 - 0.4 + rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)])
+    return make_transform(R, rng.uniform([-0.15, 0.2, 0.1], [0.15, 0.5, 0.5]))
+
+
+def detections(T, cams, noise_px=0.0, rng=None, offsets=None):
+    corners_w = transform_points(T, tag_corners_local(SIZE))
+    out = {}
+    for name in cams:
+        cam = RIG[name]
+        c = cam.project(corners_w)
+        m = cam.project(T[:3, 3][None])[0]
+        if noise_px:
+            c = c + rng.normal(0, noise_px, c.shape)
+            m = m + rng.normal(0, noise_px, 2)
+        if offsets and name in offsets:
+            c = c + offsets[name]
+            m = m + offsets[name]
+        out[name] = TagDetection(name, 0, 1, c, m)
+    return out
+
+
+def test_paper_equations_hand_worked():
+    # camera 1 at the origin, camera 2 one metre along +x, K = I; point (0.5, 0.25, 2)
+    M1 = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]])
+    M2 = np.array([[1.0, 0, 0, -1], [0, 1, 0, 0], [0, 0, 1, 0]])
+    Ms = np.array([M1, M2])
+    assert np.allclose(triangulate_lsq(Ms, np.array([[0.25, 0.125], [-0.25, 0.125]])), [0.5, 0.25, 2.0], atol=1e-12)
+    # an inconsistent v2 = 0.175: worked by hand from the normal equations
+    # C^T C = [[2,0,0],[0,2,-0.3],[0,-0.3,0.17125]], C^T D = [1, 0, 0.25]
+    X = triangulate_lsq(Ms, np.array([[0.25, 0.125], [-0.25, 0.175]]))
+    assert np.allclose(X, [0.5, 0.075 / 0.2525, 0.5 / 0.2525], atol=1e-12)
+
+
+def test_pairwise_centroid_is_mean_of_pair_points():
+    rng = np.random.default_rng(3)
+    Ms = np.array([RIG[c].projection_matrix for c in RIG.names])
+    uvs = rng.uniform([500, 300], [700, 400], size=(3, 2))
+    X, P = pairwise_centroid(Ms, uvs)
+    expected = []
+    for i, j in combinations(range(3), 2):
+        A, b = [], []
+        for k in (i, j):
+            M, (u, v) = Ms[k], uvs[k]
+            A += [u * M[2, :3] - M[0, :3], v * M[2, :3] - M[1, :3]]
+            b += [M[0, 3] - u * M[2, 3], M[1, 3] - v * M[2, 3]]
+        expected.append(np.linalg.lstsq(np.array(A), np.array(b), rcond=None)[0])
+    assert np.allclose(P, expected, atol=1e-9)
+    assert np.allclose(X, np.mean(expected, axis=0), atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["nview", "pairwise_centroid"])
+@pytest.mark.parametrize("cams", [("cam0", "cam1"), ("cam1", "cam2"), ("cam0", "cam1", "cam2")])
+def test_noise_free_round_trip(method, cams):
+    rng = np.random.default_rng(len(cams))
+    for _ in range(10):
+        T = tag_pose(rng)
+        est = fuse_joint("j", 1, SIZE, detections(T, cams), RIG.cameras, method)
+        assert est is not None and est.method == method
+        assert np.linalg.norm(est.position_w - T[:3, 3]) < 1e-6
+        assert sorted(est.views) == sorted(cams)
+        if method == "nview":
+            q_true = matrix_to_quat_xyzw(T[:3, :3])
+            assert min(np.linalg.norm(est.quat_xyzw_w - q_true), np.linalg.norm(est.quat_xyzw_w + q_true)) < 1e-6
+            assert est.reprojection_error_px < 1e-4
+
+
+def test_dlt_matches_exact_point():
+    X = np.array([0.1, 0.3, 0.25])
+    Ms = np.array([c.projection_matrix for c in RIG])
+    uvs = np.array([RIG[n].undistort_pixels(RIG[n].project(X[None]))[0] for n in RIG.names])
+    assert np.linalg.norm(triangulate_dlt(Ms, uvs) - X) < 1e-9
+
+
+def test_one_bad_view_is_gated_out_by_nview_but_spoils_the_centroid():
+    rng = np.random.default_rng(7)
+    T = tag_pose(rng)
+    dets = detections(T, RIG.names, 0.1, rng, offsets={"cam2": np.array([25.0, -10.0])})
+    nv = fuse_joint("j", 1, SIZE, dets, RIG.cameras, "nview")
+    pc = fuse_joint("j", 1, SIZE, dets, RIG.cameras, "pairwise_centroid")
+    assert nv.rejected_views == ("cam2",) and "cam2" not in nv.views
+    err_nv = np.linalg.norm(nv.position_w - T[:3, 3])
+    err_pc = np.linalg.norm(pc.position_w - T[:3, 3])
+    assert err_nv < 1e-3
+    assert err_pc > 5 * err_nv
+
+
+def test_fewer_views_change_the_method_flag():
+    rng = np.random.default_rng(11)
+    T = tag_pose(rng)
+    one = fuse_joint("j", 1, SIZE, detections(T, ["cam1"], 0.1, rng), RIG.cameras, "nview")
+    assert one.method == "mono" and one.views == ("cam1",)
+    assert np.linalg.norm(one.position_w - T[:3, 3]) < 0.02  # depth from size is the weak axis
+    # its covariance says so: the largest sigma is along the camera's optical axis
+    w, v = np.linalg.eigh(one.covariance_m2)
+    axis = RIG["cam1"].R[2]
+    assert abs(v[:, -1] @ axis) > 0.95
+    assert fuse_joint("j", 1, SIZE, {}, RIG.cameras, "nview") is None
+
+
+def test_near_parallel_rays_are_never_a_confident_number():
+    from tracker.camera import Camera
+
+    base = RIG["cam1"]
+    twin = Camera("twin", base.intrinsics, base.R, base.t + np.array([0.0005, 0, 0]))
+    cams = {"cam1": base, "twin": twin}
+    rng = np.random.default_rng(5)
+    T = tag_pose(rng)
+    corners_w = transform_points(T, tag_corners_local(SIZE))
+    dets = {n: TagDetection(n, 0, 1, c.project(corners_w) + rng.normal(0, 0.2, (4, 2)),
+                            c.project(T[:3, 3][None])[0] + rng.normal(0, 0.2, 2)) for n, c in cams.items()}
+    for method in ("nview", "pairwise_centroid"):
+        est = fuse_joint("j", 1, SIZE, dets, cams, method)
+        assert est is None or est.method == "mono", est
+        none = fuse_joint("j", 1, SIZE, dets, cams, method, FusionSettings(allow_mono=False))
+        assert none is None
+
+
+def test_reported_covariance_matches_the_scatter():
+    rng = np.random.default_rng(21)
+    T = tag_pose(rng)
+    pos, covs = [], []
+    for _ in range(300):
+        est = fuse_joint("j", 1, SIZE, detections(T, RIG.names, 0.3, rng), RIG.cameras, "nview")
+        pos.append(est.position_w)
+        covs.append(est.covariance_m2)
+    emp = np.cov(np.array(pos).T)
+    rep = np.mean(covs, axis=0)
+    # traces agree within a factor of 1.6 either way (the 0.1 px floor and robust loss bias it)
+    ratio = np.trace(rep) / np.trace(emp)
+    assert 1 / 1.6 < ratio < 1.6, ratio
