@@ -24,10 +24,11 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def nominal_dataset(tmp_path_factory) -> Path:
-    """60 frame sets of the default three-camera rig: holds and swings, no occlusion."""
+    """60 frame sets of the default three-camera rig (holds and swings, no occlusion) and 20
+    board views per camera in calib/."""
     from tracker.config import default_sim_settings
     from tracker.sim.dataset import write_dataset
 
     out = tmp_path_factory.mktemp("nominal")
-    write_dataset(default_sim_settings(frames=60, seed=1), out, with_calib=False, progress=False)
+    write_dataset(default_sim_settings(frames=60, seed=1), out, with_calib=True, progress=False)
     return out

@@ -88,16 +88,20 @@ def board_poses(cam: Camera, squares_x: int, squares_y: int, square_m: float, n:
 
 
 def render_board_views(world: SimWorld, camera: str) -> Iterator[np.ndarray]:
+    """The calibration board views of one simulated camera (calib/<camera>/)."""
     sim = world.sim
-    b = sim.board
-    cam = world.rig[camera]
-    renderer = SimRenderer(world)
-    maps = renderer._maps_for(cam)
     idx = world.rig.names.index(camera)
-    for k, T in enumerate(board_poses(cam, b.squares_x, b.squares_y, b.square_m, sim.calib_views, sim.seed * 1000 + idx)):
+    yield from render_board_images(world.rig[camera], sim, seed=sim.seed * 1000 + idx)
+
+
+def render_board_images(cam: Camera, sim: SimSettings, seed: int) -> Iterator[np.ndarray]:
+    """sim.calib_views images of sim.board held in front of `cam` (any lens model)."""
+    b = sim.board
+    maps = distortion_maps(cam.intrinsics) if np.any(cam.intrinsics.dist) else None
+    for k, T in enumerate(board_poses(cam, b.squares_x, b.squares_y, b.square_m, sim.calib_views, seed)):
         q = chessboard_quad(b.squares_x, b.squares_y, b.square_m, T)
         ideal = render_ideal([q], cam.K, np.eye(3), np.zeros(3), cam.image_size, ss=sim.supersample, background_dn=90)
-        rng = np.random.default_rng([sim.seed, 99991, idx, k])
+        rng = np.random.default_rng([seed, 99991, k])
         yield finish_image(ideal, maps, sim.blur_sigma_px, sim.noise_sigma_dn, rng, background_dn=90)
 
 

@@ -1,0 +1,150 @@
+"""`armtrack calibrate --dataset DIR`: intrinsics of every camera from DIR/calib/<camera>/,
+extrinsics from the world and anchor tags of DIR/scene.json seen in DIR/frames/<camera>/."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from calibration.boards import Board
+from calibration.extrinsics import ExtrinsicsResult, calibrate_extrinsics
+from calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
+from tracker.camera import Intrinsics
+from tracker.config import DetectorConfig
+from tracker.detection import TagDetector
+from tracker.errors import DataError
+from tracker.pipeline import detector_settings
+from tracker.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
+from tracker.scene import SceneSpec, read_scene
+from tracker.sources import IMAGE_SUFFIXES, FolderSource, read_gray
+from tracker.track import dataset_sources
+
+log = logging.getLogger("armtrack.calibration")
+
+
+@dataclass
+class RigCalibration:
+    rig: CameraRig
+    intrinsics: dict[str, IntrinsicsResult | None] = field(default_factory=dict)
+    extrinsics: dict[str, ExtrinsicsResult] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def report_lines(self) -> list[str]:
+        out = []
+        for name, r in self.intrinsics.items():
+            out.append(f"## {name} intrinsics")
+            out += r.report_lines() if r is not None else ["(given, not calibrated here)"]
+        out.append("## extrinsics")
+        out += [e.report_line() for e in self.extrinsics.values()]
+        out += [f"WARNING: {w}" for w in self.warnings]
+        return out
+
+
+def image_files(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise DataError(f"{folder}: image folder not found")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise DataError(f"{folder}: no images in the folder")
+    return files
+
+
+def intrinsics_from_folder(folder: Path, board: Board, model: str = "pinhole", n_coeffs: int = 5) -> IntrinsicsResult:
+    files = image_files(folder)
+    try:
+        return calibrate_intrinsics(((p.name, read_gray(p)) for p in files), board, model, n_coeffs)
+    except DataError as exc:
+        raise DataError(f"{folder}: {exc}") from None
+
+
+def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, world_ids: set[int],
+                      max_frames: int, progress: bool) -> list[list]:
+    idx = source.indices
+    step = max(1, len(idx) // max_frames)
+    frames = []
+    for i in tqdm(idx[::step][:max_frames], desc=f"world tags in {camera}", unit="frame", disable=not progress):
+        img = source.read(i)
+        if img is None:
+            continue
+        frames.append([d for d in detector.detect(img, camera, i) if d.tag_id in world_ids])
+    return frames
+
+
+def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
+                      detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
+                      max_frames: int = 60, progress: bool = True) -> tuple[RigCalibration, SceneSpec]:
+    dataset = Path(dataset)
+    scene = read_scene(dataset / "scene.json")
+    intrinsics_given = intrinsics_given or {}
+    result = RigCalibration(rig=CameraRig({}))
+    intr: dict[str, Intrinsics] = {}
+    for cam in scene.cameras:
+        if cam in intrinsics_given:
+            intr[cam] = intrinsics_given[cam]
+            result.intrinsics[cam] = None
+            continue
+        if scene.board is None:
+            raise DataError(f"{dataset / 'scene.json'}: no 'board' given, so intrinsics of {cam!r} cannot be "
+                            f"calibrated from {dataset / 'calib' / cam}; give --intrinsics")
+        r = intrinsics_from_folder(dataset / "calib" / cam, Board(scene.board), model)
+        intr[cam] = r.intrinsics
+        result.intrinsics[cam] = r
+        log.info("%s intrinsics: RMS %.3f px from %d views", cam, r.rms_px, len(r.used))
+    sources = dataset_sources(dataset, scene.cameras)
+    world_ids = {t.id for t in scene.world_tags}
+    ds = detector_settings(detector_cfg)
+    cams = []
+    seen_any: set[int] = set()
+    for cam, src in sources.items():
+        if not isinstance(src, FolderSource):
+            raise DataError(f"{dataset}: extrinsics from video files are not supported yet; extract frames to "
+                            f"frames/{cam}/")
+        det = TagDetector(ds)
+        frames = detect_world_tags(src, cam, det, world_ids, max_frames, progress)
+        first = next((f for f in (src.read(i) for i in src.indices[:1]) if f is not None), None)
+        if first is not None and (first.shape[1], first.shape[0]) != intr[cam].image_size:
+            raise DataError(f"{dataset / 'frames' / cam}: frames are {first.shape[1]}x{first.shape[0]} px but the "
+                            f"intrinsics are for {intr[cam].image_size[0]}x{intr[cam].image_size[1]} px")
+        e = calibrate_extrinsics(cam, intr[cam], frames, scene)
+        result.extrinsics[cam] = e
+        result.warnings += e.warnings
+        seen_any.update(e.tags_seen)
+        cams.append(e.camera)
+    never = sorted(world_ids - seen_any)
+    if never:
+        result.warnings.append(f"world/anchor tags {never} of scene.json were never seen by any camera "
+                               "(check their ids and the tag family)")
+    result.rig = CameraRig.from_cameras(cams)
+    return result, scene
+
+
+def write_calibration(result: RigCalibration, out: str | Path) -> list[Path]:
+    """The rig YAML, each camera's intrinsics YAML beside it, and a Markdown report."""
+    out = Path(out)
+    write_rig(out, result.rig)
+    written = [out]
+    for cam in result.rig:
+        p = out.with_name(f"{out.stem}.{cam.name}.intrinsics.yaml")
+        write_intrinsics(p, cam.intrinsics)
+        written.append(p)
+    rep = out.with_name(f"{out.stem}.report.md")
+    rep.write_text("# Calibration report\n\n" + "\n".join(result.report_lines()) + "\n")
+    written.append(rep)
+    return written
+
+
+def load_intrinsics_dir(folder: Path, cameras: list[str]) -> dict[str, Intrinsics]:
+    out = {}
+    for cam in cameras:
+        p = folder / f"{cam}.yaml"
+        if p.is_file():
+            out[cam] = read_intrinsics(p)
+    if not out:
+        raise DataError(f"{folder}: no <camera>.yaml intrinsics for cameras {cameras}")
+    return out
+
+
+__all__ = ["RigCalibration", "calibrate_dataset", "intrinsics_from_folder", "load_intrinsics_dir", "write_calibration"]

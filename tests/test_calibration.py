@@ -1,0 +1,196 @@
+"""Calibration against the simulator's truth and OpenCV's own sample photographs."""
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from calibration.boards import Board
+from calibration.dataset import calibrate_dataset, intrinsics_from_folder, write_calibration
+from calibration.extrinsics import calibrate_extrinsics
+from calibration.intrinsics import calibrate_views
+from calibration.live import collect_views
+from calibration.stereo import calibrate_stereo
+from tracker.accuracy import error_stats_mm, position_errors, read_gt
+from tracker.camera import Camera, Intrinsics
+from tracker.config import default_sim_settings
+from tracker.errors import DataError
+from tracker.geometry import rotation_angle_deg
+from tracker.poses import read_poses
+from tracker.rig import read_rig
+from tracker.scene import BoardSpec, read_scene
+from tracker.sim.dataset import render_board_images
+from tracker.track import track_dataset
+
+REF = {"left": (0.408, 536.07, 536.01), "right": (0.458, 542.34, 541.60)}
+OPENCV_BOARD = BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0)
+
+
+@pytest.fixture(scope="module")
+def calibrated(nominal_dataset, tmp_path_factory):
+    result, scene = calibrate_dataset(nominal_dataset, progress=False)
+    out = tmp_path_factory.mktemp("cal") / "rig.yaml"
+    write_calibration(result, out)
+    return result, out
+
+
+def test_sim_intrinsics_within_bounds(calibrated, nominal_dataset):
+    result, _ = calibrated
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    for name, r in result.intrinsics.items():
+        K, Kt = r.intrinsics.K, true[name].K
+        assert len(r.used) == 20
+        assert abs(K[0, 0] / Kt[0, 0] - 1) < 0.005 and abs(K[1, 1] / Kt[1, 1] - 1) < 0.005
+        assert np.hypot(K[0, 2] - Kt[0, 2], K[1, 2] - Kt[1, 2]) < 2.0
+        assert r.rms_px < 0.3
+
+
+def test_sim_extrinsics_within_bounds(calibrated, nominal_dataset):
+    result, _ = calibrated
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    for cam in result.rig:
+        t = true[cam.name]
+        assert 1.3 <= np.linalg.norm(t.center_w) <= 2.0
+        assert np.linalg.norm(cam.center_w - t.center_w) < 0.003
+        assert rotation_angle_deg(cam.R, t.R) < 0.1
+        e = result.extrinsics[cam.name]
+        assert e.reprojection_error_after_px <= e.reprojection_error_before_px + 1e-9 < 0.5
+
+
+def test_extrinsics_from_world_tag_alone_with_true_intrinsics(nominal_dataset):
+    """Without anchors, the single 0.2 m world tag still places every camera within bounds."""
+    from calibration.dataset import detect_world_tags
+    from tracker.detection import TagDetector
+    from tracker.sources import FolderSource
+
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    scene = read_scene(nominal_dataset / "scene.json")
+    scene = scene.model_copy(update={"world_tags": [t for t in scene.world_tags if t.id == 0]})
+    for cam in true:
+        frames = detect_world_tags(FolderSource(nominal_dataset / "frames" / cam.name), cam.name, TagDetector(), {0}, 60, False)
+        e = calibrate_extrinsics(cam.name, cam.intrinsics, frames, scene)
+        assert np.linalg.norm(e.camera.center_w - cam.center_w) < 0.003
+        assert rotation_angle_deg(e.camera.R, cam.R) < 0.1
+
+
+def test_end_to_end_from_what_a_user_knows(calibrated, nominal_dataset, tmp_path):
+    """Board spec, tag sizes and the world tag id only: calibrate, then track."""
+    _, rig_path = calibrated
+    summary, _ = track_dataset(nominal_dataset, rig_path, tmp_path / "p.jsonl", ["nview", "pairwise_centroid"], progress=False)
+    gt = read_gt(nominal_dataset / "gt.csv")
+    s = error_stats_mm(np.concatenate(list(position_errors(read_poses(summary.outputs["nview"]), gt).values())))
+    print("end to end nview:", s)
+    assert s["n"] == 180
+    assert s["p96_mm"] < 3.0 and s["median_mm"] < 1.0
+
+
+def _opencv_folder(shared_data, side, tmp_path):
+    d = tmp_path / side
+    d.mkdir()
+    for p in sorted((shared_data / "opencv-chessboards").glob(f"{side}*.jpg")):
+        shutil.copy(p, d / p.name.replace(side, ""))
+    return d
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_real_chessboard_photos_match_opencv_reference(shared_data, side, tmp_path):
+    rms_ref, fx_ref, fy_ref = REF[side]
+    r = intrinsics_from_folder(_opencv_folder(shared_data, side, tmp_path), Board(OPENCV_BOARD))
+    assert len(r.used) == 13 and not r.rejected
+    assert abs(r.intrinsics.fx / fx_ref - 1) < 0.005 and abs(r.intrinsics.fy / fy_ref - 1) < 0.005
+    assert abs(r.rms_px - rms_ref) < 0.05
+
+
+def test_real_stereo_baseline(shared_data, tmp_path):
+    board = Board(OPENCV_BOARD)
+    res = {s: intrinsics_from_folder(_opencv_folder(shared_data, s, tmp_path), board) for s in ("left", "right")}
+    st = calibrate_stereo(res["left"].views, res["right"].views, res["left"].intrinsics, res["right"].intrinsics)
+    assert st.pairs == 13
+    assert abs(st.baseline / 3.345 - 1) < 0.01
+    assert abs(st.rotation_deg - 0.31) < 0.05
+
+
+def test_wrong_board_size_is_an_error_naming_the_cause(shared_data, tmp_path):
+    d = _opencv_folder(shared_data, "left", tmp_path)
+    with pytest.raises(DataError, match=r"9 x 6 inner corners .* more than the 8 x 6"):
+        intrinsics_from_folder(d, Board(BoardSpec(type="chessboard", squares_x=9, squares_y=7, square_m=1.0)))
+    with pytest.raises(DataError, match=r"found in 0 image\(s\).*Check the board size"):
+        intrinsics_from_folder(d, Board(BoardSpec(type="chessboard", squares_x=12, squares_y=9, square_m=1.0)))
+
+
+def test_no_board_and_unreadable_images(tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), (rng.random((240, 320)) * 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "flat.png"), np.full((240, 320), 128, np.uint8))
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG garbage")
+    with pytest.raises(DataError) as e:
+        intrinsics_from_folder(tmp_path, Board(OPENCV_BOARD))
+    msg = str(e.value)
+    assert str(tmp_path) in msg and "found in 0 image(s)" in msg
+    assert "broken.png: unreadable image" in msg and "flat.png: blurred" in msg
+    (tmp_path / "nothing").mkdir()
+    with pytest.raises(DataError, match="nothing: no images in the folder"):
+        intrinsics_from_folder(tmp_path / "nothing", Board(OPENCV_BOARD))
+
+
+def test_outlier_view_is_dropped_and_reported(shared_data, tmp_path):
+    from calibration.boards import BoardView
+    from calibration.intrinsics import find_board_views
+    from tracker.sources import read_gray
+
+    d = _opencv_folder(shared_data, "left", tmp_path)
+    board = Board(OPENCV_BOARD)
+    views, rejected, size = find_board_views(((p.name, read_gray(p)) for p in sorted(d.iterdir())), board)
+    rng = np.random.default_rng(1)
+    bad = views[4]
+    views[4] = BoardView(bad.name, bad.image_px + rng.normal(0, 4.0, bad.image_px.shape), bad.object_m)
+    r = calibrate_views(views, size, board)
+    assert list(r.dropped_outliers) == [bad.name] and "median" in r.dropped_outliers[bad.name]
+    assert bad.name not in r.used and abs(r.intrinsics.fx / 536.07 - 1) < 0.01
+    assert any(f"dropped outlier view {bad.name}" in line for line in r.report_lines())
+
+
+def test_camera_that_sees_no_world_tag_is_named(nominal_dataset):
+    scene = read_scene(nominal_dataset / "scene.json")
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    with pytest.raises(DataError, match=r"camera 'cam1': no world tag \(\[0, 10, 11\]\) was seen"):
+        calibrate_extrinsics("cam1", true["cam1"].intrinsics, [[], []], scene)
+
+
+def test_video_views_collected_automatically_then_calibrated(tmp_path):
+    sim = default_sim_settings(calib_views=14)
+    cam = Camera("v", Intrinsics(np.array([[900.0, 0, 639.5], [0, 900.0, 359.5], [0, 0, 1]]), [-0.1, 0.03, 0, 0, 0], (1280, 720)))
+    path = tmp_path / "board.mp4"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (1280, 720), False)
+    for img in render_board_images(cam, sim, seed=5):
+        for _ in range(3):  # the board is held still for a moment: only one view of it is kept
+            wr.write(img)
+    wr.release()
+    from tracker.sources import VideoSource
+
+    src = VideoSource(path)
+    frames = (src.read(i) for i in range(42))
+    msgs = []
+    views, size, n = collect_views((f for f in frames if f is not None), Board(sim.board), n_views=20, status=msgs.append)
+    assert 10 <= len(views) <= 14 and n == 42 and size == (1280, 720)
+    assert msgs[-1].startswith("frames 42, board detected") and "views captured" in msgs[-1]
+    r = calibrate_views(views, size, Board(sim.board))
+    assert abs(r.intrinsics.fx / 900.0 - 1) < 0.01
+
+
+def test_fisheye_lens_model(tmp_path):
+    sim = default_sim_settings(calib_views=20)
+    K = np.array([[620.0, 0, 640.0], [0, 620.0, 360.0], [0, 0, 1]])
+    cam = Camera("fe", Intrinsics(K, [0.05, -0.02, 0.004, -0.001], (1280, 720), "fisheye"))
+    board = Board(sim.board)
+    views = []
+    for k, img in enumerate(render_board_images(cam, sim, seed=9)):
+        v = board.detect(img, str(k))
+        if v is not None:
+            views.append(v)
+    assert len(views) >= 15
+    r = calibrate_views(views, (1280, 720), board, model="fisheye")
+    assert r.intrinsics.model == "fisheye" and r.intrinsics.dist.size == 4
+    assert abs(r.intrinsics.fx / 620.0 - 1) < 0.01 and r.rms_px < 0.3
