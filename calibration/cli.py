@@ -167,7 +167,7 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     given = None
     if a.intrinsics_dir:
         given = load_intrinsics_dir(Path(a.intrinsics_dir), read_scene(Path(a.dataset) / "scene.json").cameras)
-    result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet)
+    result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet, refine=a.refine_with_joints)
     for line in result.report_lines():
         print(line)
     for p in write_calibration(result, a.out):
@@ -181,6 +181,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--out", help="rig YAML to write (with --dataset)")
     c.add_argument("--intrinsics-dir", help="use <camera>.yaml intrinsics from this folder instead of calib/")
     c.add_argument("--model", choices=["pinhole", "fisheye"], default="pinhole")
+    c.add_argument("--refine-with-joints", action="store_true",
+                   help="bundle-adjust all cameras together with the joint tags seen by several cameras "
+                        "(measured: better camera poses, no better tracking; see benchmarks/results.md)")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate, calibrate_cmd=None)
     cs = c.add_subparsers(dest="calibrate_cmd", metavar="STEP")

@@ -7,13 +7,16 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from calibration.boards import Board
 from calibration.extrinsics import ExtrinsicsResult, calibrate_extrinsics
 from calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
+from calibration.refine import RefineResult, refine_rig
 from tracker.camera import Intrinsics
 from tracker.config import DetectorConfig
+from tracker.datatypes import TagDetection
 from tracker.detection import TagDetector
 from tracker.errors import DataError
 from tracker.pipeline import detector_settings
@@ -30,6 +33,7 @@ class RigCalibration:
     rig: CameraRig
     intrinsics: dict[str, IntrinsicsResult | None] = field(default_factory=dict)
     extrinsics: dict[str, ExtrinsicsResult] = field(default_factory=dict)
+    refinement: RefineResult | None = None
     warnings: list[str] = field(default_factory=list)
 
     def report_lines(self) -> list[str]:
@@ -37,8 +41,14 @@ class RigCalibration:
         for name, r in self.intrinsics.items():
             out.append(f"## {name} intrinsics")
             out += r.report_lines() if r is not None else ["(given, not calibrated here)"]
-        out.append("## extrinsics")
+        out.append("## extrinsics (per camera, world and anchor tags)")
         out += [e.report_line() for e in self.extrinsics.values()]
+        if self.refinement is not None:
+            r = self.refinement
+            out.append(f"## rig refinement (all cameras together, {r.joint_observations} joint-tag observations)")
+            for cam in self.rig:
+                out.append(f"{cam.name}: reprojection {r.rms_before_px[cam.name]:.3f} px -> {r.rms_after_px[cam.name]:.3f} px, "
+                           f"{np.linalg.norm(cam.center_w):.3f} m from the origin")
         out += [f"WARNING: {w}" for w in self.warnings]
         return out
 
@@ -60,22 +70,28 @@ def intrinsics_from_folder(folder: Path, board: Board, model: str = "pinhole", n
         raise DataError(f"{folder}: {exc}") from None
 
 
-def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, world_ids: set[int],
-                      max_frames: int, progress: bool) -> list[list]:
+def detect_tags(source: FolderSource, camera: str, detector: TagDetector, tag_ids: set[int],
+                max_frames: int, progress: bool) -> dict[int, list[TagDetection]]:
+    """Detections of the given tags in up to max_frames evenly spaced frames: {frame: [...]}."""
     idx = source.indices
     step = max(1, len(idx) // max_frames)
-    frames = []
-    for i in tqdm(idx[::step][:max_frames], desc=f"world tags in {camera}", unit="frame", disable=not progress):
+    frames = {}
+    for i in tqdm(idx[::step][:max_frames], desc=f"tags in {camera}", unit="frame", disable=not progress):
         img = source.read(i)
         if img is None:
             continue
-        frames.append([d for d in detector.detect(img, camera, i) if d.tag_id in world_ids])
+        frames[i] = [d for d in detector.detect(img, camera, i) if d.tag_id in tag_ids]
     return frames
+
+
+def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, world_ids: set[int],
+                      max_frames: int, progress: bool) -> list[list[TagDetection]]:
+    return list(detect_tags(source, camera, detector, world_ids, max_frames, progress).values())
 
 
 def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
-                      max_frames: int = 60, progress: bool = True) -> tuple[RigCalibration, SceneSpec]:
+                      max_frames: int = 60, progress: bool = True, refine: bool = False) -> tuple[RigCalibration, SceneSpec]:
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
@@ -95,15 +111,18 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
         log.info("%s intrinsics: RMS %.3f px from %d views", cam, r.rms_px, len(r.used))
     sources = dataset_sources(dataset, scene.cameras)
     world_ids = {t.id for t in scene.world_tags}
+    joint_sizes = {j.tag_id: j.size_m for j in scene.joints}
     ds = detector_settings(detector_cfg)
     cams = []
     seen_any: set[int] = set()
+    all_dets: dict[str, dict[int, list[TagDetection]]] = {}
     for cam, src in sources.items():
         if not isinstance(src, FolderSource):
             raise DataError(f"{dataset}: extrinsics from video files are not supported yet; extract frames to "
                             f"frames/{cam}/")
         det = TagDetector(ds)
-        frames = detect_world_tags(src, cam, det, world_ids, max_frames, progress)
+        all_dets[cam] = detect_tags(src, cam, det, world_ids | set(joint_sizes), max_frames, progress)
+        frames = [[d for d in ds_ if d.tag_id in world_ids] for ds_ in all_dets[cam].values()]
         first = next((f for f in (src.read(i) for i in src.indices[:1]) if f is not None), None)
         if first is not None and (first.shape[1], first.shape[0]) != intr[cam].image_size:
             raise DataError(f"{dataset / 'frames' / cam}: frames are {first.shape[1]}x{first.shape[0]} px but the "
@@ -118,6 +137,13 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
         result.warnings.append(f"world/anchor tags {never} of scene.json were never seen by any camera "
                                "(check their ids and the tag family)")
     result.rig = CameraRig.from_cameras(cams)
+    if refine and len(cams) >= 2 and joint_sizes:
+        common = sorted(set.intersection(*[set(d) for d in all_dets.values()]))
+        frames_all = [{c: all_dets[c][i] for c in all_dets} for i in common]
+        from calibration.extrinsics import world_corners
+
+        result.refinement = refine_rig(result.rig, frames_all, world_corners(scene), joint_sizes, max_frames)
+        result.rig = result.refinement.rig
     return result, scene
 
 
@@ -148,3 +174,4 @@ def load_intrinsics_dir(folder: Path, cameras: list[str]) -> dict[str, Intrinsic
 
 
 __all__ = ["RigCalibration", "calibrate_dataset", "intrinsics_from_folder", "load_intrinsics_dir", "write_calibration"]
+

@@ -194,3 +194,17 @@ def test_fisheye_lens_model(tmp_path):
     r = calibrate_views(views, (1280, 720), board, model="fisheye")
     assert r.intrinsics.model == "fisheye" and r.intrinsics.dist.size == 4
     assert abs(r.intrinsics.fx / 620.0 - 1) < 0.01 and r.rms_px < 0.3
+
+
+def test_joint_tag_bundle_adjustment_improves_camera_poses(nominal_dataset):
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    plain, _ = calibrate_dataset(nominal_dataset, progress=False, refine=False)
+    refined, _ = calibrate_dataset(nominal_dataset, progress=False, refine=True)
+    assert refined.refinement is not None and refined.refinement.joint_observations > 100
+
+    def err(rig):
+        return sum(np.linalg.norm(c.center_w - true[c.name].center_w) for c in rig)
+
+    assert err(refined.rig) < err(plain.rig)
+    for c in refined.rig:
+        assert refined.refinement.rms_after_px[c.name] <= refined.refinement.rms_before_px[c.name] + 1e-6

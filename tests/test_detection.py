@@ -94,3 +94,15 @@ def test_detector_corner_bias_on_rendered_tags_is_removed(refine_edges):
     assert np.all(np.abs(e.mean(axis=0)) < 0.03), e.mean(axis=0)
     assert np.sqrt((e**2).mean()) < 0.12
     assert abs(np.mean(radial)) < 0.04  # no shrink or growth of the square (mono depth)
+
+
+def test_detector_frees_its_c_objects_in_a_safe_order():
+    import gc
+
+    for _ in range(50):
+        d = TagDetector()
+        d.detect(np.zeros((64, 64), np.uint8))
+        d.close()
+        assert d._det.tag_detector_ptr is None and d._det.tag_families == {}
+        d.close()  # idempotent; pupil-apriltags' own __del__ is disarmed
+    gc.collect()

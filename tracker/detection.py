@@ -48,6 +48,26 @@ class TagDetector:
             decode_sharpening=settings.decode_sharpening,
         )
 
+    def close(self) -> None:
+        """Free the C detector. pupil-apriltags' own __del__ frees the tag families before the
+        detector that still refers to them (a use-after-free that aborts the process once
+        several detectors have lived and died); we free the detector first, then the
+        families, as the AprilTag library's own example does, and disarm its __del__."""
+        det = getattr(self, "_det", None)
+        if det is None or getattr(det, "tag_detector_ptr", None) is None:
+            return
+        det.libc.apriltag_detector_destroy.restype = None
+        det.libc.apriltag_detector_destroy(det.tag_detector_ptr)
+        det.tag_detector_ptr = None
+        for family, tf in det.tag_families.items():
+            destroy = getattr(det.libc, f"{family}_destroy")
+            destroy.restype = None
+            destroy(tf)
+        det.tag_families = {}
+
+    def __del__(self) -> None:
+        self.close()
+
     def detect_raw(self, gray: np.ndarray):
         """The library's detections, in its own pixel convention (for convention tests)."""
         if gray.ndim == 3:

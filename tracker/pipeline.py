@@ -83,6 +83,8 @@ class Tracker:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
+        for d in self.detectors.values():
+            d.close()
 
     def detect(self, camera: str, image: np.ndarray, frame: int) -> list[TagDetection]:
         t0 = time.perf_counter()
