@@ -27,7 +27,7 @@ fusion:
   allow_mono: true       # one view left: monocular PnP from the tag size, flagged "mono"
 
 sync:
-  max_skew_s: 0.02       # cameras within this of each other form one frame set
+  max_skew_s: 0.008      # cameras within this of each other form one frame set (< half the frame period)
   timeout_s: 0.1         # how long to wait for a late camera before fusing without it
 
 server:

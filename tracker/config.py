@@ -127,7 +127,8 @@ class ServerConfig(_Strict):
 
 
 class SyncConfig(_Strict):
-    max_skew_s: float = Field(default=0.02, gt=0, description="cameras within this of each other form one frame set")
+    max_skew_s: float = Field(default=0.008, gt=0, description="cameras within this of each other form one frame set; "
+                              "keep it under half the frame period (8 ms at 60 fps)")
     timeout_s: float = Field(default=0.1, gt=0, description="wait this long for late cameras")
 
 

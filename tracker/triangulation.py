@@ -210,6 +210,38 @@ def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray
     return (h[..., :2] / h[..., 2:3] - corners_uv).reshape(-1)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(P, 3) -> (P, 3, 3) cross-product matrices."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector -> (3, 3), without scipy's per-call overhead (hot path)."""
+    th = float(np.sqrt(w @ w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+def _square_system(R: np.ndarray, t: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray):
+    """Residuals (V*4, 2) px and Jacobian (V*4, 2, 6) for the perturbation X = exp(d) R l + t + dt."""
+    RL = local @ R.T  # (4, 3)
+    Xw = RL + t
+    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]  # (V, 4, 3)
+    w = h[..., 2:3]
+    uv = h[..., :2] / w
+    r = (uv - corners_uv).reshape(-1, 2)
+    dproj = (Ms[:, None, :2, :3] - uv[..., None] * Ms[:, None, 2:3, :3]) / w[..., None]  # (V, 4, 2, 3)
+    dX = np.concatenate([-_skew(RL), np.broadcast_to(np.eye(3), (4, 3, 3))], axis=2)  # (4, 3, 6)
+    J = np.einsum("vpij,pjk->vpik", dproj, dX).reshape(-1, 2, 6)
+    return r, J
+
+
 def fit_tag_square(
     Ms: np.ndarray,
     corners_uv: np.ndarray,
@@ -217,28 +249,68 @@ def fit_tag_square(
     loss: str = "huber",
     f_scale_px: float = 1.0,
     sigma_floor_px: float = 0.1,
+    max_iter: int = 20,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Fit a square of known size to its corners seen in several views (multi-view PnP).
 
     Ms: (V, 3, 4); corners_uv: (V, 4, 2) ideal pixels; local: (4, 3) metres, the corners in
     the tag frame. Returns (R_world_tag (3, 3), t (3,) metres = the tag centre,
     cov_t (3, 3) m^2, rms_px).
+
+    Gauss-Newton with Levenberg damping and a Huber loss by iterative reweighting, on an
+    analytic Jacobian: 6 unknowns and 8 V residuals, where scipy's least_squares spends
+    ~5 ms a call on finite differences and bookkeeping (tests compare the two minima).
     """
     X0 = triangulate_points_dlt(Ms, corners_uv)
     if not np.all(np.isfinite(X0)):
         raise ValueError("fit_tag_square: corners could not be triangulated")
-    R0, t0 = kabsch(local, X0)
-    p0 = np.concatenate([matrix_to_rotvec(R0), t0])
-    res = least_squares(
-        _square_residuals, p0, args=(Ms, corners_uv, local), loss=loss, f_scale=f_scale_px,
-        method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100,
-    )
-    r = _square_residuals(res.x, Ms, corners_uv, local)
-    dof = max(r.size - 6, 1)
-    sigma2 = max(float(r @ r) / dof, sigma_floor_px**2)
-    rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+    R, t = kabsch(local, X0)
+    lam = 1e-3
+
+    def cost_and_weights(r):
+        d = np.linalg.norm(r, axis=1)
+        if loss == "huber":
+            wts = np.where(d <= f_scale_px, 1.0, f_scale_px / np.maximum(d, 1e-12))
+            rho = np.where(d <= f_scale_px, d**2, 2 * f_scale_px * d - f_scale_px**2)
+        else:
+            wts = np.ones_like(d)
+            rho = d**2
+        return float(rho.sum()), wts
+
+    r, J = _square_system(R, t, Ms, corners_uv, local)
+    cost, wts = cost_and_weights(r)
+    for _ in range(max_iter):
+        Jf = J.reshape(-1, 6)
+        wf = np.repeat(wts, 2)
+        A = Jf.T @ (Jf * wf[:, None])
+        g = Jf.T @ (r.reshape(-1) * wf)
+        try:
+            delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+        except np.linalg.LinAlgError:
+            break
+        R_new = _rodrigues(delta[:3]) @ R
+        t_new = t + delta[3:]
+        r_new, J_new = _square_system(R_new, t_new, Ms, corners_uv, local)
+        cost_new, w_new = cost_and_weights(r_new)
+        if cost_new <= cost:
+            R, t, r, J, wts = R_new, t_new, r_new, J_new, w_new
+            # 1e-10 rad / 1e-10 m: far below anything a camera can resolve
+            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-10
+            cost = cost_new
+            lam = max(lam / 10, 1e-9)
+            if converged:
+                break
+        else:
+            lam *= 10
+            if lam > 1e6:
+                break
+    Jf = J.reshape(-1, 6)
+    rf = r.reshape(-1)
+    dof = max(rf.size - 6, 1)
+    sigma2 = max(float(rf @ rf) / dof, sigma_floor_px**2)
+    rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
     try:
-        cov = sigma2 * np.linalg.inv(res.jac.T @ res.jac)
+        cov = sigma2 * np.linalg.inv(Jf.T @ (Jf * np.repeat(wts, 2)[:, None]))
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
-    return rotvec_to_matrix(res.x[:3]), res.x[3:].copy(), cov[3:, 3:], rms
+    return R, t, cov[3:, 3:], rms

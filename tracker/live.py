@@ -1,0 +1,362 @@
+"""The live pipeline: one worker thread per camera (source + detector), a frame-set
+assembler that groups frames by capture time, and the tracking loop that fuses each set
+and hands it to the sinks.
+
+Threads are enough: OpenCV decoding and the AprilTag C library release the GIL, so the
+workers' detections run in parallel (benchmarks/throughput.py measures it). Every hand-off
+is bounded: a worker's output queue drops its oldest frame when the loop is behind, and the
+sinks that may be slow (server, Rerun) get the newest frame set only (LatestValue).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from tracker.datatypes import FrameSet, TagDetection
+from tracker.detection import DetectorSettings, TagDetector
+from tracker.pipeline import Tracker
+from tracker.poses import PosesFrame
+from tracker.roi import RoiDetector
+
+log = logging.getLogger("armtrack.live")
+
+
+class LiveSource(Protocol):
+    """A camera: open(), read() -> (image, capture time in monotonic seconds), close().
+    read() raises on failure (unplugged, stream ended, decode error)."""
+
+    name: str
+
+    def open(self) -> None: ...
+
+    def read(self) -> tuple[np.ndarray, float]: ...
+
+    def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------------------- hand-offs
+class LatestValue:
+    """A one-slot, latest-wins hand-off between threads: put never blocks, get returns the
+    newest value put since the last get (or waits for one)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._value = None
+        self._version = 0
+
+    def put(self, value) -> None:
+        with self._cond:
+            self._value = value
+            self._version += 1
+            self._cond.notify_all()
+
+    def get(self, after_version: int = 0, timeout: float | None = None):
+        """(value, version) of the newest value with version > after_version, or (None, v)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._version > after_version, timeout)
+            return self._value, self._version
+
+
+class DropOldestQueue:
+    """Bounded queue whose put never blocks: when full, the oldest item is dropped."""
+
+    def __init__(self, maxsize: int):
+        self._q: queue.Queue = queue.Queue(maxsize)
+        self.dropped = 0
+
+    def put(self, item) -> None:
+        while True:
+            try:
+                self._q.put_nowait(item)
+                return
+            except queue.Full:
+                try:
+                    self._q.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
+
+    def get(self, timeout: float):
+        return self._q.get(timeout=timeout)
+
+
+# ---------------------------------------------------------------------------- camera workers
+@dataclass
+class CameraStatus:
+    name: str
+    state: str = "starting"  # starting | running | retrying | failed | stopped
+    frames: int = 0
+    failures: int = 0
+    last_frame_time: float | None = None  # monotonic seconds
+    last_error: str | None = None
+    fps: float = 0.0
+    detect_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    camera: str
+    capture_time: float
+    seq: int
+    detections: list[TagDetection]
+    image: np.ndarray | None = None  # kept only when a sink wants images
+    source_index: int | None = None  # the source's own frame number, where it has one
+
+
+class CameraWorker(threading.Thread):
+    """Owns one source and one detector. A failing source is retried with exponential
+    back-off (0.2 s doubling to 5 s) while the other cameras keep measuring."""
+
+    def __init__(self, source: LiveSource, detector: TagDetector | RoiDetector, out: DropOldestQueue,
+                 expected_size: tuple[int, int] | None = None, keep_images: bool = False,
+                 backoff_s: tuple[float, float] = (0.2, 5.0)):
+        super().__init__(name=f"camera-{source.name}", daemon=True)
+        self.source = source
+        self.detector = detector
+        self.out = out
+        self.expected_size = expected_size
+        self.keep_images = keep_images
+        self.status = CameraStatus(source.name)
+        self._stop_evt = threading.Event()
+        self._backoff = backoff_s
+        self._times: deque[float] = deque(maxlen=30)
+        self._last_capture = -np.inf
+
+    def stop(self) -> None:
+        self._stop_evt.set()
+
+    def _fail(self, exc: Exception, delay: float) -> float:
+        self.status.failures += 1
+        self.status.last_error = f"{type(exc).__name__}: {exc}"
+        self.status.state = "retrying"
+        log.warning("camera %s: %s; retrying in %.1f s", self.source.name, self.status.last_error, delay)
+        try:
+            self.source.close()
+        except Exception:  # noqa: BLE001 - closing a broken source may fail too
+            pass
+        self._stop_evt.wait(delay)
+        return min(delay * 2, self._backoff[1])
+
+    def run(self) -> None:
+        delay = self._backoff[0]
+        opened = False
+        seq = 0
+        while not self._stop_evt.is_set():
+            try:
+                if not opened:
+                    self.source.open()
+                    opened = True
+                img, t_cap = self.source.read()
+                if img is None or img.size == 0:
+                    raise ValueError("empty frame")
+                if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
+                    raise ValueError(f"frame is {img.shape[1]}x{img.shape[0]} px, the rig expects "
+                                     f"{self.expected_size[0]}x{self.expected_size[1]} px")
+                if t_cap <= self._last_capture:
+                    # out-of-order or repeated timestamps would corrupt the assembly: drop the frame
+                    self.status.last_error = f"timestamp {t_cap:.6f} s not after {self._last_capture:.6f} s; frame dropped"
+                    continue
+                self._last_capture = t_cap
+                t0 = time.perf_counter()
+                dets = self.detector.detect(img, self.source.name, seq)
+                dt = time.perf_counter() - t0
+                self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
+                                         getattr(self.source, "last_index", None)))
+                seq += 1
+                st = self.status
+                st.frames += 1
+                st.state = "running"
+                st.last_frame_time = t_cap
+                st.detect_ms = 0.9 * st.detect_ms + 0.1 * dt * 1e3 if st.frames > 1 else dt * 1e3
+                self._times.append(time.monotonic())
+                if len(self._times) >= 2:
+                    st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
+                delay = self._backoff[0]
+            except Exception as exc:  # noqa: BLE001 - any camera fault: report, back off, retry
+                opened = False
+                delay = self._fail(exc, delay)
+        try:
+            self.source.close()
+        finally:
+            self.detector.close()
+            self.status.state = "stopped"
+
+
+# ---------------------------------------------------------------------------- assembly
+@dataclass
+class _Group:
+    t_ref: float
+    first_arrival: float
+    frames: dict[str, CameraFrame] = field(default_factory=dict)
+
+
+class FrameSetAssembler:
+    """Groups camera frames whose capture times lie within max_skew_s of the group's first
+    frame. A group is complete when every live camera is in it, or when timeout_s has
+    passed since its first frame arrived; then it is emitted with the absent cameras listed.
+    Groups are emitted in time order; a frame older than the last emitted set is dropped."""
+
+    def __init__(self, cameras: list[str], max_skew_s: float, timeout_s: float):
+        self.cameras = list(cameras)
+        self.max_skew_s = max_skew_s
+        self.timeout_s = timeout_s
+        self.pending: list[_Group] = []
+        self.last_emitted_t = -np.inf
+        self.late_frames = 0
+
+    def add(self, f: CameraFrame, now: float) -> None:
+        near = [g for g in self.pending if f.camera not in g.frames and abs(f.capture_time - g.t_ref) <= self.max_skew_s]
+        if near:
+            min(near, key=lambda g: abs(f.capture_time - g.t_ref)).frames[f.camera] = f
+            return
+        if f.capture_time <= self.last_emitted_t + self.max_skew_s:
+            self.late_frames += 1  # its frame set was already fused without it
+            return
+        self.pending.append(_Group(f.capture_time, now, {f.camera: f}))
+        self.pending.sort(key=lambda g: g.t_ref)
+
+    def ready(self, live: set[str], now: float) -> list[_Group]:
+        """Groups to fuse now, oldest first."""
+        out = []
+        while self.pending:
+            g = self.pending[0]
+            complete = live.issubset(g.frames)
+            newer_complete = any(live.issubset(h.frames) for h in self.pending[1:])
+            if complete or now - g.first_arrival >= self.timeout_s or newer_complete:
+                out.append(self.pending.pop(0))
+                self.last_emitted_t = g.t_ref
+            else:
+                break
+        return out
+
+
+# ---------------------------------------------------------------------------- the tracking loop
+@dataclass
+class LoopStats:
+    frame_sets: int = 0
+    started: float = field(default_factory=time.monotonic)
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=2000))  # capture -> fused
+    set_times: deque = field(default_factory=lambda: deque(maxlen=300))
+    sets_with_missing: int = 0
+    fuse_ms: float = 0.0
+
+    def fps(self) -> float:
+        if len(self.set_times) < 2:
+            return 0.0
+        return (len(self.set_times) - 1) / max(self.set_times[-1] - self.set_times[0], 1e-9)
+
+    def latency_ms(self) -> dict[str, float]:
+        if not self.latencies_s:
+            return {}
+        a = np.array(self.latencies_s) * 1e3
+        return {"p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
+                "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+Sink = Callable[[FrameSet, PosesFrame], None]
+
+
+class LivePipeline:
+    """Cameras -> assembler -> fusion -> sinks, until stop()."""
+
+    def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
+                 max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
+                 queue_size: int = 8, roi_tracking: bool = True):
+        self.tracker = tracker
+        self.queue = DropOldestQueue(queue_size * max(len(sources), 1))
+        wanted = {j.tag_id for j in tracker.scene.joints}
+
+        def make_detector(i: int):
+            if roi_tracking and wanted:
+                return RoiDetector(detector, wanted, phase=i * 3)
+            return TagDetector(detector)
+
+        self.workers = {
+            s.name: CameraWorker(s, make_detector(i), self.queue, tracker.rig[s.name].image_size, keep_images)
+            for i, s in enumerate(sources)
+        }
+        self.assembler = FrameSetAssembler([s.name for s in sources], max_skew_s, timeout_s)
+        self.sinks: list[Sink] = []
+        self.stats = LoopStats()
+        self.latest = LatestValue()  # (FrameSet, PosesFrame, images) for slow consumers
+        self.method = tracker.methods[0]
+        self._stop_evt = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="tracking-loop", daemon=True)
+        self._frame_counter = 0
+
+    def add_sink(self, sink: Sink) -> None:
+        self.sinks.append(sink)
+
+    def start(self) -> None:
+        for w in self.workers.values():
+            w.start()
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop_evt.set()
+        for w in self.workers.values():
+            w.stop()
+        self._thread.join(timeout)
+        for w in self.workers.values():
+            w.join(timeout)
+        self.tracker.close()
+
+    @property
+    def running(self) -> bool:
+        return self._thread.is_alive()
+
+    def camera_status(self) -> dict[str, CameraStatus]:
+        return {n: w.status for n, w in self.workers.items()}
+
+    @property
+    def dropped_frames(self) -> int:
+        return self.queue.dropped + self.assembler.late_frames
+
+    def _live_cameras(self) -> set[str]:
+        return {n for n, w in self.workers.items() if w.status.state in ("running", "starting") and w.is_alive()}
+
+    def _loop(self) -> None:
+        while not self._stop_evt.is_set():
+            try:
+                f = self.queue.get(timeout=0.01)
+                self.assembler.add(f, time.monotonic())
+            except queue.Empty:
+                pass
+            for g in self.assembler.ready(self._live_cameras(), time.monotonic()):
+                self._fuse(g)
+
+    def _fuse(self, g: _Group) -> None:
+        t0 = time.perf_counter()
+        frames = g.frames
+        t_mean = float(np.mean([f.capture_time for f in frames.values()]))
+        missing = tuple(c for c in self.workers if c not in frames)
+        fs = FrameSet(self._frame_counter, t_mean, {c: f.detections for c, f in frames.items()}, missing,
+                      {c: f.capture_time for c, f in frames.items()})
+        self._frame_counter += 1
+        poses = self.tracker.fuse(fs)[self.method]
+        idx = {f.source_index for f in frames.values()}
+        if len(idx) == 1 and None not in idx:
+            poses.source_frame = idx.pop()  # extra key: which recorded/simulated frame this was
+        now = time.monotonic()
+        st = self.stats
+        st.frame_sets += 1
+        st.set_times.append(now)
+        st.latencies_s.append(now - t_mean)
+        st.sets_with_missing += bool(missing)
+        st.fuse_ms = 0.9 * st.fuse_ms + 0.1 * (time.perf_counter() - t0) * 1e3
+        images = {c: f.image for c, f in frames.items() if f.image is not None}
+        self.latest.put((fs, poses, images))
+        for sink in self.sinks:
+            try:
+                sink(fs, poses)
+            except Exception:  # noqa: BLE001 - a broken sink must not stop tracking
+                log.exception("sink %r failed", sink)

@@ -1,0 +1,135 @@
+"""Region-of-interest tag tracking for live rates.
+
+A full-frame AprilTag search of a 1280x720 image costs ~25 ms at quad_decimate=2 on this
+class of machine; three cameras at 60 frame sets/s leave ~5 ms per image on two cores. Once
+the joint tags have been found, the next frame is searched only in boxes around their last
+corners (at full resolution, so corner accuracy is the same); a full-frame search runs when
+a wanted tag was lost (at most every ``retry_every`` frames) and every ``full_every``
+frames to pick up tags that came back into view.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from tracker.datatypes import TagDetection
+from tracker.detection import DetectorSettings, TagDetector
+
+
+def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pad_px: int) -> list[tuple[int, int, int, int]]:
+    """Expanded, merged (x0, y0, x1, y1) boxes around the detections, clipped to the image."""
+    h, w = shape
+    boxes = []
+    for d in dets:
+        lo = d.corners_px.min(axis=0)
+        hi = d.corners_px.max(axis=0)
+        pad = np.maximum((hi - lo) * grow, min_pad_px)
+        boxes.append([int(max(lo[0] - pad[0], 0)), int(max(lo[1] - pad[1], 0)),
+                      int(min(hi[0] + pad[0] + 1, w)), int(min(hi[1] + pad[1] + 1, h))])
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                if a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]:
+                    boxes[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(b) for b in boxes]
+
+
+class RoiDetector:
+    """Detects the wanted tags, searching near their last positions when it can.
+
+    Full-frame searches: synchronous only when nothing is tracked (start-up, or every tag
+    lost); otherwise they run in a background thread (``discover_async``) on a recent frame,
+    every ``full_interval_s`` while all wanted tags are tracked and every
+    ``retry_interval_s`` while one is missing, and what they find seeds the next frame's
+    search boxes. A full search therefore never delays a frame set.
+    """
+
+    def __init__(self, settings: DetectorSettings, wanted: set[int], full_interval_s: float = 1.0,
+                 retry_interval_s: float = 0.25, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
+                 discover_async: bool = True):
+        self.full = TagDetector(settings)
+        self.crop = TagDetector(replace(settings, quad_decimate=1.0))
+        self.wanted = set(wanted)
+        self.full_interval_s = full_interval_s
+        self.retry_interval_s = retry_interval_s
+        self.grow = grow
+        self.min_pad_px = min_pad_px
+        self.discover_async = discover_async
+        self._prev: dict[int, TagDetection] = {}
+        self._found: dict[int, TagDetection] = {}
+        self._lock = threading.Lock()  # guards self.full and self._found
+        self._busy = threading.Event()
+        # spread the cameras' background searches over the interval
+        self._last_full = time.monotonic() - full_interval_s + 0.1 * (phase % 10) * full_interval_s / 10
+        self.full_searches = 0
+        self._closed = False
+
+    def close(self) -> None:
+        self._closed = True
+        with self._lock:
+            self.full.close()
+        self.crop.close()
+
+    def _full_search(self, image: np.ndarray, camera: str, frame: int) -> list[TagDetection]:
+        with self._lock:
+            if self._closed:
+                return []
+            dets = self.full.detect(image, camera, frame)
+        self.full_searches += 1
+        return dets
+
+    def _discover(self, image: np.ndarray, camera: str, frame: int) -> None:
+        try:
+            found = {d.tag_id: d for d in self._full_search(image, camera, frame) if d.tag_id in self.wanted}
+            with self._lock:
+                self._found = found
+        finally:
+            self._busy.clear()
+
+    def detect(self, image: np.ndarray, camera: str = "", frame: int = 0) -> list[TagDetection]:
+        now = time.monotonic()
+        with self._lock:
+            found, self._found = self._found, {}
+        seeds = {**found, **self._prev}  # tracked positions win over older discoveries
+        if not seeds:
+            self._last_full = now
+            dets = self._full_search(image, camera, frame)
+            self._prev = self._best(dets)
+            return dets
+        dets = []
+        for x0, y0, x1, y1 in _boxes(list(seeds.values()), image.shape[:2], self.grow, self.min_pad_px):
+            for d in self.crop.detect(np.ascontiguousarray(image[y0:y1, x0:x1]), camera, frame):
+                off = np.array([x0, y0], dtype=np.float64)
+                dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
+                                         d.decision_margin, d.hamming))
+        self._prev = self._best(dets)
+        interval = self.retry_interval_s if self.wanted - set(self._prev) else self.full_interval_s
+        if now - self._last_full >= interval and not self._busy.is_set():
+            self._last_full = now
+            if self.discover_async:
+                self._busy.set()
+                threading.Thread(target=self._discover, args=(image, camera, frame), daemon=True,
+                                 name=f"discover-{camera}").start()
+            else:
+                self._busy.set()
+                self._discover(image, camera, frame)
+        return list(self._prev.values())
+
+    def _best(self, dets: list[TagDetection]) -> dict[int, TagDetection]:
+        best: dict[int, TagDetection] = {}
+        for d in dets:
+            if d.tag_id in self.wanted and (d.tag_id not in best or d.decision_margin > best[d.tag_id].decision_margin):
+                best[d.tag_id] = d
+        return best

@@ -1,0 +1,122 @@
+"""Building the live pipeline from a config: camera sources by kind, rig, tracker."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tracker.config import ArmtrackConfig
+from tracker.errors import ConfigError, DataError
+from tracker.live import LivePipeline, LiveSource
+from tracker.pipeline import Tracker, detector_settings
+from tracker.rig import CameraRig, read_rig
+from tracker.sources import OpenCVCamera, open_file_source
+
+log = logging.getLogger("armtrack.service")
+
+
+class OpenCVLiveSource:
+    """USB index or RTSP/HTTP URL: grab (stamped) then retrieve."""
+
+    def __init__(self, name: str, source: str, width: int | None = None, height: int | None = None):
+        self.name = name
+        self.cam = OpenCVCamera(source, width, height)
+
+    def open(self) -> None:
+        self.cam.open()
+
+    def read(self) -> tuple[np.ndarray, float]:
+        t = self.cam.grab()
+        return self.cam.retrieve(), t
+
+    def close(self) -> None:
+        self.cam.close()
+
+
+class FileLiveSource:
+    """An image folder or video file played as a live camera at fps, looping."""
+
+    def __init__(self, name: str, path: Path, fps: float, loop: bool = True):
+        self.name = name
+        self.path = path
+        self.fps = fps
+        self.loop = loop
+        self.src = None
+        self.t0 = 0.0
+        self.last_index: int | None = None
+
+    def open(self) -> None:
+        self.src = open_file_source(self.path)
+        self.t0 = time.monotonic()
+        self.k = -1
+
+    def read(self) -> tuple[np.ndarray, float]:
+        self.k += 1
+        t = self.t0 + self.k / self.fps
+        d = t - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        idx = self.src.indices
+        if not idx:
+            raise DataError(f"{self.path}: no frames")
+        if self.k >= len(idx) and not self.loop:
+            raise DataError(f"{self.path}: stream ended")
+        i = idx[self.k % len(idx)]
+        img = self.src.read(i)
+        if img is None:
+            raise DataError(f"{self.path}: frame {i} unreadable")
+        self.last_index = i
+        return img, t
+
+    def close(self) -> None:
+        self.src = None
+
+
+def load_rig_for(cfg: ArmtrackConfig, sim_world=None) -> CameraRig:
+    if cfg.rig is not None:
+        return read_rig(cfg.resolve(cfg.rig))
+    if sim_world is not None:
+        return sim_world.rig
+    raise ConfigError("config: 'rig' is required (a rig YAML from `armtrack calibrate`)")
+
+
+def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool = True, keep_images: bool = False,
+                   sim_frames: int | None = None, lockstep: bool = False,
+                   sim_images: dict | None = None) -> tuple[LivePipeline, object | None]:
+    """The LivePipeline of a config, and the SimWorld when it uses simulated cameras.
+
+    fps: rate of simulated cameras (default the sim block's); lockstep: simulated cameras
+    as fast as the pipeline takes frames (throughput runs); sim_images: pre-rendered frames."""
+    world = None
+    sources: list[LiveSource] = []
+    cams = dict(cfg.cameras)
+    if cfg.sim is not None and (not cams or any(c.source == "sim" for c in cams.values())):
+        from tracker.sim.live import sim_sources
+        from tracker.sim.scene import SimWorld
+
+        world = SimWorld(cfg.sim)
+        sim_fps = None if lockstep else (fps if fps is not None else cfg.sim.fps)
+        srcs, _ = sim_sources(world, sim_fps, sim_frames, progress, frames=sim_images)
+        wanted = [n for n, c in cams.items() if c.source == "sim"] or world.rig.names
+        sources += [s for s in srcs if s.name in wanted]
+        for n in wanted:
+            cams.pop(n, None)
+    for name, c in cams.items():
+        if c.source.isdigit() or "://" in c.source:
+            sources.append(OpenCVLiveSource(name, c.source, c.width, c.height))
+        else:
+            sources.append(FileLiveSource(name, cfg.resolve(c.source), cfg.fps or 30.0))
+    if not sources:
+        raise ConfigError("config: no camera sources")
+    rig = load_rig_for(cfg, world)
+    unknown = [s.name for s in sources if s.name not in rig.cameras]
+    if unknown:
+        raise ConfigError(f"config: cameras {unknown} are not in the rig (it has {rig.names})")
+    scene = cfg.scene_spec()
+    tracker = Tracker(rig.subset([s.name for s in sources]), scene, cfg.detector, cfg.fusion)
+    pipe = LivePipeline(tracker, sources, detector_settings(cfg.detector), cfg.sync.max_skew_s, cfg.sync.timeout_s,
+                        keep_images=keep_images)
+    return pipe, world
