@@ -53,7 +53,11 @@ def cmd_track(a: argparse.Namespace) -> int:
     from tracker.config import load_config
     from tracker.track import track_config, track_dataset
 
-    if a.dataset:
+    if a.replay:
+        from tracker.track import replay_recording
+
+        summary, scene = replay_recording(a.replay, a.out, a.method, rig_path=a.rig, progress=not a.quiet)
+    elif a.dataset:
         if not a.rig:
             raise ConfigError("--rig: required with --dataset (a rig YAML, e.g. from `armtrack calibrate --dataset`)")
         summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet)
@@ -67,7 +71,7 @@ def cmd_track(a: argparse.Namespace) -> int:
         methods = a.method if a.method_given else [cfg.fusion.method]
         summary, scene = track_config(cfg, a.out, methods, progress=not a.quiet, rig=rig)
     else:
-        raise ConfigError("armtrack track: give --dataset DIR --rig rig.yaml, or --config FILE")
+        raise ConfigError("armtrack track: give --dataset DIR --rig rig.yaml, --config FILE, or --replay DIR")
     for line in summary.lines([j.name for j in scene.joints]):
         print(line)
     return 0
@@ -89,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("track", help="offline tracking of a data set or configured files -> poses JSON Lines")
     t.add_argument("--dataset", help="data-set folder (frames/, scene.json)")
     t.add_argument("--config", help="config YAML (cameras with file sources, rig, scene)")
+    t.add_argument("--replay", help="a recording folder of `armtrack serve --record`: fuse its detections again")
     t.add_argument("--rig", help="rig YAML")
     t.add_argument("--out", required=True, help="poses JSON Lines file")
     t.add_argument("--method", type=_methods, default=None,

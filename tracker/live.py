@@ -95,6 +95,7 @@ class CameraStatus:
     name: str
     state: str = "starting"  # starting | running | retrying | failed | stopped
     frames: int = 0
+    detections: int = 0
     failures: int = 0
     last_frame_time: float | None = None  # monotonic seconds
     last_error: str | None = None
@@ -174,6 +175,7 @@ class CameraWorker(threading.Thread):
                 seq += 1
                 st = self.status
                 st.frames += 1
+                st.detections += len(dets)
                 st.state = "running"
                 st.last_frame_time = t_cap
                 st.detect_ms = 0.9 * st.detect_ms + 0.1 * dt * 1e3 if st.frames > 1 else dt * 1e3
@@ -262,7 +264,7 @@ class LoopStats:
                 "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
 
 
-Sink = Callable[[FrameSet, PosesFrame], None]
+Sink = Callable[[FrameSet, PosesFrame, dict], None]  # (frame set, poses, images by camera)
 
 
 class LivePipeline:
@@ -357,6 +359,6 @@ class LivePipeline:
         self.latest.put((fs, poses, images))
         for sink in self.sinks:
             try:
-                sink(fs, poses)
+                sink(fs, poses, images)
             except Exception:  # noqa: BLE001 - a broken sink must not stop tracking
                 log.exception("sink %r failed", sink)

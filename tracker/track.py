@@ -77,8 +77,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     tracker = Tracker(rig.subset(list(sources)), scene, detector, fusion, methods)
     paths = output_paths(out, methods)
     for p in paths.values():
-        if p.exists():
-            p.unlink()
+        p.unlink(missing_ok=True)
     writers = {m: PosesWriter(p) for m, p in paths.items()}
     indices = sorted(set().union(*[set(s.indices) for s in sources.values()]))
     videos_open_ended = any(isinstance(s, VideoSource) and not s.indices for s in sources.values())
@@ -185,4 +184,35 @@ def track_config(cfg: ArmtrackConfig, out: str | Path, methods: list[str], progr
         sources[cam] = open_file_source(cfg.resolve(sc.source))
     fps = cfg.fps or scene.fps
     summary = run_tracking(rig, scene, sources, fps, out, methods, cfg.detector, cfg.fusion, progress=progress)
+    return summary, scene
+
+
+def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fusion: FusionConfig = FusionConfig(),
+                     rig_path: str | Path | None = None, progress: bool = True) -> tuple[TrackSummary, SceneSpec]:
+    """Fuse a recording's detections again (e.g. with another method or rig)."""
+    from tracker.recorder import read_detections
+
+    folder = Path(folder)
+    scene = read_scene(folder / "scene.json")
+    rig = read_rig(rig_path or folder / "rig.yaml")
+    tracker = Tracker(rig, scene, fusion=fusion, methods=methods)
+    paths = output_paths(out, methods)
+    summary = TrackSummary(outputs=paths, coverage={m: {} for m in methods})
+    for p in paths.values():
+        p.unlink(missing_ok=True)
+    writers = {m: PosesWriter(p) for m, p in paths.items()}
+    t0 = time.perf_counter()
+    try:
+        for fs in tqdm(read_detections(folder / "detections.jsonl"), desc="replaying", unit="frame set",
+                       disable=not progress):
+            for m, p in tracker.fuse(fs).items():
+                writers[m].write(p)
+                for j in p.joints:
+                    summary.coverage[m][j.name] = summary.coverage[m].get(j.name, 0) + 1
+            summary.frame_sets += 1
+    finally:
+        for w in writers.values():
+            w.close()
+        tracker.close()
+    summary.wall_s = time.perf_counter() - t0
     return summary, scene

@@ -1,0 +1,284 @@
+"""The FastAPI app: `create_app(settings, pipeline)`. The lifespan starts the camera
+pipeline and stops it; nothing happens at import time."""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import os
+import time
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect, status
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse, PlainTextResponse
+from pydantic import BaseModel, Field
+
+from server.metrics import Metrics
+from server.state import PoseHistory, StreamHub
+from tracker.config import ServerConfig
+from tracker.live import LivePipeline
+from tracker.poses import JointPose, PosesFrame, to_json_line
+
+log = logging.getLogger("armtrack.server")
+
+MAX_REQUEST_BYTES = 64 * 1024
+MAX_CLIENT_MESSAGES_PER_S = 20
+
+
+# ---------------------------------------------------------------------------- settings
+def server_settings(cfg: ServerConfig | None = None) -> ServerConfig:
+    """Config values, overridden by ARMTRACK_HOST, ARMTRACK_PORT and ARMTRACK_TOKEN."""
+    cfg = cfg or ServerConfig()
+    upd = {}
+    if os.environ.get("ARMTRACK_HOST"):
+        upd["host"] = os.environ["ARMTRACK_HOST"]
+    if os.environ.get("ARMTRACK_PORT"):
+        upd["port"] = int(os.environ["ARMTRACK_PORT"])
+    if os.environ.get("ARMTRACK_TOKEN"):
+        upd["token"] = os.environ["ARMTRACK_TOKEN"]
+    return cfg.model_copy(update=upd)
+
+
+# ---------------------------------------------------------------------------- response schemas
+class JointReading(BaseModel):
+    frame: int
+    timestamp: float = Field(description="capture time, seconds")
+    joint: JointPose
+
+
+class HistorySample(BaseModel):
+    frame: int
+    timestamp: float
+    position_m: tuple[float, float, float]
+    method: str
+    views: list[str]
+    reprojection_error_px: float
+
+
+class JointHistory(BaseModel):
+    joint: str
+    window_s: float
+    samples: list[HistorySample]
+
+
+class CameraInfo(BaseModel):
+    name: str
+    state: str = Field(description="starting | running | retrying | failed | stopped")
+    fps: float = Field(description="frames per second delivered")
+    last_frame_time: float | None = Field(description="capture time of the newest frame, monotonic seconds")
+    last_frame_age_s: float | None
+    frames: int
+    failures: int
+    last_error: str | None
+    detect_ms: float = Field(description="mean detection time per frame, milliseconds")
+    reprojection_error_px: float | None = Field(description="of the camera's extrinsic calibration")
+
+
+class Health(BaseModel):
+    status: str = Field(description="ok | degraded (a camera down) | starting | down")
+    cameras_running: int
+    cameras_total: int
+    frame_sets: int
+    last_frame_set_age_s: float | None
+
+
+class Stats(BaseModel):
+    fps: float = Field(description="frame sets per second, recent")
+    frame_sets: int
+    latency_ms: dict[str, float] = Field(description="capture -> fused, percentiles in milliseconds")
+    dropped_frames: int
+    sets_with_missing_cameras: int
+    fuse_ms: float
+    ws_clients: int
+    ws_skipped_messages: int
+    ws_dropped_clients: int
+    uptime_s: float
+
+
+# ---------------------------------------------------------------------------- the app
+def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
+    history = PoseHistory(settings.history_s)
+    hub = StreamHub()
+    metrics = Metrics(pipeline)
+    joint_names = [j.name for j in pipeline.tracker.scene.joints]
+    started = time.monotonic()
+
+    def on_frame_set(fs, poses: PosesFrame, images) -> None:
+        text = to_json_line(poses)
+        history.add(poses, text)
+        metrics.observe(fs, poses)
+        hub.publish(poses, text)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        hub.bind(asyncio.get_running_loop())
+        pipeline.add_sink(on_frame_set)
+        if not pipeline.running:
+            pipeline.start()
+        log.info("tracking started: %d cameras", len(pipeline.workers))
+        try:
+            yield
+        finally:
+            await asyncio.get_running_loop().run_in_executor(None, pipeline.stop)
+            log.info("tracking stopped")
+
+    app = FastAPI(title="ArmTrack", version="1", lifespan=lifespan,
+                  description="Joint positions of a robot arm from multi-camera AprilTag tracking. "
+                              "Units: metres, seconds, pixels as the field names say.")
+    app.state.pipeline = pipeline
+    app.state.history = history
+    app.state.hub = hub
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET"],
+                           allow_headers=["Authorization"])
+
+    @app.middleware("http")
+    async def limit_size(request: Request, call_next):
+        cl = request.headers.get("content-length")
+        if cl is not None and (not cl.isdigit() or int(cl) > MAX_REQUEST_BYTES):
+            return JSONResponse({"detail": f"request body larger than {MAX_REQUEST_BYTES} bytes"}, status_code=413)
+        return await call_next(request)
+
+    def check_token(request: Request) -> None:
+        if settings.token is None:
+            return
+        auth = request.headers.get("authorization", "")
+        given = auth[7:] if auth.lower().startswith("bearer ") else ""
+        if not hmac.compare_digest(given.encode(), settings.token.encode()):
+            raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    auth = [Depends(check_token)]
+
+    def latest() -> PosesFrame:
+        if history.latest is None:
+            raise HTTPException(503, "no frame set fused yet: the cameras are starting")
+        return history.latest
+
+    def known_joint(name: str) -> str:
+        if name not in joint_names:
+            raise HTTPException(404, f"unknown joint {name!r}; joints are {joint_names}")
+        return name
+
+    @app.get("/v1/joints", response_model=PosesFrame, dependencies=auth, response_model_exclude_none=True)
+    def get_joints() -> PosesFrame:
+        """The newest frame set: the poses object of the conventions."""
+        return latest()
+
+    @app.get("/v1/joints/{name}", response_model=JointReading, dependencies=auth, response_model_exclude_none=True)
+    def get_joint(name: str) -> JointReading:
+        known_joint(name)
+        p = latest()
+        for j in p.joints:
+            if j.name == name:
+                return JointReading(frame=p.frame, timestamp=p.timestamp, joint=j)
+        raise HTTPException(404, f"joint {name!r} was not measured in the newest frame set ({p.frame}): "
+                                 "no camera saw its tag")
+
+    @app.get("/v1/joints/{name}/history", response_model=JointHistory, dependencies=auth)
+    def get_history(name: str,
+                    window_s: Annotated[float, Query(gt=0, description="seconds back from the newest sample")] = 10.0
+                    ) -> JointHistory:
+        known_joint(name)
+        if window_s > settings.history_s:
+            raise HTTPException(422, f"window_s: at most the kept history, {settings.history_s} s")
+        rows = history.window(name, window_s)
+        return JointHistory(joint=name, window_s=window_s, samples=[
+            HistorySample(frame=f, timestamp=t, position_m=j.position_m, method=j.method, views=j.views,
+                          reprojection_error_px=j.reprojection_error_px) for f, t, j in rows])
+
+    @app.get("/v1/cameras", response_model=list[CameraInfo], dependencies=auth)
+    def get_cameras() -> list[CameraInfo]:
+        now = time.monotonic()
+        out = []
+        for name, st in pipeline.camera_status().items():
+            cam = pipeline.tracker.rig[name]
+            out.append(CameraInfo(
+                name=name, state=st.state, fps=round(st.fps, 2), last_frame_time=st.last_frame_time,
+                last_frame_age_s=None if st.last_frame_time is None else round(now - st.last_frame_time, 4),
+                frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
+                reprojection_error_px=cam.reprojection_error_px))
+        return out
+
+    @app.get("/v1/health", response_model=Health)
+    def get_health() -> Health:
+        # unauthenticated on purpose: container health checks call it
+        sts = pipeline.camera_status().values()
+        running = sum(s.state == "running" for s in sts)
+        last = pipeline.stats.set_times[-1] if pipeline.stats.set_times else None
+        age = None if last is None else time.monotonic() - last
+        if not pipeline.running or (age is not None and age > 5.0):
+            state = "down"
+        elif last is None:
+            state = "starting"
+        elif running < len(sts):
+            state = "degraded"
+        else:
+            state = "ok"
+        return Health(status=state, cameras_running=running, cameras_total=len(sts), frame_sets=pipeline.stats.frame_sets,
+                      last_frame_set_age_s=None if age is None else round(age, 4))
+
+    @app.get("/v1/stats", response_model=Stats, dependencies=auth)
+    def get_stats() -> Stats:
+        s = pipeline.stats
+        return Stats(fps=round(s.fps(), 2), frame_sets=s.frame_sets, latency_ms=s.latency_ms(),
+                     dropped_frames=pipeline.dropped_frames, sets_with_missing_cameras=s.sets_with_missing,
+                     fuse_ms=round(s.fuse_ms, 3), ws_clients=len(hub.clients), ws_skipped_messages=hub.skipped,
+                     ws_dropped_clients=hub.dropped_clients, uptime_s=round(time.monotonic() - started, 2))
+
+    @app.get("/metrics", response_class=PlainTextResponse, dependencies=auth)
+    def get_metrics() -> PlainTextResponse:
+        body, ctype = metrics.render()
+        return PlainTextResponse(body, media_type=ctype)
+
+    @app.websocket("/v1/stream")
+    async def stream(ws: WebSocket, joints: str | None = None, max_rate_hz: float | None = None):
+        """Every frame set as it is fused. ?joints=a,b filters joints; ?max_rate_hz caps the rate."""
+        if settings.token is not None:
+            auth = ws.headers.get("authorization", "")
+            given = auth[7:] if auth.lower().startswith("bearer ") else ""
+            if not hmac.compare_digest(given.encode(), settings.token.encode()):
+                await ws.close(code=1008, reason="missing or wrong bearer token")
+                return
+        sel = None
+        if joints:
+            sel = {j for j in joints.split(",") if j}
+            unknown = sel - set(joint_names)
+            if unknown:
+                await ws.close(code=1008, reason=f"unknown joints {sorted(unknown)}")
+                return
+        if max_rate_hz is not None and not (0 < max_rate_hz <= 1000):
+            await ws.close(code=1008, reason="max_rate_hz: expected 0 < rate <= 1000")
+            return
+        await ws.accept()
+
+        async def reader():
+            # clients have nothing to say; one that floods is closed
+            stamps: list[float] = []
+            while True:
+                await ws.receive_text()
+                now = time.monotonic()
+                stamps = [t for t in stamps if now - t < 1.0] + [now]
+                if len(stamps) > MAX_CLIENT_MESSAGES_PER_S:
+                    await ws.close(code=1008, reason="too many messages")
+                    return
+
+        tasks = [asyncio.create_task(hub.serve(ws, sel, max_rate_hz)), asyncio.create_task(reader())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        except WebSocketDisconnect:
+            pass
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                try:
+                    await t
+                except (asyncio.CancelledError, WebSocketDisconnect, Exception):  # noqa: BLE001 - client gone
+                    pass
+
+    return app

@@ -1,0 +1,287 @@
+"""`armtrack serve`, `armtrack demo` and `armtrack watch` (registered through the
+armtrack.commands entry point)."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import json
+import logging
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+from tracker.errors import ConfigError
+
+log = logging.getLogger("armtrack.server")
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _free_port(host: str, preferred: int) -> int:
+    for port in (preferred, 0):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+                return s.getsockname()[1]
+            except OSError:
+                continue
+    raise ConfigError(f"no free port on {host}")
+
+
+def status_line(pipeline) -> str:
+    s = pipeline.stats
+    lat = s.latency_ms()
+    cams = pipeline.camera_status()
+    running = sum(c.state == "running" for c in cams.values())
+    latest = pipeline.latest.get(0, timeout=0)[0]
+    n_joints = len(latest[1].joints) if latest else 0
+    total = len(pipeline.tracker.scene.joints)
+    return (f"{s.frame_sets} frame sets | {s.fps():5.1f} sets/s | latency p50 {lat.get('p50_ms', 0):5.1f} ms "
+            f"p99 {lat.get('p99_ms', 0):5.1f} ms | joints {n_joints}/{total} | cameras {running}/{len(cams)} running")
+
+
+def _status_thread(pipeline, stop: threading.Event, interval_s: float = 1.0) -> threading.Thread:
+    tty = sys.stdout.isatty()
+
+    def run():
+        while not stop.wait(interval_s):
+            line = status_line(pipeline)
+            if tty:
+                sys.stdout.write("\r" + line + " " * 4)
+            else:
+                sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+
+    t = threading.Thread(target=run, name="status", daemon=True)
+    t.start()
+    return t
+
+
+def _make_server_class():
+    import contextlib
+    import signal
+
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn re-raises SIGINT/SIGTERM after its shutdown, so the process would end by
+        the signal; we want the sinks closed and exit code 0: our handlers ask it to exit."""
+
+        @contextlib.contextmanager
+        def capture_signals(self):
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+            old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+            def stop(signum, frame):
+                self.should_exit = True
+
+            for s in old:
+                signal.signal(s, stop)
+            try:
+                yield
+            finally:
+                for s, h in old.items():
+                    signal.signal(s, h)
+
+    return Server
+
+
+def _Server(config):
+    return _make_server_class()(config)
+
+
+def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
+                rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
+                banner=None) -> int:
+    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration."""
+    import uvicorn
+
+    from server.app import create_app
+    from tracker.service import build_pipeline
+
+    keep_images = record_frames
+    rr_logger = None
+    if rerun_mode != "off":
+        from tracker.rerun_log import RerunLogger, rerun_sink_wants_images
+
+        keep_images = keep_images or rerun_sink_wants_images(cfg)
+    pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
+    if record:
+        from tracker.recorder import Recorder
+
+        rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
+        pipeline.add_sink(rec)
+    if rerun_mode != "off":
+        rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
+                                world_truth=world)
+        rr_logger.attach(pipeline)
+    app = create_app(settings, pipeline)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
+                            timeout_graceful_shutdown=3)
+    server = _Server(config)
+    stop = threading.Event()
+    if banner:
+        banner(settings)
+    _status_thread(pipeline, stop)
+    if duration_s is not None:
+        threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
+    try:
+        server.run()
+    finally:
+        stop.set()
+        if rr_logger is not None:
+            rr_logger.close()
+        if record:
+            rec.close()
+            print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} --out poses.jsonl)")
+    print("\nstopped cleanly")
+    return 0
+
+
+def _settings_from(a, cfg):
+    from server.app import server_settings
+
+    s = server_settings(cfg.server)
+    upd = {}
+    if a.host:
+        upd["host"] = a.host
+    if a.port is not None:
+        upd["port"] = a.port
+    s = s.model_copy(update=upd)
+    if not _is_loopback(s.host) and not s.token:
+        log.warning("serving on %s without a token: anyone on the network can read the arm's positions; "
+                    "set server.token or ARMTRACK_TOKEN", s.host)
+    return s
+
+
+def cmd_serve(a: argparse.Namespace) -> int:
+    from tracker.config import load_config
+
+    cfg = load_config(a.config)
+    settings = _settings_from(a, cfg)
+
+    def banner(s):
+        print(f"ArmTrack serving on http://{s.host}:{s.port}  (REST /v1/joints, WebSocket /v1/stream, "
+              f"docs /docs, metrics /metrics)")
+
+    return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
+                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner)
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from tracker.config import ArmtrackConfig, default_sim_settings, load_config
+
+    cfg_path = Path(a.config) if a.config else Path("configs/sim.yaml")
+    cfg = load_config(cfg_path) if cfg_path.is_file() else ArmtrackConfig(sim=default_sim_settings())
+    if cfg.sim is None:
+        raise ConfigError(f"{cfg_path}: the demo needs a 'sim' block")
+    settings = _settings_from(a, cfg)
+    settings = settings.model_copy(update={"port": _free_port(settings.host, settings.port)})
+    rrd = Path(a.rerun[1] or "out/demo.rrd") if a.rerun[0] == "save" else None
+    if rrd is not None:
+        rrd.parent.mkdir(parents=True, exist_ok=True)
+
+    def banner(s):
+        base = f"http://{s.host}:{s.port}"
+        print("ArmTrack demo: three simulated cameras, live.")
+        print(f"  joints now:   {base}/v1/joints        (curl {base}/v1/joints)")
+        print(f"  live stream:  armtrack watch ws://{s.host}:{s.port}/v1/stream")
+        print(f"  API docs:     {base}/docs     cameras: {base}/v1/cameras     stats: {base}/v1/stats")
+        if rrd is not None:
+            print(f"  3D recording: {rrd} (open it with: rerun {rrd})")
+        print("  Ctrl-C stops.")
+
+    return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
+                       rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner)
+
+
+def cmd_watch(a: argparse.Namespace) -> int:
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+    from websockets.sync.client import connect
+
+    headers = {"Authorization": f"Bearer {a.token}"} if a.token else None
+    url = a.url
+    try:
+        ws = connect(url, additional_headers=headers, open_timeout=5)
+    except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
+        raise ConfigError(f"cannot connect to {url}: {exc}") from None
+    tty = sys.stdout.isatty()
+    n = 0
+    t0 = time.monotonic()
+    try:
+        with ws:
+            while a.count is None or n < a.count:
+                p = json.loads(ws.recv(timeout=10))
+                n += 1
+                rate = n / max(time.monotonic() - t0, 1e-9)
+                lines = [f"frame {p['frame']}  t={p['timestamp']:.3f} s  ({rate:.1f} msg/s)",
+                         f"{'joint':<10} {'x mm':>9} {'y mm':>9} {'z mm':>9}  {'method':<17} {'err px':>6}  views"]
+                for j in p["joints"]:
+                    x, y, z = (1000 * v for v in j["position_m"])
+                    lines.append(f"{j['name']:<10} {x:9.2f} {y:9.2f} {z:9.2f}  {j['method']:<17} "
+                                 f"{j['reprojection_error_px']:6.3f}  {','.join(j['views'])}")
+                if p.get("missing_cameras"):
+                    lines.append(f"missing cameras: {', '.join(p['missing_cameras'])}")
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[2J" + "\n".join(lines) + "\n")
+                else:
+                    sys.stdout.write("\n".join(lines) + "\n")
+                sys.stdout.flush()
+    except ConnectionClosed as exc:
+        print(f"stream closed: {exc}", file=sys.stderr)
+        return 1
+    except TimeoutError:
+        print("no frame set for 10 s", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _rerun_arg(values: list[str]) -> tuple[str, str | None]:
+    return values[0], (values[1] if len(values) > 1 else None)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    def add_common(p, default_rerun):
+        p.add_argument("--host", help="bind address (default 127.0.0.1, or server.host / ARMTRACK_HOST)")
+        p.add_argument("--port", type=int, help="port (default 8000, or server.port / ARMTRACK_PORT)")
+        p.add_argument("--record", help="record detections and poses to this folder (replayable)")
+        p.add_argument("--duration", type=float, help="stop after this many seconds")
+        p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
+                       help="off | spawn | connect URL | save FILE.rrd | web")
+
+    s = sub.add_parser("serve", help="run cameras -> tracking -> REST/WebSocket server")
+    s.add_argument("--config", required=True, help="config YAML (cameras, rig, scene, server)")
+    s.add_argument("--record-frames", action="store_true", help="also record the camera images (large)")
+    add_common(s, ["off"])
+    s.set_defaults(func=lambda a: cmd_serve(_fix_rerun(a)))
+
+    d = sub.add_parser("demo", help="the simulated three-camera rig, live: server + Rerun recording")
+    d.add_argument("--config", help="config with a sim block (default configs/sim.yaml)")
+    add_common(d, ["save", "out/demo.rrd"])
+    d.set_defaults(func=lambda a: cmd_demo(_fix_rerun(a)))
+
+    w = sub.add_parser("watch", help="print the live joints table of a server's WebSocket stream")
+    w.add_argument("url", help="e.g. ws://127.0.0.1:8000/v1/stream")
+    w.add_argument("--token", help="bearer token, when the server requires one")
+    w.add_argument("--count", type=int, help="exit after this many frame sets")
+    w.set_defaults(func=cmd_watch)
+
+
+def _fix_rerun(a):
+    modes = ("off", "spawn", "connect", "save", "web")
+    if a.rerun[0] not in modes:
+        raise ConfigError(f"--rerun: expected one of {', '.join(modes)}, got {a.rerun[0]!r}")
+    if a.rerun[0] == "save" and len(a.rerun) < 2:
+        raise ConfigError("--rerun save: give the file, e.g. --rerun save out/session.rrd")
+    a.rerun = _rerun_arg(a.rerun)
+    return a

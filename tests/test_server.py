@@ -1,0 +1,188 @@
+"""The live service on a real uvicorn (loopback) with the simulated rig."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from live_helpers import ServerThread, free_port, wait_until
+from server.app import create_app
+from tracker.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.service import build_pipeline
+from tracker.sim.live import prerender
+from tracker.sim.scene import SimWorld
+
+SIM = default_sim_settings(frames=30, seed=4)
+
+
+@pytest.fixture(scope="module")
+def sim_frames():
+    return prerender(SimWorld(SIM), progress=False)
+
+
+@pytest.fixture()
+def live(sim_frames):
+    cfg = ArmtrackConfig(sim=SIM)
+    pipeline, world = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    app = create_app(ServerConfig(history_s=30.0), pipeline)
+    with ServerThread(app, free_port()) as srv:
+        srv.pipeline, srv.world = pipeline, world
+        yield srv
+
+
+def test_rest_matches_truth(live):
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 20, 20)
+    for _ in range(5):
+        r = httpx.get(live.base + "/v1/joints")
+        assert r.status_code == 200
+        p = r.json()
+        assert {"frame", "timestamp", "joints"} <= set(p)
+        truth = live.world.true_centers(p["source_frame"])
+        assert [j["name"] for j in p["joints"]] == ["joint1", "joint2", "joint3"]
+        for j in p["joints"]:
+            assert np.linalg.norm(np.array(j["position_m"]) - truth[j["tag_id"]]) < 0.003
+            # a camera that was late for this set is listed as missing, never silently absent
+            assert j["method"] == "nview" and set(j["views"]) | set(p.get("missing_cameras", [])) == {"cam0", "cam1", "cam2"}
+        time.sleep(0.1)
+    one = httpx.get(live.base + "/v1/joints/joint2").json()
+    assert one["joint"]["name"] == "joint2" and "frame" in one
+    r = httpx.get(live.base + "/v1/joints/elbow")
+    assert r.status_code == 404 and "unknown joint 'elbow'" in r.json()["detail"]
+    h = httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": 0.5}).json()
+    ts = [s["timestamp"] for s in h["samples"]]
+    assert 10 <= len(ts) <= 17 and ts[-1] - ts[0] <= 0.5 and ts == sorted(ts)
+    assert httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": -1}).status_code == 422
+    assert httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": "abc"}).status_code == 422
+    cams = httpx.get(live.base + "/v1/cameras").json()
+    assert [c["name"] for c in cams] == ["cam0", "cam1", "cam2"] and all(c["state"] == "running" for c in cams)
+    assert all(25 < c["fps"] < 35 for c in cams)
+    s = httpx.get(live.base + "/v1/stats").json()
+    assert 25 < s["fps"] < 35 and s["latency_ms"]["p50_ms"] > 0
+    m = httpx.get(live.base + "/metrics").text
+    assert "armtrack_frame_sets_total" in m and 'armtrack_camera_up{camera="cam1"} 1.0' in m
+    assert "armtrack_latency_seconds_bucket" in m
+
+
+def test_websocket_consecutive_frame_sets_and_filter(live):
+    with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
+        frames = [json.loads(ws.recv(timeout=5)) for _ in range(20)]
+    nums = [f["frame"] for f in frames]
+    assert nums == sorted(nums) and len(set(nums)) == 20
+    assert sum(b - a == 1 for a, b in zip(nums, nums[1:])) >= 17  # consecutive, a rare skip allowed
+    with connect(f"ws://127.0.0.1:{live.port}/v1/stream?joints=joint3&max_rate_hz=10") as ws:
+        t0 = time.monotonic()
+        got = [json.loads(ws.recv(timeout=5)) for _ in range(8)]
+        dt = time.monotonic() - t0
+    assert all([j["name"] for j in g["joints"]] == ["joint3"] for g in got)
+    assert dt > 0.6  # 8 messages at <= 10 Hz
+
+
+def test_stalled_client_does_not_slow_another(live):
+    with connect(f"ws://127.0.0.1:{live.port}/v1/stream"):  # this client never reads
+        time.sleep(1.0)
+        with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
+            t0 = time.monotonic()
+            n = 0
+            while time.monotonic() - t0 < 3.0:
+                ws.recv(timeout=5)
+                n += 1
+        rate = n / 3.0
+        fps = httpx.get(live.base + "/v1/stats").json()["fps"]
+        assert rate >= 0.9 * fps, (rate, fps)
+        assert httpx.get(live.base + "/v1/health").json()["status"] == "ok"
+
+
+def test_camera_stopped_mid_run_degrades_to_two_views(live):
+    src = next(w.source for w in live.pipeline.workers.values() if w.source.name == "cam2")
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 20)
+    src.fail_next = RuntimeError("camera unplugged")
+    try:
+        cams = wait_until(lambda: {c["name"]: c for c in httpx.get(live.base + "/v1/cameras").json()
+                                   if c["name"] == "cam2" and c["state"] == "retrying"}, 5)
+        assert "unplugged" in cams["cam2"]["last_error"]
+        assert httpx.get(live.base + "/v1/health").json()["status"] == "degraded"
+        time.sleep(0.5)
+        with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
+            frames = [json.loads(ws.recv(timeout=5)) for _ in range(10)]
+        for f in frames:
+            assert f["missing_cameras"] == ["cam2"]
+            for j in f["joints"]:
+                assert sorted(j["views"]) == ["cam0", "cam1"]
+                truth = live.world.true_centers(f["source_frame"])[j["tag_id"]]
+                assert np.linalg.norm(np.array(j["position_m"]) - truth) < 0.005
+        s = httpx.get(live.base + "/v1/stats").json()
+        assert s["fps"] > 20  # no waiting for the dead camera
+    finally:
+        src.fail_next = None
+    wait_until(lambda: all(c["state"] == "running" for c in httpx.get(live.base + "/v1/cameras").json()), 10)
+
+
+def test_token_is_required_when_set(sim_frames):
+    cfg = ArmtrackConfig(sim=SIM)
+    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    app = create_app(ServerConfig(token="s3cret-token"), pipeline)
+    with ServerThread(app, free_port()) as srv:
+        assert httpx.get(srv.base + "/v1/joints").status_code == 401
+        assert httpx.get(srv.base + "/v1/joints", headers={"Authorization": "Bearer nope"}).status_code == 401
+        ok = wait_until(lambda: httpx.get(srv.base + "/v1/joints", headers={"Authorization": "Bearer s3cret-token"}), 10)
+        assert ok.status_code == 200
+        assert httpx.get(srv.base + "/v1/health").status_code == 200  # health checks stay open
+        with pytest.raises(Exception):
+            with connect(f"ws://127.0.0.1:{srv.port}/v1/stream") as ws:
+                ws.recv(timeout=3)
+        with connect(f"ws://127.0.0.1:{srv.port}/v1/stream",
+                     additional_headers={"Authorization": "Bearer s3cret-token"}) as ws:
+            assert "joints" in json.loads(ws.recv(timeout=5))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_serve_shuts_down_cleanly_on_signal(tmp_path, sig):
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text("sim:\n  frames: 10\n" + "\n".join("  " + line for line in _sim_block().splitlines()) + "\n")
+    port = free_port()
+    exe = Path(sys.executable).parent / "armtrack"
+    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(tmp_path / "rec")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=1).json()["frame_sets"] > 10, 60)
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert "stopped cleanly" in out
+    lines = (tmp_path / "rec" / "poses.jsonl").read_text().splitlines()
+    assert len(lines) > 10 and all(json.loads(x)["joints"] is not None for x in lines)
+
+
+def _sim_block() -> str:
+    # the cameras, tags and joints of configs/sim.yaml
+    import yaml
+
+    d = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text())["sim"]
+    keep = {k: d[k] for k in ("cameras", "world_tags", "joints")}
+    return yaml.safe_dump(keep, default_flow_style=None)
+
+
+def test_watch_prints_a_live_table(live):
+    exe = Path(sys.executable).parent / "armtrack"
+    r = subprocess.run([str(exe), "watch", f"ws://127.0.0.1:{live.port}/v1/stream", "--count", "3"],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("x mm") == 3 and "joint1" in r.stdout and "nview" in r.stdout
+
+
+def test_watch_reports_an_unreachable_server():
+    exe = Path(sys.executable).parent / "armtrack"
+    r = subprocess.run([str(exe), "watch", f"ws://127.0.0.1:{free_port()}/v1/stream"], capture_output=True, text=True,
+                       timeout=30, env={**os.environ})
+    assert r.returncode == 2 and "cannot connect" in r.stderr

@@ -1,0 +1,218 @@
+"""Rerun logging: the rig, the arm, trajectories and per-camera views, live or offline.
+
+Entity tree (mirrors the rig):
+    world/axes, world/world_tags/<id>            static
+    world/cameras/<cam>                          Transform3D: camera -> world (its pose)
+    world/cameras/<cam>/image                    Pinhole (K, resolution), RDF: x right, y down, z forward
+    world/cameras/<cam>/image/tags               detected tag outlines (2D) with ids
+    world/cameras/<cam>/image/reprojection       fused joints projected into this camera
+    world/joints/<joint>                         fused position, coloured by method
+    world/joints/<joint>/axes                    tag orientation triad, where known
+    world/arm                                    line strip through the joints, config order
+    world/trajectories/<joint>                   the last `trajectory_s` seconds
+    world/truth/<joint>                          ground truth, when known (simulator)
+    plots/<joint>/{x_m,y_m,z_m,views,reprojection_error_px}
+Timelines: "frame" (frame-set sequence) and "capture_time" (seconds).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from tracker.datatypes import FrameSet
+from tracker.geometry import tag_corners_local, transform_points
+from tracker.poses import PosesFrame
+from tracker.rig import CameraRig
+from tracker.scene import SceneSpec
+
+log = logging.getLogger("armtrack.rerun")
+
+METHOD_COLOURS = {"nview": (40, 200, 90), "pairwise_centroid": (60, 140, 255), "mono": (255, 170, 0)}
+TRUTH_COLOUR = (230, 60, 60)
+MODES = ("spawn", "connect", "save", "web")
+
+
+def rerun_sink_wants_images(cfg) -> bool:
+    return False  # camera images are off by default for speed
+
+
+def blueprint(cameras: list[str]) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Spatial3DView(origin="world", name="rig and arm"),
+            rrb.Horizontal(*[rrb.Spatial2DView(origin=f"world/cameras/{c}/image", name=c) for c in cameras]),
+            rrb.TimeSeriesView(origin="plots", name="joints"),
+            row_shares=[3, 2, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class RerunLogger:
+    """Log to one Rerun recording stream (never the global one)."""
+
+    def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
+                 world_truth=None, trajectory_s: float = 5.0, images: bool = False, image_scale: float = 0.5):
+        if mode not in MODES:
+            raise ValueError(f"--rerun: expected one of {MODES}, got {mode!r}")
+        self.rig = rig
+        self.scene = scene
+        self.world_truth = world_truth
+        self.trajectory_s = trajectory_s
+        self.images = images
+        self.image_scale = image_scale
+        self.rec = rr.RecordingStream("armtrack")
+        bp = blueprint(rig.names)
+        if mode == "save":
+            if not target:
+                raise ValueError("--rerun save: a .rrd file name is required")
+            self.rec.save(target, default_blueprint=bp)
+        elif mode == "spawn":
+            self.rec.spawn(default_blueprint=bp)
+        elif mode == "connect":
+            self.rec.connect_grpc(target, default_blueprint=bp) if target else self.rec.connect_grpc(default_blueprint=bp)
+        elif mode == "web":
+            url = self.rec.serve_grpc(default_blueprint=bp)
+            rr.serve_web_viewer(connect_to=url, open_browser=False)
+            log.info("Rerun web viewer on http://localhost:9090 (data %s)", url)
+        self._traj: dict[str, deque] = {j.name: deque() for j in scene.joints}
+        self.logged = 0
+        self.skipped = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.log_static()
+
+    # ------------------------------------------------------------------ static
+    def log_static(self) -> None:
+        rec = self.rec
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/axes", rr.Arrows3D(vectors=np.eye(3) * 0.1, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)],
+                                          labels=["x", "y", "z"]), static=True)
+        for t in self.scene.world_tags:
+            c = transform_points(np.array(t.T_world_tag), tag_corners_local(t.size_m))
+            rec.log(f"world/world_tags/{t.id}", rr.LineStrips3D([np.vstack([c, c[:1]])], labels=[f"tag {t.id}"],
+                                                                 colors=[(200, 200, 200)]), static=True)
+        for cam in self.rig:
+            # the camera's pose in the world: camera -> world is (R^T, centre)
+            rec.log(f"world/cameras/{cam.name}", rr.Transform3D(translation=cam.center_w, mat3x3=cam.R.T), static=True)
+            w, h = cam.image_size
+            rec.log(f"world/cameras/{cam.name}/image",
+                    rr.Pinhole(image_from_camera=cam.K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
+                               image_plane_distance=0.15), static=True)
+
+    # ------------------------------------------------------------------ per frame set
+    def log_frame_set(self, fs: FrameSet | None, poses: PosesFrame, images: dict | None = None,
+                      truth: dict[str, np.ndarray] | None = None) -> None:
+        rec = self.rec
+        rec.set_time("frame", sequence=poses.frame)
+        rec.set_time("capture_time", duration=float(poses.timestamp))
+        positions = {}
+        for j in poses.joints:
+            p = np.array(j.position_m)
+            positions[j.name] = p
+            rec.log(f"world/joints/{j.name}", rr.Points3D([p], labels=[j.name], radii=0.006,
+                                                          colors=[METHOD_COLOURS.get(j.method, (255, 255, 255))]))
+            if j.orientation_xyzw is not None:
+                from scipy.spatial.transform import Rotation
+
+                R = Rotation.from_quat(j.orientation_xyzw).as_matrix()
+                rec.log(f"world/joints/{j.name}/axes", rr.Arrows3D(origins=[p] * 3, vectors=R.T * 0.03,
+                                                                   colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+            traj = self._traj.setdefault(j.name, deque())
+            traj.append((poses.timestamp, p))
+            while traj and traj[0][0] < poses.timestamp - self.trajectory_s:
+                traj.popleft()
+            if len(traj) >= 2:
+                rec.log(f"world/trajectories/{j.name}", rr.LineStrips3D([np.array([x for _, x in traj])],
+                                                                        colors=[METHOD_COLOURS.get(j.method)]))
+            rec.log(f"plots/{j.name}/x_m", rr.Scalars(p[0]))
+            rec.log(f"plots/{j.name}/y_m", rr.Scalars(p[1]))
+            rec.log(f"plots/{j.name}/z_m", rr.Scalars(p[2]))
+            rec.log(f"plots/{j.name}/views", rr.Scalars(len(j.views)))
+            rec.log(f"plots/{j.name}/reprojection_error_px", rr.Scalars(j.reprojection_error_px))
+        for j in self.scene.joints:
+            if j.name not in positions:
+                rec.log(f"world/joints/{j.name}", rr.Clear(recursive=True))  # not seen: show nothing, not a stale point
+        chain = [positions[j.name] for j in self.scene.joints if j.name in positions]
+        if len(chain) >= 2:
+            rec.log("world/arm", rr.LineStrips3D([np.array(chain)], colors=[(180, 180, 180)]))
+        if truth:
+            for name, p in truth.items():
+                rec.log(f"world/truth/{name}", rr.Points3D([p], radii=0.004, colors=[TRUTH_COLOUR]))
+        if fs is not None:
+            self._log_cameras(fs, positions, images or {})
+        self.logged += 1
+
+    def _log_cameras(self, fs: FrameSet, positions: dict[str, np.ndarray], images: dict) -> None:
+        rec = self.rec
+        pts = np.array(list(positions.values())) if positions else np.zeros((0, 3))
+        names = list(positions)
+        for cam in self.rig:
+            base = f"world/cameras/{cam.name}/image"
+            if self.images and cam.name in images:
+                import cv2
+
+                img = images[cam.name]
+                small = cv2.resize(img, None, fx=self.image_scale, fy=self.image_scale, interpolation=cv2.INTER_AREA)
+                ok, jpg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 75])
+                if ok:
+                    rec.log(base, rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+            dets = fs.detections.get(cam.name, [])
+            if dets:
+                strips = [np.vstack([d.corners_px, d.corners_px[:1]]) for d in dets]
+                rec.log(f"{base}/tags", rr.LineStrips2D(strips, labels=[str(d.tag_id) for d in dets],
+                                                        colors=[(255, 220, 0)]))
+            else:
+                rec.log(f"{base}/tags", rr.Clear(recursive=False))
+            if len(pts):
+                uv = cam.project(pts)
+                ok = np.all(np.isfinite(uv), axis=1)
+                rec.log(f"{base}/reprojection", rr.Points2D(uv[ok], labels=[n for n, k in zip(names, ok) if k],
+                                                            radii=3.0, colors=[(255, 0, 255)]))
+
+    # ------------------------------------------------------------------ live
+    def attach(self, pipeline) -> None:
+        """Log a live pipeline from a thread of its own: the tracking loop hands frame sets
+        over a bounded queue and never waits; if Rerun falls behind, the oldest are skipped."""
+        from tracker.live import DropOldestQueue
+
+        q = DropOldestQueue(256)
+        pipeline.add_sink(lambda fs, poses, images: q.put((fs, poses, images)))
+        world = self.world_truth
+
+        def run():
+            import queue as _q
+
+            while True:
+                try:
+                    fs, poses, images = q.get(timeout=0.1)
+                except _q.Empty:
+                    if self._stop.is_set():
+                        break  # stopped, and everything handed over has been logged
+                    continue
+                truth = None
+                src = getattr(poses, "source_frame", None)
+                if world is not None and src is not None:
+                    centres = world.true_centers(src)
+                    truth = {j.name: centres[j.tag_id] for j in self.scene.joints}
+                try:
+                    self.log_frame_set(fs, poses, images, truth)
+                except Exception:  # noqa: BLE001 - the viewer going away must not stop anything
+                    log.exception("Rerun logging failed")
+            self.skipped = q.dropped
+
+        self._thread = threading.Thread(target=run, name="rerun-logger", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5)
+        self.rec.flush()
+        self.rec.disconnect()
