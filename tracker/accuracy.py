@@ -39,8 +39,10 @@ def position_errors(poses: Iterable[PosesFrame], gt: dict[tuple[int, str], np.nd
     """Euclidean errors in metres of every reported joint with truth, grouped by joint name."""
     errs: dict[str, list[float]] = {}
     for p in poses:
+        frame = getattr(p, "source_frame", None)
+        frame = p.frame if frame is None else frame  # gt.csv counts the data set's frames
         for j in p.joints:
-            t = gt.get((p.frame, j.name))
+            t = gt.get((frame, j.name))
             if t is not None:
                 errs.setdefault(j.name, []).append(float(np.linalg.norm(np.array(j.position_m) - t)))
     return {k: np.array(v) for k, v in errs.items()}

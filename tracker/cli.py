@@ -60,7 +60,14 @@ def cmd_track(a: argparse.Namespace) -> int:
     elif a.dataset:
         if not a.rig:
             raise ConfigError("--rig: required with --dataset (a rig YAML, e.g. from `armtrack calibrate --dataset`)")
-        summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet)
+        rrd = None
+        if a.rerun:
+            if a.rerun[0] != "save" or len(a.rerun) != 2:
+                raise ConfigError("--rerun: offline tracking supports `--rerun save FILE.rrd`")
+            rrd = a.rerun[1]
+        summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet, rerun_save=rrd)
+        if rrd:
+            print(f"Rerun recording: {rrd} (open it with: rerun {rrd})")
     elif a.config:
         cfg = load_config(a.config)
         rig = None
@@ -98,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="poses JSON Lines file")
     t.add_argument("--method", type=_methods, default=None,
                    help="nview | pairwise_centroid, or both comma-separated (one file each); default nview")
+    t.add_argument("--rerun", nargs=2, metavar=("save", "FILE"), help="log to a Rerun recording: --rerun save FILE.rrd")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_track)
 

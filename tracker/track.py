@@ -70,7 +70,9 @@ def check_image_size(camera: str, img: np.ndarray, rig: CameraRig, where: str) -
 def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
                  out: str | Path, methods: list[str], detector: DetectorConfig = DetectorConfig(),
                  fusion: FusionConfig = FusionConfig(), gt_path: Path | None = None,
-                 progress: bool = True, max_frames: int | None = None) -> TrackSummary:
+                 progress: bool = True, max_frames: int | None = None, rerun=None) -> TrackSummary:
+    """rerun: an optional RerunLogger; every frame set is logged with it (first method), with
+    the ground truth beside it when gt_path is given."""
     missing = [c for c in sources if c not in rig.cameras]
     if missing:
         raise DataError(f"cameras {missing} have frames but are not in the rig (rig has {rig.names})")
@@ -86,6 +88,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     if max_frames is not None:
         indices = indices[:max_frames]
     summary = TrackSummary(outputs=paths, coverage={m: {} for m in methods})
+    gt = read_gt(gt_path) if gt_path is not None and gt_path.is_file() else None
     checked: set[str] = set()
     results: dict[str, list[PosesFrame]] = {m: [] for m in methods}
     t0 = time.perf_counter()
@@ -110,9 +113,13 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
                 images[cam] = img
             if all(v is None for v in images.values()) and videos_open_ended:
                 break
-            _, poses = tracker.process(n, idx / fps, images)
+            fs, poses = tracker.process(n, idx / fps, images)
+            if rerun is not None:
+                truth = None if gt is None else {j.name: gt[(idx, j.name)] for j in scene.joints if (idx, j.name) in gt}
+                rerun.log_frame_set(fs, poses[methods[0]], None, truth)
             for m, p in poses.items():
-                p.frame = n
+                if idx != n:
+                    p.source_frame = idx  # extra key: the data set's own frame number
                 writers[m].write(p)
                 results[m].append(p)
                 for j in p.joints:
@@ -124,8 +131,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
             w.close()
         tracker.close()
     summary.wall_s = time.perf_counter() - t0
-    if gt_path is not None and gt_path.is_file():
-        gt = read_gt(gt_path)
+    if gt is not None:
         for m, ps in results.items():
             errs = position_errors(ps, gt)
             allv = np.concatenate(list(errs.values())) if errs else np.zeros(0)
@@ -153,7 +159,7 @@ def dataset_sources(dataset: Path, cameras: list[str]) -> dict[str, FolderSource
 
 def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, methods: list[str],
                   detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
-                  progress: bool = True) -> tuple[TrackSummary, SceneSpec]:
+                  progress: bool = True, rerun_save: str | Path | None = None) -> tuple[TrackSummary, SceneSpec]:
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     rig = read_rig(rig_path)
@@ -164,8 +170,17 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
     if not cams:
         raise DataError(f"{rig_path}: none of the data set's cameras {scene.cameras} is in the rig ({rig.names})")
     sources = dataset_sources(dataset, cams)
-    summary = run_tracking(rig, scene, sources, scene.fps, out, methods, detector, fusion,
-                           gt_path=dataset / "gt.csv", progress=progress)
+    logger = None
+    if rerun_save is not None:
+        from tracker.rerun_log import RerunLogger
+
+        logger = RerunLogger(rig.subset(cams), scene, "save", str(rerun_save))
+    try:
+        summary = run_tracking(rig, scene, sources, scene.fps, out, methods, detector, fusion,
+                               gt_path=dataset / "gt.csv", progress=progress, rerun=logger)
+    finally:
+        if logger is not None:
+            logger.close()
     return summary, scene
 
 

@@ -1,0 +1,77 @@
+"""Rerun recordings, read back through Rerun's own reader (not by trusting the logger)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+BIN = Path(sys.executable).parent / "armtrack"
+
+
+def read_rrd(path):
+    """entity path -> list of record batches."""
+    out = {}
+    for ch in RrdReader(path).stream():
+        out.setdefault(ch.entity_path, []).append(ch.to_record_batch())
+    return out
+
+
+def points_by_frame(batches, column="Points3D:positions"):
+    rows = {}
+    for rb in batches:
+        if column not in rb.schema.names:
+            continue
+        frames = rb.column("frame").to_pylist()
+        for f, pts in zip(frames, rb.column(column).to_pylist()):
+            if pts:
+                rows[f] = np.array(pts[0])
+    return rows
+
+
+def test_offline_track_recording_matches_json_lines(nominal_dataset, tmp_path):
+    rrd = tmp_path / "track.rrd"
+    r = subprocess.run([str(BIN), "track", "--dataset", nominal_dataset, "--rig", nominal_dataset / "rig_true.yaml",
+                        "--out", tmp_path / "p.jsonl", "--quiet", "--rerun", "save", rrd],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    data = read_rrd(rrd)
+    for cam in ("cam0", "cam1", "cam2"):
+        assert f"/world/cameras/{cam}" in data and f"/world/cameras/{cam}/image" in data
+        assert f"/world/cameras/{cam}/image/tags" in data
+    lines = [json.loads(x) for x in (tmp_path / "p.jsonl").read_text().splitlines()]
+    for j in ("joint1", "joint2", "joint3"):
+        logged = points_by_frame(data[f"/world/joints/{j}"])
+        assert len(logged) == len(lines) == 60  # one logged frame set per JSON line
+        truth = points_by_frame(data[f"/world/truth/{j}"])
+        assert len(truth) == 60
+        for line in lines[::7]:
+            pos = next(x["position_m"] for x in line["joints"] if x["name"] == j)
+            assert np.allclose(logged[line["frame"]], pos, atol=1e-6)  # stored as float32
+            assert np.linalg.norm(truth[line["frame"]] - np.array(pos)) < 0.003
+    assert "/world/arm" in data and "/plots/joint1/x_m" in data
+
+
+@pytest.mark.slow
+def test_live_demo_recording_matches_its_poses_record(tmp_path):
+    rrd = tmp_path / "demo.rrd"
+    rec = tmp_path / "rec"
+    cfg = tmp_path / "sim.yaml"
+    src = (Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text()
+    cfg.write_text(src.replace("frames: 120 ", "frames: 12 "))
+    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "4", "--rerun", "save", rrd, "--record", rec],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"rerun {rrd}" in r.stdout
+    lines = [json.loads(x) for x in (rec / "poses.jsonl").read_text().splitlines()]
+    assert len(lines) > 60
+    data = read_rrd(rrd)
+    logged = points_by_frame(data["/world/joints/joint2"])
+    measured = {x["frame"]: x for x in lines if any(j["name"] == "joint2" for j in x["joints"])}
+    assert set(logged) == set(measured)
+    f = sorted(measured)[len(measured) // 2]
+    pos = next(j["position_m"] for j in measured[f]["joints"] if j["name"] == "joint2")
+    assert np.allclose(logged[f], pos, atol=1e-6)
