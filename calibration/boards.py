@@ -81,7 +81,11 @@ class Board:
         if not ok or corners is None or len(corners) <= self.n_corners:
             return None
         a, b = meta.shape
-        return (max(a, b), min(a, b)) if self.pattern[0] >= self.pattern[1] else (min(a, b), max(a, b))
+        larger = (max(a, b), min(a, b)) if self.pattern[0] >= self.pattern[1] else (min(a, b), max(a, b))
+        # the sector detector can take a thin white margin on a dark background for one more
+        # row of squares; the quad-based detector finding the larger grid too confirms it
+        found, _ = cv2.findChessboardCorners(gray, larger, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        return larger if found else None
 
     def charuco_image(self, px_per_square: int = 40) -> np.ndarray:
         """The printed ChArUco board (uint8) with a one-square white margin."""

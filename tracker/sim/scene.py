@@ -103,18 +103,20 @@ def arm_tag_transforms(sim: SimSettings, q: np.ndarray) -> list[np.ndarray]:
 def trajectory(sim: SimSettings) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
     """Joint angles for every frame and the holds.
 
-    Returns (q (n_frames, 4) rad, holds [(pose_index, first_frame, last_frame)]). The arm
+    Returns (q (n_frames, max(n_joints, 4)) rad, holds [(pose_index, first_frame, last_frame)]). The arm
     holds each of ``n_hold_poses`` poses for ``hold_frames`` and swings smoothly between
     them (cosine blend plus a gentle sinusoid, so no two frames are alike).
     """
     rng = np.random.default_rng(sim.seed)
     arm = sim.arm
-    lo = np.array(arm.joint_min_rad)
-    hi = np.array(arm.joint_max_rad)
+    n_q = max(len(sim.joints), 4)  # base yaw + one pitch per link (longer arms repeat the last limits)
+    lo = np.resize(np.array(arm.joint_min_rad), n_q)
+    hi = np.resize(np.array(arm.joint_max_rad), n_q)
+    lo[4:], hi[4:] = arm.joint_min_rad[-1], arm.joint_max_rad[-1]
     n_poses = max(sim.n_hold_poses, 1)
-    poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(n_poses, 4))
+    poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(n_poses, n_q))
     n = sim.frames
-    q = np.zeros((n, 4))
+    q = np.zeros((n, n_q))
     holds: list[tuple[int, int, int]] = []
     seg = sim.hold_frames + sim.move_frames
     for i in range(n):
@@ -128,7 +130,7 @@ def trajectory(sim: SimSettings) -> tuple[np.ndarray, list[tuple[int, int, int]]
             s = (j - sim.hold_frames + 1) / (sim.move_frames + 1)
             w = 0.5 - 0.5 * np.cos(np.pi * s)
             nxt = poses[(k + 1) % n_poses]
-            wiggle = 0.12 * np.sin(np.pi * s) * np.sin(2 * np.pi * s * np.array([1, 1.5, 2, 2.5]))
+            wiggle = 0.12 * np.sin(np.pi * s) * np.sin(2 * np.pi * s * (1 + 0.5 * np.arange(n_q)))
             q[i] = (1 - w) * poses[k] + w * nxt + wiggle * (hi - lo)
     return q, holds
 
