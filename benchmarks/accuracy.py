@@ -47,14 +47,17 @@ def detect(world: SimWorld, n: int, ds: DetectorSettings = DetectorSettings(), d
     return out
 
 
+MONO: list[int] = [0, 0]  # (mono estimates, all estimates) of the last errors() call
+
+
 def errors(world: SimWorld, sets: list[FrameSet], method: str, cams: list[str] | None = None,
            rig: CameraRig | None = None, settings: FusionSettings = FusionSettings()) -> tuple[np.ndarray, float, float]:
-    """(errors m, coverage fraction, fusion ms per frame set)."""
+    """(errors m, coverage fraction, fusion ms per frame set); MONO holds the mono share."""
     rig = rig or world.rig
     cams = cams or rig.names
     sub = rig.subset(cams)
     scene = world.scene_spec()
-    errs, n_meas = [], 0
+    errs, n_meas, n_mono = [], 0, 0
     t0 = time.perf_counter()
     for fs in sets:
         fs2 = FrameSet(fs.frame, fs.timestamp, {c: fs.detections[c] for c in cams})
@@ -62,18 +65,22 @@ def errors(world: SimWorld, sets: list[FrameSet], method: str, cams: list[str] |
         for e in fuse_frameset(fs2, sub, scene, method, settings):
             errs.append(np.linalg.norm(e.position_w - truth[e.tag_id]))
             n_meas += 1
+            n_mono += e.method == "mono"
     ms = (time.perf_counter() - t0) / max(len(sets), 1) * 1e3
+    MONO[:] = [n_mono, n_meas]
     return np.array(errs), n_meas / (len(sets) * len(scene.joints)), ms
 
 
 def row(label, e, cov, extra=()):
     s = error_stats_mm(e)
+    mono = f"{100 * MONO[0] / MONO[1]:.0f}%" if MONO[1] else "-"
     if not s.get("n"):
-        return [label, *extra, 0, "-", "-", "-", "-", f"{100 * cov:.0f}%"]
-    return [label, *extra, s["n"], s["median_mm"], s["p96_mm"], s["max_mm"], f"{s['pct_under_3mm']:.1f}%", f"{100 * cov:.0f}%"]
+        return [label, *extra, 0, "-", "-", "-", "-", f"{100 * cov:.0f}%", mono]
+    return [label, *extra, s["n"], s["median_mm"], s["p96_mm"], s["max_mm"], f"{s['pct_under_3mm']:.1f}%",
+            f"{100 * cov:.0f}%", mono]
 
 
-HDR = ["median mm", "p96 mm", "max mm", "< 3 mm", "coverage"]
+HDR = ["median mm", "p96 mm", "max mm", "< 3 mm", "coverage", "mono"]
 
 
 def cameras_at(distance_m: float, n: int = 3) -> list[SimCameraSpec]:
@@ -129,10 +136,15 @@ def main() -> None:
     R_bad = rotvec_to_matrix([0, np.radians(0.5), 0]) @ bad.R
     rig_bad = CameraRig({**world.rig.cameras, "cam2": Camera("cam2", bad.intrinsics, R_bad, bad.t)})
     rows = []
-    for m in ("pairwise_centroid", "nview"):
-        e, cov, _ = errors(world, sets, m, rig=rig_bad, settings=FusionSettings(gate_px=3.0))
-        rows.append(row(m, e, cov))
-    sections.append("### One camera miscalibrated by 0.5 degrees (three cameras)\n\n" + md_table(["method", "n", *HDR], rows) + "\n")
+    for label, r, gate in [("true rig", world.rig, 3.0), ("true rig", world.rig, 1.0),
+                           ("cam2 off by 0.5 deg", rig_bad, 3.0), ("cam2 off by 0.5 deg", rig_bad, 1.0)]:
+        for m in ("pairwise_centroid", "nview"):
+            e, cov, _ = errors(world, sets, m, rig=r, settings=FusionSettings(gate_px=gate))
+            rows.append(row(m, e, cov, (label, f"{gate:g}")))
+    sections.append("### One camera miscalibrated by 0.5 degrees (three cameras), and the gate\n\n"
+                    "The gate (gate_px) is the largest reprojection residual a view may have and stay in the fit. "
+                    "pairwise_centroid has no gate (the rows differ only for nview).\n\n" +
+                    md_table(["method", "rig", "gate px", "n", *HDR], rows) + "\n")
 
     # --- 4. distance
     dist_rows, plot = [], {"pairwise_centroid": [], "nview": []}
@@ -145,7 +157,10 @@ def main() -> None:
             dist_rows.append(row(m, e, cov, (f"{d:.1f}",)))
             st = error_stats_mm(e)
             plot[m].append((d, st.get("median_mm", np.nan), st.get("p96_mm", np.nan)))
-    sections.append("### Accuracy against camera distance (three cameras)\n\n" +
+    sections.append("### Accuracy against camera distance (three cameras)\n\n"
+                    "Beyond about 2 m the 0.06 m tags (under ~25 px) are missed by some cameras; joints seen by one "
+                    "camera fall back to mono (depth from tag size, the 'mono' column), which dominates the tail. "
+                    "Larger tags or more cameras are needed there.\n\n" +
                     md_table(["method", "distance m", "n", *HDR], dist_rows) + "\n\n![accuracy vs distance](accuracy_vs_distance.png)\n")
     try:
         import matplotlib
@@ -188,8 +203,16 @@ def main() -> None:
         for m in ("pairwise_centroid", "nview"):
             e, cov, _ = errors(w, s, m)
             rows.append(row(m, e, cov, (f"{noise:g}", f"{blur:g}")))
+    w = SimWorld(default_sim_settings(frames=n, seed=4, noise_sigma_dn=2.0, blur_sigma_px=2.0))
+    s = detect(w, n, DetectorSettings(decode_sharpening=1.0), desc="blur 2 sharpened")
+    for m in ("pairwise_centroid", "nview"):
+        e, cov, _ = errors(w, s, m)
+        rows.append(row(m + " (decode_sharpening 1.0)", e, cov, ("2", "2")))
     sections.append("### Image noise and blur (three cameras, ~1.7 m)\n\n" +
-                    md_table(["method", "noise DN", "blur px", "n", *HDR], rows) + "\n")
+                    md_table(["method", "noise DN", "blur px", "n", *HDR], rows) +
+                    "\n\nWith a 2 px blur the 0.06 m joint tags (about 4 px per bit cell) are no longer decoded at the "
+                    "default decode_sharpening 0.25 (coverage 0%); decode_sharpening 1.0 recovers them. For soft "
+                    "optics raise detector.decode_sharpening.\n")
 
     # --- 7. end to end: calibrate from the simulated boards and world tags, then track
     from calibration.dataset import calibrate_dataset

@@ -65,7 +65,16 @@ def cmd_track(a: argparse.Namespace) -> int:
             if a.rerun[0] != "save" or len(a.rerun) != 2:
                 raise ConfigError("--rerun: offline tracking supports `--rerun save FILE.rrd`")
             rrd = a.rerun[1]
-        summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet, rerun_save=rrd)
+        subsets = None
+        if a.camera_pairs:
+            from itertools import combinations
+
+            from tracker.scene import read_scene
+
+            cams = read_scene(Path(a.dataset) / "scene.json").cameras
+            subsets = [list(c) for c in combinations(cams, 2)]
+        summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet, rerun_save=rrd,
+                                       subsets=subsets)
         if rrd:
             print(f"Rerun recording: {rrd} (open it with: rerun {rrd})")
     elif a.config:
@@ -106,12 +115,38 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--method", type=_methods, default=None,
                    help="nview | pairwise_centroid, or both comma-separated (one file each); default nview")
     t.add_argument("--rerun", nargs=2, metavar=("save", "FILE"), help="log to a Rerun recording: --rerun save FILE.rrd")
+    t.add_argument("--camera-pairs", action="store_true",
+                   help="also fuse every camera pair (binocular), one more file per method and pair")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_track)
+
+    r = sub.add_parser("report", help="accuracy report of poses against truth: HTML, Markdown and JSON")
+    r.add_argument("--poses", action="append", required=True, metavar="[LABEL=]FILE",
+                   help="poses JSON Lines (repeat to compare runs: methods, camera subsets)")
+    r.add_argument("--gt", help="per-frame ground truth gt.csv")
+    r.add_argument("--truth-points", help="fixed truth points YAML (named poses held over frames or times)")
+    r.add_argument("--rig", help="rig YAML, for the calibration summary and error against distance")
+    r.add_argument("--out", required=True, help="output folder")
+    r.set_defaults(func=cmd_report)
 
     for register in _extra_commands():
         register(sub)
     return p
+
+
+def cmd_report(a: argparse.Namespace) -> int:
+    from tracker.report import build_report
+
+    files = {}
+    for item in a.poses:
+        label, _, path = item.rpartition("=") if "=" in item else ("", "", item)
+        p = Path(path)
+        files[label or p.stem] = p
+    out = build_report(files, a.out, Path(a.gt) if a.gt else None, Path(a.truth_points) if a.truth_points else None,
+                       Path(a.rig) if a.rig else None)
+    for k, p in out.items():
+        print(f"{k}: {p}")
+    return 0
 
 
 def _extra_commands():

@@ -5,6 +5,7 @@ One bad frame never stops the run: it is logged and that camera is left out of t
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -16,8 +17,9 @@ from tqdm import tqdm
 from tracker.accuracy import error_stats_mm, position_errors, read_gt
 from tracker.config import ArmtrackConfig, DetectorConfig, FusionConfig
 from tracker.errors import DataError
-from tracker.pipeline import Tracker
-from tracker.poses import PosesFrame, PosesWriter
+from tracker.datatypes import FrameSet
+from tracker.pipeline import Tracker, fuse_frameset
+from tracker.poses import PosesFrame, PosesWriter, poses_frame
 from tracker.rig import CameraRig, read_rig
 from tracker.scene import SceneSpec, read_scene
 from tracker.sources import VIDEO_SUFFIXES, FolderSource, VideoSource, open_file_source
@@ -70,14 +72,23 @@ def check_image_size(camera: str, img: np.ndarray, rig: CameraRig, where: str) -
 def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
                  out: str | Path, methods: list[str], detector: DetectorConfig = DetectorConfig(),
                  fusion: FusionConfig = FusionConfig(), gt_path: Path | None = None,
-                 progress: bool = True, max_frames: int | None = None, rerun=None) -> TrackSummary:
+                 progress: bool = True, max_frames: int | None = None, rerun=None,
+                 subsets: list[list[str]] | None = None) -> TrackSummary:
     """rerun: an optional RerunLogger; every frame set is logged with it (first method), with
-    the ground truth beside it when gt_path is given."""
+    the ground truth beside it when gt_path is given. subsets: camera subsets to fuse as
+    well (each method, each subset, one more file: `<out>.<method>.<cam+cam>.jsonl`), so a
+    binocular/trinocular comparison costs one detection pass."""
     missing = [c for c in sources if c not in rig.cameras]
     if missing:
         raise DataError(f"cameras {missing} have frames but are not in the rig (rig has {rig.names})")
     tracker = Tracker(rig.subset(list(sources)), scene, detector, fusion, methods)
     paths = output_paths(out, methods)
+    extra: dict[str, tuple[str, list[str]]] = {}
+    for sub in subsets or []:
+        for m in methods:
+            key = f"{m}.{'+'.join(sub)}"
+            extra[key] = (m, sub)
+            paths[key] = Path(out).with_name(f"{Path(out).stem}.{key}{Path(out).suffix or '.jsonl'}")
     for p in paths.values():
         p.unlink(missing_ok=True)
     writers = {m: PosesWriter(p) for m, p in paths.items()}
@@ -87,10 +98,10 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
         raise DataError("no frames found in any camera source")
     if max_frames is not None:
         indices = indices[:max_frames]
-    summary = TrackSummary(outputs=paths, coverage={m: {} for m in methods})
+    summary = TrackSummary(outputs=paths, coverage={m: {} for m in paths})
+    results: dict[str, list[PosesFrame]] = {m: [] for m in paths}
     gt = read_gt(gt_path) if gt_path is not None and gt_path.is_file() else None
     checked: set[str] = set()
-    results: dict[str, list[PosesFrame]] = {m: [] for m in methods}
     t0 = time.perf_counter()
     bar = tqdm(indices, desc="tracking", unit="frame set", disable=not progress)
     try:
@@ -114,6 +125,11 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
             if all(v is None for v in images.values()) and videos_open_ended:
                 break
             fs, poses = tracker.process(n, idx / fps, images)
+            for key, (m, sub) in extra.items():
+                sub_fs = FrameSet(fs.frame, fs.timestamp, {c: d for c, d in fs.detections.items() if c in sub},
+                                  tuple(c for c in fs.missing if c in sub))
+                est = fuse_frameset(sub_fs, rig.subset(sub), scene, m, tracker.fusion)
+                poses[key] = poses_frame(fs.frame, fs.timestamp, est, sub_fs.missing)
             if rerun is not None:
                 truth = None if gt is None else {j.name: gt[(idx, j.name)] for j in scene.joints if (idx, j.name) in gt}
                 rerun.log_frame_set(fs, poses[methods[0]], None, truth)
@@ -136,6 +152,14 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
             errs = position_errors(ps, gt)
             allv = np.concatenate(list(errs.values())) if errs else np.zeros(0)
             summary.errors[m] = error_stats_mm(allv)
+    for m, p in paths.items():
+        Path(str(p) + ".summary.json").write_text(json.dumps({
+            "frame_sets": summary.frame_sets, "wall_s": summary.wall_s, "frame_sets_per_s": summary.fps,
+            "coverage_frame_sets": summary.coverage[m], "skipped_images": summary.skipped_images}) + "\n")
+    never = [f"{j.name} (tag {j.tag_id})" for j in scene.joints if not any(c.get(j.name) for c in summary.coverage.values())]
+    if never and summary.frame_sets:
+        log.warning("joints %s were never measured in any frame set: check the tag ids, sizes and family in the scene",
+                    ", ".join(never))
     return summary
 
 
@@ -159,7 +183,8 @@ def dataset_sources(dataset: Path, cameras: list[str]) -> dict[str, FolderSource
 
 def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, methods: list[str],
                   detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
-                  progress: bool = True, rerun_save: str | Path | None = None) -> tuple[TrackSummary, SceneSpec]:
+                  progress: bool = True, rerun_save: str | Path | None = None,
+                  subsets: list[list[str]] | None = None) -> tuple[TrackSummary, SceneSpec]:
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     rig = read_rig(rig_path)
@@ -177,7 +202,7 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
         logger = RerunLogger(rig.subset(cams), scene, "save", str(rerun_save))
     try:
         summary = run_tracking(rig, scene, sources, scene.fps, out, methods, detector, fusion,
-                               gt_path=dataset / "gt.csv", progress=progress, rerun=logger)
+                               gt_path=dataset / "gt.csv", progress=progress, rerun=logger, subsets=subsets)
     finally:
         if logger is not None:
             logger.close()

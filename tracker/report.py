@@ -1,0 +1,412 @@
+"""Offline accuracy reports: poses against truth, the way the paper's Table 1 does, and more.
+
+Computation (pure, over PosesFrame lists and truth dicts) is separate from rendering (HTML
+with embedded figures, Markdown with PNG files, JSON for machines)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from tracker.accuracy import error_stats_mm, read_gt
+from tracker.errors import DataError
+from tracker.poses import PosesFrame, read_poses
+from tracker.rig import CameraRig
+
+
+# ---------------------------------------------------------------------------- truth
+@dataclass(frozen=True)
+class TruthPose:
+    """A fixed truth point: the arm holds `name` over frames [first, last] (inclusive) or
+    over capture times [t0, t1] seconds; joints: joint name -> (3,) metres."""
+
+    name: str
+    joints: dict[str, np.ndarray]
+    frames: tuple[int, int] | None = None
+    time_s: tuple[float, float] | None = None
+
+    def contains(self, p: PosesFrame) -> bool:
+        if self.frames is not None:
+            return self.frames[0] <= _frame_of(p) <= self.frames[1]
+        return self.time_s[0] <= p.timestamp <= self.time_s[1]
+
+
+def _frame_of(p: PosesFrame) -> int:
+    f = getattr(p, "source_frame", None)
+    return p.frame if f is None else f
+
+
+def read_truth_points(path: str | Path, known_joints: set[str] | None = None) -> list[TruthPose]:
+    """YAML: {units: m | mm, poses: [{name, frames: [a, b] | time_s: [t0, t1], joints: {j: [x, y, z]}}]}."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: truth file not found")
+    try:
+        d = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DataError(f"{path}: invalid YAML ({exc})") from None
+    if not isinstance(d, dict) or not isinstance(d.get("poses"), list) or not d["poses"]:
+        raise DataError(f"{path}: expected 'poses:' with a list of named poses")
+    units = d.get("units", "m")
+    if units not in ("m", "mm"):
+        raise DataError(f"{path}: units: expected 'm' or 'mm', got {units!r}")
+    scale = 0.001 if units == "mm" else 1.0
+    out = []
+    for i, p in enumerate(d["poses"]):
+        where = f"{path}: poses[{i}]"
+        if not isinstance(p, dict) or "joints" not in p or ("frames" not in p and "time_s" not in p):
+            raise DataError(f"{where}: expected name, frames: [first, last] (or time_s: [t0, t1]) and joints")
+        joints = {}
+        for j, xyz in p["joints"].items():
+            if known_joints is not None and j not in known_joints:
+                raise DataError(f"{where}: joint {j!r} is not in the poses (they have {sorted(known_joints)})")
+            a = np.array(xyz, dtype=np.float64).reshape(-1)
+            if a.shape != (3,):
+                raise DataError(f"{where}.joints.{j}: expected [x, y, z], got {xyz}")
+            joints[j] = a * scale
+        fr = tuple(int(v) for v in p["frames"]) if "frames" in p else None
+        ts = tuple(float(v) for v in p["time_s"]) if "time_s" in p else None
+        out.append(TruthPose(str(p.get("name", f"pose{i + 1}")), joints, fr, ts))
+    return out
+
+
+def holds_from_gt(gt: dict[tuple[int, str], np.ndarray], min_frames: int = 5) -> list[TruthPose]:
+    """Static segments of a per-frame truth (every joint unchanged) as truth poses."""
+    frames = sorted({f for f, _ in gt})
+    joints = sorted({j for _, j in gt})
+    segs, start = [], frames[0] if frames else None
+    for a, b in zip(frames, frames[1:] + [None]):
+        same = b is not None and b == a + 1 and all(
+            (a, j) in gt and (b, j) in gt and np.allclose(gt[(a, j)], gt[(b, j)], atol=1e-9) for j in joints)
+        if not same:
+            if a - start + 1 >= min_frames:
+                segs.append((start, a))
+            start = b
+    return [TruthPose(f"pose{k + 1}", {j: gt[(s, j)] for j in joints if (s, j) in gt}, (s, e)) for k, (s, e) in enumerate(segs)]
+
+
+# ---------------------------------------------------------------------------- computation
+@dataclass
+class RunAnalysis:
+    label: str
+    errors_m: dict[str, np.ndarray]  # joint -> errors
+    axis_errors_m: dict[str, np.ndarray]  # joint -> (n, 3) signed errors
+    times_s: dict[str, np.ndarray]
+    views: list[int]
+    coverage: dict[str, int]
+    frame_sets: int
+    stats: dict[str, dict] = field(default_factory=dict)  # joint or "all" -> stats (mm)
+    table: list[dict] = field(default_factory=list)  # per truth pose and joint
+    jitter_mm: list[dict] = field(default_factory=list)
+    positions: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def analyse(label: str, poses: list[PosesFrame], gt: dict | None, truth_poses: list[TruthPose]) -> RunAnalysis:
+    if not poses:
+        raise DataError(f"{label}: the poses file is empty")
+    errs: dict[str, list] = {}
+    axis: dict[str, list] = {}
+    times: dict[str, list] = {}
+    pos: dict[str, list] = {}
+    views, coverage = [], {}
+    overlap = False
+    for p in poses:
+        f = _frame_of(p)
+        for j in p.joints:
+            coverage[j.name] = coverage.get(j.name, 0) + 1
+            views.append(len(j.views))
+            x = np.array(j.position_m)
+            pos.setdefault(j.name, []).append(x)
+            t = gt.get((f, j.name)) if gt is not None else None
+            if t is None and truth_poses:
+                tp = next((tp for tp in truth_poses if tp.contains(p) and j.name in tp.joints), None)
+                t = None if tp is None else tp.joints[j.name]
+            if t is not None:
+                overlap = True
+                errs.setdefault(j.name, []).append(float(np.linalg.norm(x - t)))
+                axis.setdefault(j.name, []).append(x - t)
+                times.setdefault(j.name, []).append(p.timestamp)
+    if not overlap:
+        raise DataError(f"{label}: no frame of the poses has a truth value (frames {_frame_of(poses[0])}.."
+                        f"{_frame_of(poses[-1])}): check that poses and truth come from the same session")
+    a = RunAnalysis(label, {k: np.array(v) for k, v in errs.items()}, {k: np.array(v) for k, v in axis.items()},
+                    {k: np.array(v) for k, v in times.items()}, views, coverage, len(poses),
+                    positions={k: np.array(v) for k, v in pos.items()})
+    for j, e in a.errors_m.items():
+        a.stats[j] = error_stats_mm(e)
+    a.stats["all"] = error_stats_mm(np.concatenate(list(a.errors_m.values())))
+    for tp in truth_poses:
+        inside = [p for p in poses if tp.contains(p)]
+        for j, true in tp.joints.items():
+            xs = np.array([jj.position_m for p in inside for jj in p.joints if jj.name == j])
+            if len(xs) == 0:
+                a.table.append({"pose": tp.name, "joint": j, "true_mm": (true * 1000).tolist(), "measured_mm": None,
+                                "n": 0})
+                continue
+            m = xs.mean(axis=0)
+            rel = np.where(np.abs(true) > 1e-6, (m - true) / np.where(np.abs(true) > 1e-6, np.abs(true), 1) * 100, np.nan)
+            a.table.append({
+                "pose": tp.name, "joint": j, "n": int(len(xs)),
+                "true_mm": (true * 1000).round(2).tolist(), "measured_mm": (m * 1000).round(2).tolist(),
+                "error_mm": ((m - true) * 1000).round(3).tolist(), "distance_error_mm": float(np.linalg.norm(m - true) * 1000),
+                "relative_error_pct": [None if np.isnan(v) else round(float(v), 3) for v in rel],
+            })
+            if len(xs) >= 2:
+                a.jitter_mm.append({"pose": tp.name, "joint": j, "n": int(len(xs)),
+                                    "std_xyz_mm": (xs.std(axis=0, ddof=1) * 1000).round(4).tolist(),
+                                    "std_3d_mm": float(np.sqrt((xs.var(axis=0, ddof=1)).sum()) * 1000)})
+    return a
+
+
+# ---------------------------------------------------------------------------- figures
+def _fig_png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def figures(runs: list[RunAnalysis], gt: dict | None, rig: CameraRig | None) -> dict[str, bytes]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = {}
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for r in runs:
+        e = np.sort(np.concatenate(list(r.errors_m.values()))) * 1000
+        ax.plot(e, np.arange(1, len(e) + 1) / len(e) * 100, label=r.label)
+    ax.axvline(3.0, color="grey", ls=":", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("error (mm)")
+    ax.set_ylabel("% of measurements below")
+    ax.set_title("error CDF")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out["error_cdf"] = _fig_png(fig)
+
+    r0 = runs[0]
+    fig, axes = plt.subplots(3, 1, figsize=(6, 5), sharex=True)
+    for j in r0.axis_errors_m:
+        for k, name in enumerate("xyz"):
+            axes[k].plot(r0.times_s[j], r0.axis_errors_m[j][:, k] * 1000, ".", ms=2, label=j)
+            axes[k].set_ylabel(f"{name} error (mm)")
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title(f"per-axis error over time ({r0.label})")
+    fig.tight_layout()
+    out["axis_error_time"] = _fig_png(fig)
+
+    if rig is not None:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        centres = np.array([c.center_w for c in rig])
+        for r in runs:
+            d_all, e_all = [], []
+            for j, e in r.errors_m.items():
+                P = r.positions[j][: len(e)]
+                d_all.append(np.linalg.norm(P[:, None, :] - centres[None], axis=2).mean(axis=1))
+                e_all.append(e * 1000)
+            ax.plot(np.concatenate(d_all), np.concatenate(e_all), ".", ms=3, label=r.label)
+        ax.set_xlabel("mean distance from the cameras (m)")
+        ax.set_ylabel("error (mm)")
+        ax.set_title("error against distance")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        out["error_distance"] = _fig_png(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 3))
+    for k, r in enumerate(runs):
+        c = np.bincount(r.views, minlength=7)[1:]
+        ax.bar(np.arange(1, 7) + (k - len(runs) / 2) * 0.8 / len(runs), c, width=0.8 / len(runs), label=r.label)
+    ax.set_xlabel("views used per joint estimate")
+    ax.set_ylabel("count")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out["views_hist"] = _fig_png(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    for j, P in r0.positions.items():
+        ax.plot(P[:, 0] * 1000, P[:, 1] * 1000, "-", lw=1, label=f"{j} measured")
+    if gt:
+        joints = sorted({j for _, j in gt})
+        for j in joints:
+            T = np.array([v for (f, jj), v in sorted(gt.items()) if jj == j])
+            ax.plot(T[:, 0] * 1000, T[:, 1] * 1000, "k:", lw=0.8)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"top view: trajectories ({r0.label}) and truth (dotted)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out["top_view"] = _fig_png(fig)
+    return out
+
+
+# ---------------------------------------------------------------------------- documents
+STAT_KEYS = ["n", "median_mm", "mean_mm", "p90_mm", "p96_mm", "p99_mm", "max_mm", "pct_under_1mm", "pct_under_3mm", "pct_under_10mm"]
+STAT_HEAD = ["n", "median (mm)", "mean (mm)", "p90 (mm)", "p96 (mm)", "p99 (mm)", "max (mm)", "% < 1 mm", "% < 3 mm", "% < 10 mm"]
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    if isinstance(v, list):
+        return "(" + ", ".join(_fmt(x) for x in v) + ")"
+    return str(v)
+
+
+def report_content(runs: list[RunAnalysis], rig: CameraRig | None, meta: dict) -> dict:
+    return {
+        "runs": [{"label": r.label, "frame_sets": r.frame_sets, "coverage_frame_sets": r.coverage,
+                  "coverage_pct": {j: 100.0 * n / r.frame_sets for j, n in r.coverage.items()},
+                  "stats_mm": r.stats, "truth_table": r.table, "jitter": r.jitter_mm,
+                  "views_histogram": {str(k): int(v) for k, v in enumerate(np.bincount(r.views)) if v}} for r in runs],
+        "rig": None if rig is None else [{"camera": c.name, "reprojection_error_px": c.reprojection_error_px,
+                                          "distance_from_origin_m": float(np.linalg.norm(c.center_w))} for c in rig],
+        "meta": meta,
+    }
+
+
+def _tables_md(content: dict) -> list[str]:
+    out = []
+    out.append("## Error statistics (per joint and overall)\n")
+    out.append("| run | joint | " + " | ".join(STAT_HEAD) + " |")
+    out.append("|" + "---|" * (len(STAT_HEAD) + 2))
+    for r in content["runs"]:
+        for j, s in r["stats_mm"].items():
+            out.append(f"| {r['label']} | {j} | " + " | ".join(_fmt(s.get(k)) for k in STAT_KEYS) + " |")
+    if any(r["truth_table"] for r in content["runs"]):
+        out.append("\n## Truth points (the paper's Table 1 form; positions in mm, relative error per axis in %)\n")
+        out.append("| pose | joint | true (mm) | " + " | ".join(f"{r['label']} measured (mm) | {r['label']} rel. error (%)"
+                                                         for r in content["runs"]) + " |")
+        out.append("|" + "---|" * (3 + 2 * len(content["runs"])) )
+        keys = [(t["pose"], t["joint"]) for t in content["runs"][0]["truth_table"]]
+        for pose, joint in keys:
+            cells = []
+            true = None
+            for r in content["runs"]:
+                t = next((t for t in r["truth_table"] if t["pose"] == pose and t["joint"] == joint), None)
+                true = t["true_mm"] if t else true
+                cells += [_fmt(t.get("measured_mm")) if t else "-", _fmt(t.get("relative_error_pct")) if t else "-"]
+            out.append(f"| {pose} | {joint} | {_fmt(true)} | " + " | ".join(cells) + " |")
+    if any(r["jitter"] for r in content["runs"]):
+        out.append("\n## Jitter during static holds (standard deviation, mm)\n")
+        out.append("| run | pose | joint | n | std x | std y | std z | std 3D |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for r in content["runs"]:
+            for jt in r["jitter"]:
+                sx, sy, sz = jt["std_xyz_mm"]
+                out.append(f"| {r['label']} | {jt['pose']} | {jt['joint']} | {jt['n']} | {sx:.4f} | {sy:.4f} | {sz:.4f} | {jt['std_3d_mm']:.4f} |")
+    out.append("\n## Coverage (frame sets in which each joint was measured)\n")
+    out.append("| run | frame sets | " + " | ".join(sorted({j for r in content["runs"] for j in r["coverage_pct"]})) + " |")
+    joints = sorted({j for r in content["runs"] for j in r["coverage_pct"]})
+    out.append("|" + "---|" * (2 + len(joints)))
+    for r in content["runs"]:
+        out.append(f"| {r['label']} | {r['frame_sets']} | " + " | ".join(f"{r['coverage_pct'].get(j, 0):.1f}%" for j in joints) + " |")
+    if content["rig"]:
+        out.append("\n## Rig calibration\n")
+        out.append("| camera | reprojection error (px) | distance from origin (m) |")
+        out.append("|---|---|---|")
+        for c in content["rig"]:
+            out.append(f"| {c['camera']} | {_fmt(c['reprojection_error_px'])} | {c['distance_from_origin_m']:.3f} |")
+    m = content["meta"]
+    if m.get("throughput"):
+        out.append("\n## Run\n")
+        for label, t in m["throughput"].items():
+            out.append(f"- {label}: {t.get('frame_sets')} frame sets in {t.get('wall_s', 0):.1f} s "
+                       f"({t.get('frame_sets_per_s', 0):.1f} frame sets/s)")
+    return out
+
+
+def md_to_html_tables(lines: list[str]) -> str:
+    """The Markdown tables and headings above, as HTML (no Markdown library needed)."""
+    out, in_table = [], False
+    for line in lines:
+        for sub in line.split("\n"):
+            s = sub.strip()
+            if s.startswith("|") and s.endswith("|"):
+                cells = [c.strip() for c in s.strip("|").split("|")]
+                if all(set(c) <= set("-") for c in cells):
+                    continue
+                if not in_table:
+                    out.append("<table>")
+                    in_table = True
+                    out.append("<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cells) + "</tr>")
+                else:
+                    out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+                continue
+            if in_table:
+                out.append("</table>")
+                in_table = False
+            if s.startswith("## "):
+                out.append(f"<h2>{html.escape(s[3:])}</h2>")
+            elif s.startswith("- "):
+                out.append(f"<p>{html.escape(s[2:])}</p>")
+            elif s:
+                out.append(f"<p>{html.escape(s)}</p>")
+    if in_table:
+        out.append("</table>")
+    return "\n".join(out)
+
+
+def write_report(out_dir: str | Path, runs: list[RunAnalysis], gt: dict | None, rig: CameraRig | None,
+                 meta: dict) -> dict[str, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    content = report_content(runs, rig, meta)
+    figs = figures(runs, gt, rig)
+    (out / "report.json").write_text(json.dumps(content, indent=2, default=float) + "\n")
+    lines = ["# ArmTrack accuracy report", "", f"Runs: {', '.join(r.label for r in runs)}. Truth: {meta.get('truth')}.", ""]
+    lines += _tables_md(content)
+    lines.append("\n## Figures\n")
+    for name, png in figs.items():
+        (out / f"{name}.png").write_bytes(png)
+        lines.append(f"![{name}]({name}.png)\n")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    body = md_to_html_tables(lines[:4] + _tables_md(content))
+    imgs = "\n".join(f'<figure><img alt="{n}" src="data:image/png;base64,{base64.b64encode(p).decode()}"/>'
+                     f"<figcaption>{n.replace('_', ' ')}</figcaption></figure>" for n, p in figs.items())
+    (out / "report.html").write_text(
+        "<!doctype html><html><head><meta charset='utf-8'><title>ArmTrack accuracy report</title><style>"
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+        "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}"
+        "th{background:#eee}figure{display:inline-block;margin:0.5em}img{max-width:520px}</style></head><body>"
+        f"<h1>ArmTrack accuracy report</h1>{body}<h2>Figures</h2>{imgs}</body></html>\n")
+    return {"html": out / "report.html", "md": out / "report.md", "json": out / "report.json"}
+
+
+def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Path | None = None,
+                 truth_points_path: Path | None = None, rig_path: Path | None = None) -> dict[str, Path]:
+    if gt_path is None and truth_points_path is None:
+        raise DataError("report: give a truth source, --gt gt.csv or --truth-points truth.yaml")
+    runs_poses = {label: list(read_poses(p)) for label, p in poses_files.items()}
+    for label, ps in runs_poses.items():
+        if not ps:
+            raise DataError(f"{poses_files[label]}: the poses file is empty (no frame set)")
+    known = {j.name for ps in runs_poses.values() for p in ps for j in p.joints}
+    gt = read_gt(gt_path) if gt_path is not None else None
+    truth = read_truth_points(truth_points_path, known) if truth_points_path is not None else (holds_from_gt(gt) if gt else [])
+    runs = [analyse(label, ps, gt, truth) for label, ps in runs_poses.items()]
+    rig = None
+    if rig_path is not None:
+        from tracker.rig import read_rig
+
+        rig = read_rig(rig_path)
+    meta = {"truth": str(truth_points_path or gt_path), "throughput": {}}
+    for label, p in poses_files.items():
+        s = Path(str(p) + ".summary.json")
+        if s.is_file():
+            meta["throughput"][label] = json.loads(s.read_text())
+    return write_report(out_dir, runs, gt, rig, meta)
