@@ -60,7 +60,8 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
         from tracker.rerun_log import RerunLogger
 
         tmp = tempfile.TemporaryDirectory()
-        logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"))
+        logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),
+                             camera_every=2)  # as `serve --rerun` does
         logger.attach(pipeline)
     app = create_app(ServerConfig(), pipeline)
     port = free_port()

@@ -122,8 +122,9 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
         rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
         pipeline.add_sink(rec)
     if rerun_mode != "off":
+        # live: the per-camera 2D overlays at every 2nd frame set keep Rerun's cost down
         rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                                world_truth=world)
+                                world_truth=world, camera_every=2)
         rr_logger.attach(pipeline)
     app = create_app(settings, pipeline)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,

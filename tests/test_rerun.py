@@ -52,7 +52,7 @@ def test_offline_track_recording_matches_json_lines(nominal_dataset, tmp_path):
             pos = next(x["position_m"] for x in line["joints"] if x["name"] == j)
             assert np.allclose(logged[line["frame"]], pos, atol=1e-6)  # stored as float32
             assert np.linalg.norm(truth[line["frame"]] - np.array(pos)) < 0.003
-    assert "/world/arm" in data and "/plots/joint1/x_m" in data
+    assert "/world/arm" in data and "/plots/joint1/position_m" in data and "/plots/joint1/quality" in data
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ Entity tree (mirrors the rig):
     world/arm                                    line strip through the joints, config order
     world/trajectories/<joint>                   the last `trajectory_s` seconds
     world/truth/<joint>                          ground truth, when known (simulator)
-    plots/<joint>/{x_m,y_m,z_m,views,reprojection_error_px}
+    plots/<joint>/position_m (x, y, z), plots/<joint>/quality (views, reprojection RMS px)
 Timelines: "frame" (frame-set sequence) and "capture_time" (seconds).
 """
 
@@ -58,7 +58,8 @@ class RerunLogger:
     """Log to one Rerun recording stream (never the global one)."""
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
-                 world_truth=None, trajectory_s: float = 5.0, images: bool = False, image_scale: float = 0.5):
+                 world_truth=None, trajectory_s: float = 5.0, images: bool = False, image_scale: float = 0.5,
+                 camera_every: int = 1):
         if mode not in MODES:
             raise ValueError(f"--rerun: expected one of {MODES}, got {mode!r}")
         self.rig = rig
@@ -67,6 +68,7 @@ class RerunLogger:
         self.trajectory_s = trajectory_s
         self.images = images
         self.image_scale = image_scale
+        self.camera_every = max(int(camera_every), 1)  # per-camera 2D overlays on every n-th frame set
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
         if mode == "save":
@@ -92,6 +94,9 @@ class RerunLogger:
     def log_static(self) -> None:
         rec = self.rec
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        for j in self.scene.joints:
+            rec.log(f"plots/{j.name}/position_m", rr.SeriesLines(names=["x (m)", "y (m)", "z (m)"]), static=True)
+            rec.log(f"plots/{j.name}/quality", rr.SeriesLines(names=["views", "reprojection RMS (px)"]), static=True)
         rec.log("world/axes", rr.Arrows3D(vectors=np.eye(3) * 0.1, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)],
                                           labels=["x", "y", "z"]), static=True)
         for t in self.scene.world_tags:
@@ -131,11 +136,8 @@ class RerunLogger:
             if len(traj) >= 2:
                 rec.log(f"world/trajectories/{j.name}", rr.LineStrips3D([np.array([x for _, x in traj])],
                                                                         colors=[METHOD_COLOURS.get(j.method)]))
-            rec.log(f"plots/{j.name}/x_m", rr.Scalars(p[0]))
-            rec.log(f"plots/{j.name}/y_m", rr.Scalars(p[1]))
-            rec.log(f"plots/{j.name}/z_m", rr.Scalars(p[2]))
-            rec.log(f"plots/{j.name}/views", rr.Scalars(len(j.views)))
-            rec.log(f"plots/{j.name}/reprojection_error_px", rr.Scalars(j.reprojection_error_px))
+            rec.log(f"plots/{j.name}/position_m", rr.Scalars(p))  # three series: x, y, z
+            rec.log(f"plots/{j.name}/quality", rr.Scalars([len(j.views), j.reprojection_error_px]))  # views, RMS px
         for j in self.scene.joints:
             if j.name not in positions:
                 rec.log(f"world/joints/{j.name}", rr.Clear(recursive=True))  # not seen: show nothing, not a stale point
@@ -145,7 +147,7 @@ class RerunLogger:
         if truth:
             for name, p in truth.items():
                 rec.log(f"world/truth/{name}", rr.Points3D([p], radii=0.004, colors=[TRUTH_COLOUR]))
-        if fs is not None:
+        if fs is not None and self.logged % self.camera_every == 0:
             self._log_cameras(fs, positions, images or {})
         self.logged += 1
 

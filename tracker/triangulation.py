@@ -294,8 +294,8 @@ def fit_tag_square(
         cost_new, w_new = cost_and_weights(r_new)
         if cost_new <= cost:
             R, t, r, J, wts = R_new, t_new, r_new, J_new, w_new
-            # 1e-10 rad / 1e-10 m: far below anything a camera can resolve
-            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-10
+            # a step under 1e-8 rad / 1e-8 m is far below anything a camera resolves
+            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-8
             cost = cost_new
             lam = max(lam / 10, 1e-9)
             if converged:
