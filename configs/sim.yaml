@@ -25,6 +25,7 @@ fusion:
   max_position_sigma_m: 0.05  # estimates less certain than this are not reported
   use_corners: true      # nview fits the tag square (4 corners) rather than the centre alone
   allow_mono: true       # one view left: monocular PnP from the tag size, flagged "mono"
+  pixel_sigma_px: 0.3    # pixel noise the reported covariances assume at least
 
 sync:
   max_skew_s: 0.008      # cameras within this of each other form one frame set (< half the frame period)

@@ -25,7 +25,7 @@ EXPOSE 8000
 VOLUME ["/config", "/recordings"]
 
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
-  CMD curl -fsS http://127.0.0.1:8000/v1/health || exit 1
+  CMD curl -fsS -H "Authorization: Bearer ${ARMTRACK_TOKEN}" http://127.0.0.1:8000/v1/health || exit 1
 
 # default: the simulated rig (override with: serve --config /config/armtrack.yaml --record /recordings/...)
 CMD ["armtrack", "serve", "--config", "configs/sim.yaml"]

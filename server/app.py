@@ -66,7 +66,7 @@ class JointHistory(BaseModel):
 
 class CameraInfo(BaseModel):
     name: str
-    state: str = Field(description="starting | running | retrying | failed | stopped")
+    state: str = Field(description="starting | running | stalled | retrying | stopped")
     fps: float = Field(description="frames per second delivered")
     last_frame_time: float | None = Field(description="capture time of the newest frame, monotonic seconds")
     last_frame_age_s: float | None
@@ -204,9 +204,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
                 reprojection_error_px=cam.reprojection_error_px))
         return out
 
-    @app.get("/v1/health", response_model=Health)
+    @app.get("/v1/health", response_model=Health, dependencies=auth)
     def get_health() -> Health:
-        # unauthenticated on purpose: container health checks call it
         sts = pipeline.camera_status().values()
         running = sum(s.state == "running" for s in sts)
         last = pipeline.stats.set_times[-1] if pipeline.stats.set_times else None

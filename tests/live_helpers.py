@@ -18,10 +18,11 @@ def free_port() -> int:
 class ServerThread:
     """A real uvicorn serving the app on a loopback port, in a thread of this process."""
 
-    def __init__(self, app, port: int):
+    def __init__(self, app, port: int, token: str | None = None):
         import uvicorn
 
         self.port = port
+        self.headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
@@ -31,7 +32,8 @@ class ServerThread:
 
     def __enter__(self):
         self.thread.start()
-        wait_until(lambda: httpx.get(self.base + "/v1/health", timeout=1).json()["status"] in ("ok", "degraded"), 30)
+        wait_until(lambda: httpx.get(self.base + "/v1/health", timeout=1, headers=self.headers).json()["status"]
+                   in ("ok", "degraded"), 30)
         return self
 
     def __exit__(self, *exc):
@@ -51,3 +53,58 @@ def wait_until(pred, timeout_s: float, interval_s: float = 0.1):
             last = exc
         time.sleep(interval_s)
     raise AssertionError(f"condition not met within {timeout_s} s (last error: {last})")
+
+
+class FaultySource:
+    """Wraps a live source and injects one fault at a time (mode):
+    raise | empty | wrong_size | stall | out_of_order | None (healthy)."""
+
+    def __init__(self, inner, stall_s: float = 2.0):
+        self.inner = inner
+        self.name = inner.name
+        self.mode: str | None = None
+        self.stall_s = stall_s
+
+    @property
+    def last_index(self):
+        return getattr(self.inner, "last_index", None)
+
+    def open(self) -> None:
+        if self.mode == "raise":
+            raise RuntimeError("device not found")
+        self.inner.open()
+
+    def read(self):
+        import numpy as np
+
+        if self.mode == "raise":
+            raise RuntimeError("decode error")
+        img, t = self.inner.read()
+        if self.mode == "empty":
+            return np.zeros((0, 0), np.uint8), t
+        if self.mode == "wrong_size":
+            return np.ascontiguousarray(img[::2, ::2]), t
+        if self.mode == "stall":
+            time.sleep(self.stall_s)
+        if self.mode == "out_of_order":
+            return img, t - 5.0
+        return img, t
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def sim_pipeline(sim, frames, fps: float = 30.0, wrap=None):
+    """A LivePipeline over simulated cameras, each source optionally wrapped."""
+    from tracker.config import DetectorConfig
+    from tracker.live import LivePipeline
+    from tracker.pipeline import Tracker, detector_settings
+    from tracker.sim.live import sim_sources
+    from tracker.sim.scene import SimWorld
+
+    world = SimWorld(sim)
+    sources, _ = sim_sources(world, fps, frames=frames, progress=False)
+    if wrap:
+        sources = [wrap(s) for s in sources]
+    tracker = Tracker(world.rig, world.scene_spec())
+    return LivePipeline(tracker, sources, detector_settings(DetectorConfig())), world, sources

@@ -129,12 +129,12 @@ def test_token_is_required_when_set(sim_frames):
     cfg = ArmtrackConfig(sim=SIM)
     pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
     app = create_app(ServerConfig(token="s3cret-token"), pipeline)
-    with ServerThread(app, free_port()) as srv:
+    with ServerThread(app, free_port(), token="s3cret-token") as srv:
         assert httpx.get(srv.base + "/v1/joints").status_code == 401
         assert httpx.get(srv.base + "/v1/joints", headers={"Authorization": "Bearer nope"}).status_code == 401
         ok = wait_until(lambda: httpx.get(srv.base + "/v1/joints", headers={"Authorization": "Bearer s3cret-token"}), 10)
         assert ok.status_code == 200
-        assert httpx.get(srv.base + "/v1/health").status_code == 200  # health checks stay open
+        assert httpx.get(srv.base + "/v1/health").status_code == 401  # every endpoint
         with pytest.raises(Exception):
             with connect(f"ws://127.0.0.1:{srv.port}/v1/stream") as ws:
                 ws.recv(timeout=3)

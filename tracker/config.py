@@ -110,6 +110,7 @@ class FusionConfig(_Strict):
     max_position_sigma_m: float = Field(default=0.05, gt=0)
     use_corners: bool = True
     allow_mono: bool = True
+    pixel_sigma_px: float = Field(default=0.3, gt=0, description="pixel noise the covariances assume at least")
 
 
 class CameraSourceConfig(_Strict):

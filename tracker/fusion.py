@@ -29,6 +29,7 @@ from tracker.triangulation import (
     max_ray_angle_deg,
     pairwise_centroid,
     point_covariance,
+    ray_directions,
     refine_point,
     reprojection_residuals,
     select_views,
@@ -51,6 +52,9 @@ class FusionSettings:
     use_corners: bool = True
     robust_f_scale_px: float = 1.0
     allow_mono: bool = True
+    # the pixel noise the covariances assume at least (the residuals raise it when they show
+    # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
+    pixel_sigma_px: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -116,12 +120,10 @@ def _mono(name: str, tag_id: int, v: _Views, cameras: dict[str, Camera], local: 
                          rejected + others)
 
 
-def _usable_pairs(v: _Views, X: np.ndarray, settings: FusionSettings) -> list[tuple[int, int]]:
-    pairs = []
-    for i, j in combinations(range(len(v.names)), 2):
-        if max_ray_angle_deg(v.cam_centers[[i, j]], X) >= settings.min_ray_angle_deg:
-            pairs.append((i, j))
-    return pairs
+def _usable_pairs(v: _Views, settings: FusionSettings) -> list[tuple[int, int]]:
+    rays = ray_directions(v.Ms, v.centers_uv)
+    return [(i, j) for i, j in combinations(range(len(v.names)), 2)
+            if max_ray_angle_deg(rays[[i, j]]) >= settings.min_ray_angle_deg]
 
 
 def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
@@ -129,8 +131,7 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
     if len(v.names) < 2:
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    X_all, _ = pairwise_centroid(v.Ms, v.centers_uv)
-    pairs = _usable_pairs(v, X_all, settings)
+    pairs = _usable_pairs(v, settings)
     if not pairs:
         return _mono(name, tag_id, v, cameras, local, settings, ())
     X, _ = pairwise_centroid(v.Ms, v.centers_uv, pairs)
@@ -138,7 +139,7 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
     u = v.take(used)
     if np.any(depths(u.Ms, X) <= 0):
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    cov, _ = point_covariance(u.Ms, u.centers_uv, X)
+    cov, _ = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px)
     rms = float(np.sqrt(np.mean(reprojection_residuals(u.Ms, u.centers_uv, X) ** 2)))
     if not _confident(cov, settings):
         return None
@@ -157,18 +158,19 @@ def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: F
         return _mono(name, tag_id, v, cameras, local, settings, ())
     u = v.take(idx)
     rejected = tuple(n for n in v.names if n not in u.names)
-    if max_ray_angle_deg(u.cam_centers, X0) < settings.min_ray_angle_deg:
+    if max_ray_angle_deg(ray_directions(u.Ms, u.centers_uv)) < settings.min_ray_angle_deg:
         return _mono(name, tag_id, u, cameras, local, settings, rejected)
     quat = None
     if settings.use_corners:
         try:
-            R_wt, X, cov, rms = fit_tag_square(u.Ms, u.corners_uv, local, f_scale_px=settings.robust_f_scale_px)
+            R_wt, X, cov, rms = fit_tag_square(u.Ms, u.corners_uv, local, f_scale_px=settings.robust_f_scale_px,
+                                               sigma_floor_px=settings.pixel_sigma_px)
             quat = matrix_to_quat_xyzw(R_wt)
         except ValueError:
             X = None
     if not settings.use_corners or X is None:
         X = refine_point(u.Ms, u.centers_uv, X0, f_scale_px=settings.robust_f_scale_px)
-        cov, rms = point_covariance(u.Ms, u.centers_uv, X)
+        cov, rms = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px)
         quat = _orientation_from_corners(u, local)
     if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
         return None

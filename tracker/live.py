@@ -93,7 +93,7 @@ class DropOldestQueue:
 @dataclass
 class CameraStatus:
     name: str
-    state: str = "starting"  # starting | running | retrying | failed | stopped
+    state: str = "starting"  # starting | running | stalled | retrying | stopped
     frames: int = 0
     detections: int = 0
     failures: int = 0
@@ -272,8 +272,9 @@ class LivePipeline:
 
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
-                 queue_size: int = 8, roi_tracking: bool = True):
+                 queue_size: int = 8, roi_tracking: bool = True, stall_after_s: float = 0.5):
         self.tracker = tracker
+        self.stall_after_s = stall_after_s
         self.queue = DropOldestQueue(queue_size * max(len(sources), 1))
         wanted = {j.tag_id for j in tracker.scene.joints}
 
@@ -317,6 +318,13 @@ class LivePipeline:
         return self._thread.is_alive()
 
     def camera_status(self) -> dict[str, CameraStatus]:
+        """Each camera's status; a running camera without a frame for stall_after_s is
+        reported (and treated) as "stalled" until its next frame."""
+        now = time.monotonic()
+        for w in self.workers.values():
+            st = w.status
+            if st.state == "running" and st.last_frame_time is not None and now - st.last_frame_time > self.stall_after_s:
+                st.state = "stalled"
         return {n: w.status for n, w in self.workers.items()}
 
     @property
@@ -324,6 +332,8 @@ class LivePipeline:
         return self.queue.dropped + self.assembler.late_frames
 
     def _live_cameras(self) -> set[str]:
+        """Cameras a frame set waits for: not failed, retrying or stalled."""
+        self.camera_status()
         return {n for n, w in self.workers.items() if w.status.state in ("running", "starting") and w.is_alive()}
 
     def _loop(self) -> None:

@@ -63,7 +63,7 @@ class VideoSource:
             raise DataError(f"{self.path}: video file not found")
         self.cap = cv2.VideoCapture(str(self.path))
         if not self.cap.isOpened():
-            raise DataError(f"{self.path}: OpenCV cannot open this video")
+            raise DataError(f"{self.path}: OpenCV cannot open this video (truncated, or a codec it lacks)")
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self._count = n if n > 0 else None
         self._next = 0

@@ -102,11 +102,18 @@ def camera_centers(Ms: np.ndarray) -> np.ndarray:
     return np.array([-np.linalg.solve(M[:, :3], M[:, 3]) for M in Ms])
 
 
-def max_ray_angle_deg(centers: np.ndarray, X: np.ndarray) -> float:
-    """Largest angle (degrees) between any two viewing rays through X. Small means the
-    rays are near-parallel and depth along them is poorly determined."""
-    rays = X - centers
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+def ray_directions(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (V, 3) unit viewing-ray directions in the world."""
+    h = np.concatenate([uvs, np.ones((len(uvs), 1))], axis=1)
+    d = np.array([np.linalg.solve(M[:, :3], x) for M, x in zip(Ms, h)])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def max_ray_angle_deg(rays: np.ndarray) -> float:
+    """Largest angle (degrees) between any two viewing rays (V, 3) unit vectors. For rays
+    that meet, it is the triangulation angle; small means near-parallel rays and a poorly
+    determined depth. It is taken from the rays themselves, not from a triangulated point:
+    a wild point near the cameras would make any rays look divergent."""
     best = 0.0
     for i, j in combinations(range(len(rays)), 2):
         best = max(best, float(np.degrees(np.arccos(np.clip(rays[i] @ rays[j], -1.0, 1.0)))))

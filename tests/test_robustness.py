@@ -1,0 +1,279 @@
+"""Faults injected one by one: the service keeps measuring with the other cameras, says
+what happened, recovers, never crashes; bad files and clients get clear answers."""
+
+import asyncio
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from live_helpers import FaultySource, ServerThread, free_port, sim_pipeline, wait_until
+from server.app import create_app
+from tracker.config import ServerConfig, default_sim_settings
+from tracker.sim.live import prerender
+from tracker.sim.scene import SimWorld
+
+SIM = default_sim_settings(frames=20, seed=8)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return prerender(SimWorld(SIM), progress=False)
+
+
+def collect(pipeline, seconds):
+    got = []
+    pipeline.add_sink(lambda fs, p, im: got.append(p))
+    time.sleep(seconds)
+    return got
+
+
+@pytest.mark.parametrize("mode,state", [("raise", "retrying"), ("empty", "retrying"), ("wrong_size", "retrying"),
+                                        ("stall", "stalled"), ("out_of_order", "running")])
+def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
+    pipeline, world, sources = sim_pipeline(SIM, frames, wrap=FaultySource)
+    bad = next(s for s in sources if s.name == "cam2")
+    pipeline.start()
+    try:
+        wait_until(lambda: pipeline.stats.frame_sets > 15, 20)
+        bad.mode = mode
+        wait_until(lambda: pipeline.camera_status()["cam2"].state == state and
+                   (mode != "out_of_order" or "not after" in (pipeline.camera_status()["cam2"].last_error or "")), 10)
+        time.sleep(0.6)
+        got = collect(pipeline, 1.5)
+        assert len(got) >= 30, f"only {len(got)} frame sets in 1.5 s with cam2 {mode}"
+        recent = got[-20:]
+        for p in recent:
+            assert all("cam2" not in j.views for j in p.joints)
+            assert len(p.joints) == 3
+            truth = world.true_centers(p.source_frame)
+            for j in p.joints:
+                assert np.linalg.norm(np.array(j.position_m) - truth[j.tag_id]) < 0.005
+        assert pipeline.running
+        bad.mode = None
+        wait_until(lambda: pipeline.camera_status()["cam2"].state == "running", 15)
+        time.sleep(0.5)
+        got = collect(pipeline, 1.0)
+        assert any("cam2" in j.views for p in got for j in p.joints)
+    finally:
+        bad.mode = None
+        pipeline.stop()
+
+
+def test_truncated_video_and_mismatched_rig(tmp_path, nominal_dataset):
+    import cv2
+
+    from tracker.errors import DataError
+    from tracker.rig import read_rig, write_rig
+    from tracker.scene import read_scene
+    from tracker.sources import VideoSource
+    from tracker.track import run_tracking
+
+    for name, fourcc in (("cam0.mp4", "mp4v"), ("cam0.avi", "MJPG")):
+        vid = tmp_path / name
+        wr = cv2.VideoWriter(str(vid), cv2.VideoWriter_fourcc(*fourcc), 30, (1280, 720), False)
+        for p in sorted((nominal_dataset / "frames" / "cam0").glob("*.png"))[:20]:
+            wr.write(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+        wr.release()
+        data = vid.read_bytes()
+        vid.write_bytes(data[: len(data) * 2 // 3])  # cut the file
+    # an MP4 cut short loses its index: a clear error naming the file
+    with pytest.raises(DataError, match=r"cam0.mp4: OpenCV cannot open this video \(truncated"):
+        VideoSource(tmp_path / "cam0.mp4")
+    # an AVI cut short plays until the cut, then ends with a warning, never a crash
+    src = VideoSource(tmp_path / "cam0.avi")
+    n = 0
+    while src.read(n) is not None:
+        n += 1
+    assert 0 < n < 20 and src.ended
+    # a rig calibrated at another resolution: a clear error, not a wrong answer
+    rig = read_rig(nominal_dataset / "rig_true.yaml")
+    from tracker.camera import Camera, Intrinsics
+
+    c = rig["cam0"]
+    half = Intrinsics(c.K * np.array([[0.5], [0.5], [1]]), c.intrinsics.dist, (640, 360))
+    rig2 = rig.subset(rig.names)
+    rig2.cameras["cam0"] = Camera("cam0", half, c.R, c.t)
+    write_rig(tmp_path / "rig.yaml", rig2)
+    from tracker.sources import FolderSource
+
+    with pytest.raises(DataError, match=r"camera 'cam0' frames are 1280x720 px but the rig calibration is for 640x360 px"):
+        run_tracking(read_rig(tmp_path / "rig.yaml"), read_scene(nominal_dataset / "scene.json"),
+                     {"cam0": FolderSource(nominal_dataset / "frames" / "cam0")}, 30.0, tmp_path / "p.jsonl",
+                     ["nview"], progress=False)
+
+
+@pytest.fixture()
+def server(frames):
+    pipeline, world, _ = sim_pipeline(SIM, frames)
+    app = create_app(ServerConfig(), pipeline)
+    with ServerThread(app, free_port()) as srv:
+        srv.pipeline = pipeline
+        yield srv
+
+
+def test_many_clients_and_misbehaving_ones(server):
+    url = f"ws://127.0.0.1:{server.port}/v1/stream"
+    wait_until(lambda: server.pipeline.stats.frame_sets > 30, 20)
+    time.sleep(1.0)
+    one_client_fps = server.pipeline.stats.fps()
+
+    async def swarm(seconds):
+        import websockets
+
+        readers, idle = [], []
+        for k in range(100):
+            ws = await websockets.connect(url, max_queue=4)
+            (readers if k % 2 == 0 else idle).append(ws)  # half never read
+        counts = [0] * len(readers)
+
+        async def read(i, ws):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                await ws.recv()
+                counts[i] += 1
+
+        await asyncio.gather(*(read(i, ws) for i, ws in enumerate(readers)))
+        for ws in readers + idle:
+            await ws.close()
+        return counts
+
+    counts = asyncio.run(swarm(4.0))
+    many_fps = server.pipeline.stats.fps()
+    assert min(counts) > 0
+    assert many_fps >= 0.9 * one_client_fps, (many_fps, one_client_fps)
+    # a client that vanishes mid-handshake or mid-message
+    s = socket.create_connection(("127.0.0.1", server.port))
+    s.sendall(b"GET /v1/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n")
+    s.close()
+    from websockets.sync.client import connect
+
+    with connect(url) as ws:
+        ws.recv(timeout=5)
+        ws.socket.shutdown(socket.SHUT_RDWR)  # gone without a close frame
+    # malformed queries and oversized requests: 4xx with a message
+    b = server.base
+    r = httpx.get(b + "/v1/joints/joint1/history", params={"window_s": "abc"})
+    assert r.status_code == 422 and "window_s" in r.text
+    r = httpx.get(b + "/v1/joints/" + "x" * 5000)
+    assert r.status_code == 404 and "unknown joint" in r.json()["detail"]
+    r = httpx.post(b + "/v1/joints", content=b"x" * (1 << 20))
+    assert r.status_code == 413 and "larger than" in r.json()["detail"]
+    with pytest.raises(Exception):
+        with connect(url + "?max_rate_hz=-3") as w2:
+            w2.recv(timeout=3)
+    with pytest.raises(Exception):
+        with connect(url + "?joints=nose") as w3:
+            w3.recv(timeout=3)
+    # a client that floods the server with messages is closed; the server stays up
+    with connect(url) as w4:
+        for _ in range(50):
+            try:
+                w4.send("x")
+            except Exception:  # noqa: BLE001 - closed by the server, as it should
+                break
+        with pytest.raises(Exception):
+            for _ in range(200):
+                w4.recv(timeout=3)
+    assert httpx.get(b + "/v1/health").json()["status"] == "ok"
+    assert server.pipeline.running
+
+
+def test_recording_survives_sigkill(tmp_path):
+    import yaml
+
+    d = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text())
+    d["sim"]["frames"] = 10
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    port = free_port()
+    exe = Path(sys.executable).parent / "armtrack"
+    rec = tmp_path / "rec"
+    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=1).json()["frame_sets"] > 40, 60)
+        n_before = httpx.get(f"http://127.0.0.1:{port}/v1/stats").json()["frame_sets"]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    from tracker.poses import read_poses
+    from tracker.recorder import read_detections
+
+    poses = list(read_poses(rec / "poses.jsonl"))
+    dets = list(read_detections(rec / "detections.jsonl"))
+    assert len(poses) >= n_before - 1  # every set fused before the stats call was on disk
+    assert [p.frame for p in poses] == list(range(len(poses)))
+    assert len(dets) >= len(poses) - 1
+    # and the recording replays
+    r = subprocess.run([str(exe), "track", "--replay", str(rec), "--out", str(tmp_path / "again.jsonl"), "--quiet"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    again = [json.loads(x) for x in (tmp_path / "again.jsonl").read_text().splitlines()]
+    assert len(again) == len(dets)
+
+
+# ---------------------------------------------------------------------------- geometry properties
+from tracker.camera import Camera, Intrinsics, look_at  # noqa: E402
+from tracker.datatypes import TagDetection  # noqa: E402
+from tracker.fusion import fuse_joint  # noqa: E402
+from tracker.geometry import make_transform, rotvec_to_matrix, tag_corners_local, transform_points  # noqa: E402
+
+K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+
+
+def _cams(centres, target):
+    return {f"c{i}": Camera(f"c{i}", Intrinsics(K, [], (1280, 720)), *look_at(c, target)) for i, c in enumerate(centres)}
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(2, 5), seed=st.integers(0, 10_000), baseline=st.sampled_from([1e-4, 1e-3, 0.3, 1.0]),
+       noise=st.sampled_from([0.0, 0.1, 0.3]), method=st.sampled_from(["nview", "pairwise_centroid"]))
+def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, noise, method):
+    rng = np.random.default_rng(seed)
+    target = rng.uniform(-0.2, 0.2, 3)
+    base = np.array([0.0, -1.5, 1.0])
+    centres = [base + baseline * rng.normal(size=3) for _ in range(n)]
+    cams = _cams(centres, target)
+    T = make_transform(rotvec_to_matrix(rng.normal(0, 0.3, 3)) @ rotvec_to_matrix([np.pi / 2, 0, 0]), target)
+    corners_w = transform_points(T, tag_corners_local(0.06))
+    dets = {}
+    for name, c in cams.items():
+        px = c.project(corners_w)
+        if not np.all(np.isfinite(px)):
+            continue
+        dets[name] = TagDetection(name, 0, 1, px + rng.normal(0, noise + 1e-9, px.shape),
+                                  c.project(T[:3, 3][None])[0] + rng.normal(0, noise + 1e-9, 2))
+    est = fuse_joint("j", 1, 0.06, dets, cams, method)
+    if est is None:
+        return
+    assert np.all(np.isfinite(est.position_w)) and np.all(np.isfinite(est.covariance_m2))
+    err = np.linalg.norm(est.position_w - target)
+    sigma = np.sqrt(np.linalg.eigvalsh(est.covariance_m2).max())
+    # confident means: the reported uncertainty covers the actual error (6 sigma, 1 mm floor),
+    # for pixel noise up to the 0.3 px the covariances assume (FusionSettings.pixel_sigma_px)
+    assert err <= max(6 * sigma, 0.001), (err, sigma, est.method)
+
+
+@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=8, max_size=8))
+@settings(max_examples=100, deadline=None)
+def test_fusion_of_garbage_pixels_is_none_or_finite(vals):
+    cams = _cams([np.array([0.5, -1.5, 1.0]), np.array([-0.5, -1.5, 1.0])], np.zeros(3))
+    a = np.array(vals[:4] * 2).reshape(4, 2)
+    b = np.array(vals[4:] * 2).reshape(4, 2)
+    dets = {"c0": TagDetection("c0", 0, 1, a, a.mean(0)), "c1": TagDetection("c1", 0, 1, b, b.mean(0))}
+    for method in ("nview", "pairwise_centroid"):
+        est = fuse_joint("j", 1, 0.06, dets, cams, method)
+        assert est is None or (np.all(np.isfinite(est.position_w)) and np.all(np.isfinite(est.covariance_m2)))
+
