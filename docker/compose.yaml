@@ -16,7 +16,7 @@ services:
     environment:
       ARMTRACK_HOST: 0.0.0.0
       ARMTRACK_PORT: "8000"
-      ARMTRACK_TOKEN: ${ARMTRACK_TOKEN:?set ARMTRACK_TOKEN: the API is exposed beyond loopback}
+      ARMTRACK_TOKEN: "${ARMTRACK_TOKEN:?set ARMTRACK_TOKEN, the API is exposed beyond loopback}"
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
@@ -33,7 +33,7 @@ services:
     command: ["armtrack", "serve", "--config", "configs/sim.yaml"]
     environment:
       ARMTRACK_HOST: 0.0.0.0
-      ARMTRACK_TOKEN: ${ARMTRACK_TOKEN:-}
+      ARMTRACK_TOKEN: "${ARMTRACK_TOKEN:-}"
     ports:
       - "127.0.0.1:8001:8000"
 

@@ -1,0 +1,62 @@
+"""What can be checked of the deployment without a Docker engine."""
+
+import re
+import shutil
+import subprocess
+import tomllib
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+DOCKERFILE = (REPO / "docker" / "Dockerfile").read_text()
+PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def test_dockerfile_installs_the_package_as_pyproject_declares():
+    packages = PYPROJECT["tool"]["setuptools"]["packages"]["find"]["include"]
+    for pkg in packages:
+        name = pkg.rstrip("*")
+        assert re.search(rf"^COPY {name} \./{name}$", DOCKERFILE, re.M), f"Dockerfile does not copy {name}/"
+    assert re.search(r"^COPY pyproject.toml README.md \./$", DOCKERFILE, re.M)
+    # dependencies come from pyproject.toml itself (pip install .), never a second list
+    assert re.search(r"^RUN pip install --no-cache-dir \.$", DOCKERFILE, re.M)
+    assert "requirements" not in DOCKERFILE
+    m = re.search(r"^FROM python:(\d+)\.(\d+)-slim", DOCKERFILE, re.M)
+    need = re.match(r">=(\d+)\.(\d+)", PYPROJECT["project"]["requires-python"])
+    assert m and (int(m[1]), int(m[2])) >= (int(need[1]), int(need[2]))
+    assert "opencv-contrib-python-headless" in " ".join(PYPROJECT["project"]["dependencies"])  # headless OpenCV
+
+
+def test_dockerfile_runs_unprivileged_with_a_health_check():
+    assert re.search(r"^USER armtrack$", DOCKERFILE, re.M)
+    assert re.search(r"^HEALTHCHECK .*\n?.*/v1/health", DOCKERFILE, re.M)
+    cmd = re.search(r'^CMD \["armtrack", "serve", "--config", "([^"]+)"\]', DOCKERFILE, re.M)
+    assert cmd and (REPO / cmd[1]).is_file()
+
+
+def test_compose_file():
+    c = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
+    svc = c["services"]["armtrack"]
+    assert [d.split(":")[0] for d in svc["devices"]] == ["/dev/video0", "/dev/video1", "/dev/video2"]
+    assert any(v.endswith(":/config:ro") for v in svc["volumes"]) and any(":/recordings" in v for v in svc["volumes"])
+    assert "recordings" in c["volumes"]
+    assert c["services"]["armtrack-sim"]["profiles"] == ["sim"]
+    for s in c["services"].values():
+        assert all(p.startswith("127.0.0.1:") for p in s["ports"])  # published on loopback only
+
+
+@pytest.mark.skipif(not (shutil.which("docker-compose") or shutil.which("docker")), reason="no docker client")
+def test_compose_config_validates_without_an_engine():
+    env = {"ARMTRACK_TOKEN": "x", "PATH": "/usr/local/bin:/usr/bin:/bin"}
+    for cmd in (["docker", "compose"], ["docker-compose"]):
+        if shutil.which(cmd[0]) is None:
+            continue
+        if subprocess.run(cmd + ["version"], capture_output=True, env=env, timeout=30).returncode != 0:
+            continue  # a docker client without the compose plugin
+        r = subprocess.run(cmd + ["-f", str(REPO / "docker" / "compose.yaml"), "config"], capture_output=True,
+                           text=True, env=env, timeout=60)
+        assert r.returncode == 0, r.stderr
+        return
+    pytest.skip("no docker compose plugin or docker-compose on this machine")

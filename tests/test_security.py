@@ -1,0 +1,111 @@
+"""Security: loopback by default, tokens, CORS, no file paths, and schemathesis against the
+app's own OpenAPI schema on a real uvicorn."""
+
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+import schemathesis
+from hypothesis import settings
+from schemathesis.checks import not_a_server_error
+
+from live_helpers import ServerThread, free_port, sim_pipeline, wait_until
+from server.app import create_app
+from tracker.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.sim.live import prerender
+from tracker.sim.scene import SimWorld
+
+SIM = default_sim_settings(frames=8, seed=9)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return prerender(SimWorld(SIM), progress=False)
+
+
+@pytest.fixture(scope="module")
+def api(frames):
+    pipeline, _, _ = sim_pipeline(SIM, frames)
+    app = create_app(ServerConfig(cors_origins=["http://cell-dashboard.local"]), pipeline)
+    with ServerThread(app, free_port()) as srv:
+        wait_until(lambda: httpx.get(srv.base + "/v1/joints").status_code == 200, 20)
+        yield srv
+
+
+def test_defaults_bind_loopback_and_warn_when_exposed(caplog):
+    from server.cli import _settings_from
+
+    assert ServerConfig().host == "127.0.0.1" and ServerConfig().cors_origins == []
+
+    class A:
+        host = "0.0.0.0"
+        port = None
+
+    with caplog.at_level(logging.WARNING, logger="armtrack.server"):
+        s = _settings_from(A(), ArmtrackConfig(sim=SIM))
+    assert s.host == "0.0.0.0" and "without a token" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="armtrack.server"):
+        A.host = "127.0.0.1"
+        _settings_from(A(), ArmtrackConfig(sim=SIM))
+    assert "without a token" not in caplog.text
+
+
+def test_cors_only_for_configured_origins(api):
+    ok = httpx.get(api.base + "/v1/health", headers={"Origin": "http://cell-dashboard.local"})
+    assert ok.headers.get("access-control-allow-origin") == "http://cell-dashboard.local"
+    other = httpx.get(api.base + "/v1/health", headers={"Origin": "http://evil.example"})
+    assert "access-control-allow-origin" not in other.headers
+
+
+def test_no_endpoint_takes_a_path_or_writes(api):
+    spec = httpx.get(api.base + "/openapi.json").json()
+    for path, ops in spec["paths"].items():
+        assert set(ops) == {"get"}, f"{path} accepts {set(ops)}"
+        for op in ops.values():
+            for p in op.get("parameters", []):
+                assert not any(w in p["name"].lower() for w in ("path", "file", "dir")), (path, p["name"])
+
+
+def test_token_is_never_logged(tmp_path, frames):
+    import yaml
+
+    token = "tok-8f3e1c-never-log-me"
+    d = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text())
+    d["sim"]["frames"] = 6
+    d["server"]["token"] = token
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    port = free_port()
+    exe = Path(sys.executable).parent / "armtrack"
+    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port), "--duration", "6"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        h = {"Authorization": f"Bearer {token}"}
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=1).status_code == 200, 40)
+        httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"})
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert token not in out
+
+
+def test_api_fuzzed_against_its_own_schema(api):
+    """Every operation of /openapi.json, with generated (valid and invalid) inputs: no 5xx."""
+    from hypothesis import HealthCheck, given
+
+    schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
+    ops = [r.ok() for r in schema.get_all_operations()]
+    assert len(ops) == 7  # joints, joint, history, cameras, health, stats, metrics
+    for op in ops:
+        @given(case=op.as_strategy())
+        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def check(case):
+            case.call_and_validate(checks=[not_a_server_error])
+
+        check()
