@@ -11,7 +11,7 @@ import argparse
 import re
 import sys
 import tempfile
-import threading
+import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -28,6 +28,23 @@ from tracker.recorder import Recorder  # noqa: E402
 from tracker.service import build_pipeline  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
+
+
+def client(port: int, i: int, stop, received) -> None:
+    from websockets.sync.client import connect
+
+    with connect(f"ws://127.0.0.1:{port}/v1/stream") as ws:
+        while not stop.is_set():
+            if i % 3 == 2:  # every third client never reads
+                time.sleep(0.2)
+                continue
+            try:
+                ws.recv(timeout=1)
+                received[i] += 1
+            except TimeoutError:
+                pass
+            except Exception:  # noqa: BLE001 - dropped by the server: that is allowed for it
+                return
 
 
 def rss_mib() -> float:
@@ -47,33 +64,19 @@ def main() -> None:
     pipeline.add_sink(rec)
     app = create_app(ServerConfig(), pipeline)
     port = free_port()
-    stop = threading.Event()
-    received = [0] * a.clients
-
-    def client(i: int) -> None:
-        from websockets.sync.client import connect
-
-        with connect(f"ws://127.0.0.1:{port}/v1/stream") as ws:
-            while not stop.is_set():
-                if i % 3 == 2:  # every third client never reads
-                    time.sleep(0.2)
-                    continue
-                try:
-                    ws.recv(timeout=1)
-                    received[i] += 1
-                except TimeoutError:
-                    pass
-                except Exception:  # noqa: BLE001 - dropped by the server: that is allowed for it
-                    return
+    stop = mp.Event()
+    received = mp.Array("l", a.clients)
 
     samples = []
     with ServerThread(app, port):
-        threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(a.clients)]
-        for t in threads:
-            t.start()
+        # the clients run in another process, so that this process's memory is the service's alone
+        procs = [mp.Process(target=client, args=(port, i, stop, received), daemon=True) for i in range(a.clients)]
+        for p in procs:
+            p.start()
         t0 = time.monotonic()
         duration = a.minutes * 60
-        warm = min(30.0, duration / 4)
+        # warm-up: the per-joint history ring buffers fill for ServerConfig.history_s (60 s)
+        warm = min(ServerConfig().history_s + 15.0, duration / 2)
         while time.monotonic() - t0 < duration:
             time.sleep(5)
             el = time.monotonic() - t0
@@ -81,6 +84,8 @@ def main() -> None:
             print(f"\r{el:6.0f} s  {samples[-1][2]} frame sets  {pipeline.stats.fps():5.1f} sets/s  RSS {samples[-1][1]:7.1f} MiB",
                   end="", flush=True)
         stop.set()
+        for p in procs:
+            p.join(5)
     fused = pipeline.stats.frame_sets
     rec.close()
     lines = sum(1 for _ in open(Path(tmp.name) / "rec" / "poses.jsonl"))
@@ -94,7 +99,7 @@ def main() -> None:
         f"(every third never reads), recording on disk.", "",
         f"- frame sets fused: {fused} ({rate:.1f}/s); lines in the recording: {lines}; lost: {fused - lines}",
         f"- memory after {warm:.0f} s warm-up: {s[0, 1]:.1f} -> {s[-1, 1]:.1f} MiB RSS, slope {slope:+.2f} MiB/min",
-        f"- messages received by the reading clients: {[r for i, r in enumerate(received) if i % 3 != 2]}",
+        f"- messages received by the reading clients: {[r for i, r in enumerate(received[:]) if i % 3 != 2]}",
         f"- clients dropped by the server (no progress for 2 s): {app.state.hub.dropped_clients}", "",
     ])
     print("\n" + body)

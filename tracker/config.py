@@ -6,10 +6,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
-from tracker.errors import ConfigError, format_validation_error
+from tracker.errors import ConfigError, format_validation_error, load_yaml_file
 from tracker.scene import BoardSpec, JointSpec, SceneSpec, WorldTagSpec
 
 
@@ -178,19 +177,9 @@ class ArmtrackConfig(_Strict):
         return SceneSpec.from_sim(self.sim)
 
 
-def load_yaml(path: str | Path) -> object:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
-    try:
-        return yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML: {exc}") from None
-
-
 def load_config(path: str | Path) -> ArmtrackConfig:
     path = Path(path)
-    data = load_yaml(path)
+    data = load_yaml_file(path, "config file")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     try:

@@ -26,3 +26,16 @@ def format_validation_error(path: str | Path, exc: ValidationError) -> str:
             got_s = got_s[:57] + "..."
         lines.append(f"{path}: {loc}: {e['msg']} (got {got_s})")
     return "\n".join(lines)
+
+
+def load_yaml_file(path: str | Path, what: str, error: type[ValueError] = ConfigError) -> object:
+    """Parse a YAML file; a missing or malformed file is `error` naming the file and `what` it is."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} not found")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: invalid YAML ({exc})") from None

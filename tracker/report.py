@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from tracker.accuracy import error_stats_mm, read_gt
-from tracker.errors import DataError
+from tracker.errors import DataError, load_yaml_file
 from tracker.poses import PosesFrame, read_poses
 from tracker.rig import CameraRig
 
@@ -46,12 +45,7 @@ def _frame_of(p: PosesFrame) -> int:
 def read_truth_points(path: str | Path, known_joints: set[str] | None = None) -> list[TruthPose]:
     """YAML: {units: m | mm, poses: [{name, frames: [a, b] | time_s: [t0, t1], joints: {j: [x, y, z]}}]}."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: truth file not found")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise DataError(f"{path}: invalid YAML ({exc})") from None
+    d = load_yaml_file(path, "truth file", DataError)
     if not isinstance(d, dict) or not isinstance(d.get("poses"), list) or not d["poses"]:
         raise DataError(f"{path}: expected 'poses:' with a list of named poses")
     units = d.get("units", "m")
@@ -166,6 +160,16 @@ def analyse(label: str, poses: list[PosesFrame], gt: dict | None, truth_poses: l
 
 
 # ---------------------------------------------------------------------------- figures
+def _finish(fig, ax, xlabel: str, ylabel: str, title: str | None = None) -> bytes:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _fig_png(fig)
+
+
 def _fig_png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -188,12 +192,7 @@ def figures(runs: list[RunAnalysis], gt: dict | None, rig: CameraRig | None) -> 
         ax.plot(e, np.arange(1, len(e) + 1) / len(e) * 100, label=r.label)
     ax.axvline(3.0, color="grey", ls=":", lw=0.8)
     ax.set_xscale("log")
-    ax.set_xlabel("error (mm)")
-    ax.set_ylabel("% of measurements below")
-    ax.set_title("error CDF")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    out["error_cdf"] = _fig_png(fig)
+    out["error_cdf"] = _finish(fig, ax, "error (mm)", "% of measurements below", "error CDF")
 
     r0 = runs[0]
     fig, axes = plt.subplots(3, 1, figsize=(6, 5), sharex=True)
@@ -217,22 +216,13 @@ def figures(runs: list[RunAnalysis], gt: dict | None, rig: CameraRig | None) -> 
                 d_all.append(np.linalg.norm(P[:, None, :] - centres[None], axis=2).mean(axis=1))
                 e_all.append(e * 1000)
             ax.plot(np.concatenate(d_all), np.concatenate(e_all), ".", ms=3, label=r.label)
-        ax.set_xlabel("mean distance from the cameras (m)")
-        ax.set_ylabel("error (mm)")
-        ax.set_title("error against distance")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        out["error_distance"] = _fig_png(fig)
+        out["error_distance"] = _finish(fig, ax, "mean distance from the cameras (m)", "error (mm)", "error against distance")
 
     fig, ax = plt.subplots(figsize=(6, 3))
     for k, r in enumerate(runs):
         c = np.bincount(r.views, minlength=7)[1:]
         ax.bar(np.arange(1, 7) + (k - len(runs) / 2) * 0.8 / len(runs), c, width=0.8 / len(runs), label=r.label)
-    ax.set_xlabel("views used per joint estimate")
-    ax.set_ylabel("count")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    out["views_hist"] = _fig_png(fig)
+    out["views_hist"] = _finish(fig, ax, "views used per joint estimate", "count")
 
     fig, ax = plt.subplots(figsize=(5, 5))
     for j, P in r0.positions.items():
@@ -242,13 +232,8 @@ def figures(runs: list[RunAnalysis], gt: dict | None, rig: CameraRig | None) -> 
         for j in joints:
             T = np.array([v for (f, jj), v in sorted(gt.items()) if jj == j])
             ax.plot(T[:, 0] * 1000, T[:, 1] * 1000, "k:", lw=0.8)
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"top view: trajectories ({r0.label}) and truth (dotted)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    out["top_view"] = _fig_png(fig)
+    out["top_view"] = _finish(fig, ax, "x (mm)", "y (mm)", f"top view: trajectories ({r0.label}) and truth (dotted)")
     return out
 
 
@@ -375,7 +360,7 @@ def write_report(out_dir: str | Path, runs: list[RunAnalysis], gt: dict | None, 
         (out / f"{name}.png").write_bytes(png)
         lines.append(f"![{name}]({name}.png)\n")
     (out / "report.md").write_text("\n".join(lines) + "\n")
-    body = md_to_html_tables(lines[:4] + _tables_md(content))
+    body = md_to_html_tables(lines[2:4] + _tables_md(content))  # the title is the page's h1
     imgs = "\n".join(f'<figure><img alt="{n}" src="data:image/png;base64,{base64.b64encode(p).decode()}"/>'
                      f"<figcaption>{n.replace('_', ' ')}</figcaption></figure>" for n, p in figs.items())
     (out / "report.html").write_text(

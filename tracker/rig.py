@@ -12,6 +12,7 @@ import numpy as np
 import yaml
 
 from tracker.camera import Camera, Intrinsics
+from tracker.errors import load_yaml_file
 
 
 class CalibrationFileError(ValueError):
@@ -203,11 +204,4 @@ def rig_from_dict(d: object, source: str) -> CameraRig:
 
 
 def read_rig(path: str | Path) -> CameraRig:
-    path = Path(path)
-    if not path.is_file():
-        raise CalibrationFileError(f"{path}: rig file not found")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise CalibrationFileError(f"{path}: invalid YAML ({exc})") from None
-    return rig_from_dict(d, str(path))
+    return rig_from_dict(load_yaml_file(path, "rig file", CalibrationFileError), str(path))

@@ -69,7 +69,8 @@ class RoiDetector:
         self.discover_async = discover_async
         self._prev: dict[int, TagDetection] = {}
         self._found: dict[int, TagDetection] = {}
-        self._lock = threading.Lock()  # guards self.full and self._found
+        self._full_lock = threading.Lock()  # the full-frame detector: background search or cold start
+        self._found_lock = threading.Lock()  # only the hand-over of what a background search found
         self._busy = threading.Event()
         # spread the cameras' background searches over the interval
         self._last_full = time.monotonic() - full_interval_s + 0.1 * (phase % 10) * full_interval_s / 10
@@ -78,12 +79,12 @@ class RoiDetector:
 
     def close(self) -> None:
         self._closed = True
-        with self._lock:
+        with self._full_lock:
             self.full.close()
         self.crop.close()
 
     def _full_search(self, image: np.ndarray, camera: str, frame: int) -> list[TagDetection]:
-        with self._lock:
+        with self._full_lock:
             if self._closed:
                 return []
             dets = self.full.detect(image, camera, frame)
@@ -93,14 +94,14 @@ class RoiDetector:
     def _discover(self, image: np.ndarray, camera: str, frame: int) -> None:
         try:
             found = {d.tag_id: d for d in self._full_search(image, camera, frame) if d.tag_id in self.wanted}
-            with self._lock:
+            with self._found_lock:
                 self._found = found
         finally:
             self._busy.clear()
 
     def detect(self, image: np.ndarray, camera: str = "", frame: int = 0) -> list[TagDetection]:
         now = time.monotonic()
-        with self._lock:
+        with self._found_lock:  # never held across a detection: a frame never waits for a search
             found, self._found = self._found, {}
         seeds = {**found, **self._prev}  # tracked positions win over older discoveries
         if not seeds:
