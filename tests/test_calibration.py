@@ -16,7 +16,7 @@ from tracker.accuracy import error_stats_mm, position_errors, read_gt
 from tracker.camera import Camera, Intrinsics
 from tracker.config import default_sim_settings
 from tracker.errors import DataError
-from tracker.geometry import rotation_angle_deg
+from tracker.geometry import rotation_angle_deg, rotvec_to_matrix
 from tracker.poses import read_poses
 from tracker.rig import read_rig
 from tracker.scene import BoardSpec, read_scene
@@ -208,3 +208,29 @@ def test_joint_tag_bundle_adjustment_improves_camera_poses(nominal_dataset):
     assert err(refined.rig) < err(plain.rig)
     for c in refined.rig:
         assert refined.refinement.rms_after_px[c.name] <= refined.refinement.rms_before_px[c.name] + 1e-6
+
+
+def test_charuco_board_tolerates_partial_views():
+    """A ChArUco board rendered by the simulator, partly out of view in some images."""
+    from tracker.geometry import make_transform
+    from tracker.sim.render import TexturedQuad, finish_image, render_ideal
+
+    spec = BoardSpec(type="charuco", squares_x=9, squares_y=6, square_m=0.04, marker_m=0.03, dictionary="DICT_5X5_100")
+    board = Board(spec)
+    tex = board.charuco_image(px_per_square=40)
+    K = np.array([[1000.0, 0, 639.5], [0, 1000.0, 359.5], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    views = []
+    for k in range(16):
+        R = (rotvec_to_matrix([np.pi, 0, 0]) @ rotvec_to_matrix([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 0]))
+        # some boards hang over the image edge: only part of the corners are visible
+        c = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.15, 0.15), rng.uniform(0.7, 1.0)])
+        q = TexturedQuad(tex, make_transform(R, c), (11 * 0.04, 8 * 0.04))
+        img = finish_image(render_ideal([q], K, np.eye(3), np.zeros(3), (1280, 720), background_dn=90), None, 0.6, 2.0, rng)
+        v = board.detect(img, str(k))
+        if v is not None:
+            views.append(v)
+    partial = [v for v in views if len(v.object_m) < board.n_corners]
+    assert len(views) >= 12 and partial, "expected some partial views"
+    r = calibrate_views(views, (1280, 720), board)
+    assert abs(r.intrinsics.fx / 1000.0 - 1) < 0.01 and abs(r.intrinsics.fy / 1000.0 - 1) < 0.01 and r.rms_px < 0.5

@@ -15,7 +15,7 @@ def run(*args, cwd=None):
 def test_help_lists_every_subcommand():
     r = run("--help")
     assert r.returncode == 0
-    for cmd in ("sim", "track", "calibrate"):
+    for cmd in ("sim", "track", "calibrate", "serve", "demo", "watch", "report"):
         assert cmd in r.stdout
 
 
@@ -52,3 +52,16 @@ def test_user_errors_are_one_clear_line(tmp_path):
     assert r.returncode == 2 and "scene.json: scene file not found" in r.stderr and "Traceback" not in r.stderr
     r = run("track", "--dataset", tmp_path, "--out", tmp_path / "p.jsonl", "--method", "centroid")
     assert r.returncode == 2 and "--method: expected" in r.stderr
+
+
+def test_a_joint_tag_that_never_appears_is_named(tmp_path):
+    r = run("sim", "--out", tmp_path / "ds", "--frames", 3, "--no-calib")
+    assert r.returncode == 0
+    scene = tmp_path / "ds" / "scene.json"
+    d = json.loads(scene.read_text())
+    d["joints"].append({"name": "wrist", "tag_id": 42, "size_m": 0.06})
+    scene.write_text(json.dumps(d))
+    r = run("track", "--dataset", tmp_path / "ds", "--rig", tmp_path / "ds" / "rig_true.yaml", "--out", tmp_path / "p.jsonl",
+            "--quiet")
+    assert r.returncode == 0
+    assert "wrist (tag 42) were never measured" in r.stderr

@@ -272,7 +272,7 @@ class LivePipeline:
 
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
-                 queue_size: int = 8, roi_tracking: bool = True, stall_after_s: float = 0.5):
+                 queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5):
         self.tracker = tracker
         self.stall_after_s = stall_after_s
         self.queue = DropOldestQueue(queue_size * max(len(sources), 1))
