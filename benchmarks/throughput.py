@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -35,9 +35,12 @@ from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
 
 
-def ws_client(port: int, stop: threading.Event, latencies: list, counts: list) -> None:
+def ws_client(port: int, stop, out) -> None:
+    """In a process of its own, as a real client is (CLOCK_MONOTONIC is system-wide, so the
+    frame set's capture time can be compared with the receipt time)."""
     from websockets.sync.client import connect
 
+    lat = []
     with connect(f"ws://127.0.0.1:{port}/v1/stream") as ws:
         while not stop.is_set():
             try:
@@ -45,9 +48,8 @@ def ws_client(port: int, stop: threading.Event, latencies: list, counts: list) -
             except TimeoutError:
                 continue
             now = time.monotonic()
-            p = json.loads(msg)
-            latencies.append(now - p["timestamp"])
-            counts.append(p["frame"])
+            lat.append((now, now - json.loads(msg)["timestamp"]))
+    out.put(lat)
 
 
 def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, rerun: bool = False,
@@ -65,29 +67,31 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
         logger.attach(pipeline)
     app = create_app(ServerConfig(), pipeline)
     port = free_port()
-    lat: list[float] = []
-    cnt: list[int] = []
-    stop = threading.Event()
+    stop = mp.Event()
+    out = mp.Queue()
     with ServerThread(app, port):
-        t = threading.Thread(target=ws_client, args=(port, stop, lat, cnt), daemon=True)
-        t.start()
+        proc = mp.Process(target=ws_client, args=(port, stop, out), daemon=True)
+        proc.start()
         time.sleep(warmup_s)
-        n0, lat0, d0 = pipeline.stats.frame_sets, len(lat), pipeline.dropped_frames
+        n0, d0 = pipeline.stats.frame_sets, pipeline.dropped_frames
         t0 = time.monotonic()
         time.sleep(seconds)
-        n1, lat1, d1 = pipeline.stats.frame_sets, len(lat), pipeline.dropped_frames
+        n1, d1 = pipeline.stats.frame_sets, pipeline.dropped_frames
         t1 = time.monotonic()
         status = pipeline.camera_status()
         fuse_ms = pipeline.stats.fuse_ms
+        fused_lat = pipeline.stats.latency_ms()
         stop.set()
-        t.join(3)
+        samples = out.get(timeout=10)
+        proc.join(5)
     if logger is not None:
         logger.close()
         tmp.cleanup()
-    L = np.array(lat[lat0:lat1]) * 1e3
+    L = np.array([x for t, x in samples if t0 <= t <= t1]) * 1e3
     return {
         "sets_per_s": (n1 - n0) / (t1 - t0),
-        "ws_msgs_per_s": (lat1 - lat0) / (t1 - t0),
+        "ws_msgs_per_s": len(L) / (t1 - t0),
+        "fused_p99_ms": fused_lat.get("p99_ms", float("nan")),
         "p50_ms": float(np.percentile(L, 50)) if L.size else float("nan"),
         "p99_ms": float(np.percentile(L, 99)) if L.size else float("nan"),
         "detect_ms": float(np.mean([s.detect_ms for s in status.values()])),
@@ -124,7 +128,7 @@ def main() -> None:
         r = run(sim, fr, a.seconds, **kw)
         print(label, {k: round(v, 2) for k, v in r.items()})
         rows.append([label, n_cams, n_joints, r["sets_per_s"], r["ws_msgs_per_s"], r["p50_ms"], r["p99_ms"],
-                     r["detect_ms"], r["fuse_ms"], r["dropped"]])
+                     r["fused_p99_ms"], r["detect_ms"], r["fuse_ms"], r["dropped"]])
         return r
 
     base = measure("lockstep (max rate)", lockstep=True)
@@ -141,9 +145,10 @@ def main() -> None:
         f"Machine: {machine_info()}", "",
         f"Three simulated cameras 1280x720 (pre-rendered, looped), detection with ROI tracking, fusion (nview), "
         f"the FastAPI server and one WebSocket client, all in one process; {a.seconds:.0f} s measured after "
-        "2 s of warm-up per row. Latency: capture time of the frame set -> receipt by the WebSocket client.", "",
-        md_table(["run", "cameras", "tags", "frame sets/s", "WS msgs/s", "latency p50 ms", "latency p99 ms",
-                  "detect ms/frame", "fuse ms/set", "dropped frames"], rows), "",
+        "2 s of warm-up per row. WS latency: capture time of the frame set -> receipt by a WebSocket client in "
+        "another process; fused latency: capture -> fusion done (the server's /v1/stats).", "",
+        md_table(["run", "cameras", "tags", "frame sets/s", "WS msgs/s", "WS latency p50 ms", "WS latency p99 ms",
+                  "fused latency p99 ms", "detect ms/frame", "fuse ms/set", "dropped frames"], rows), "",
         f"Targets (issue 4): >= 60 frame sets/s sustained, p99 latency < 30 ms (the paper: 16 fps). "
         f"Max rate here {ref:.1f} sets/s ({ref / 16:.1f}x the paper's 16 fps); at 60 fps paced: "
         f"{paced['sets_per_s']:.1f} sets/s, p99 {paced['p99_ms']:.1f} ms.", "",

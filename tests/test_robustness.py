@@ -127,27 +127,14 @@ def test_many_clients_and_misbehaving_ones(server):
     time.sleep(1.0)
     one_client_fps = server.pipeline.stats.fps()
 
-    async def swarm(seconds):
-        import websockets
+    # the 100 clients live in another process, as real clients do (not on the server's GIL)
+    import multiprocessing as mp
 
-        readers, idle = [], []
-        for k in range(100):
-            ws = await websockets.connect(url, max_queue=4)
-            (readers if k % 2 == 0 else idle).append(ws)  # half never read
-        counts = [0] * len(readers)
-
-        async def read(i, ws):
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < seconds:
-                await ws.recv()
-                counts[i] += 1
-
-        await asyncio.gather(*(read(i, ws) for i, ws in enumerate(readers)))
-        for ws in readers + idle:
-            await ws.close()
-        return counts
-
-    counts = asyncio.run(swarm(4.0))
+    q = mp.Queue()
+    proc = mp.Process(target=_swarm, args=(url, 4.0, q))
+    proc.start()
+    counts = q.get(timeout=60)
+    proc.join(10)
     many_fps = server.pipeline.stats.fps()
     assert min(counts) > 0
     assert many_fps >= 0.9 * one_client_fps, (many_fps, one_client_fps)
@@ -186,6 +173,30 @@ def test_many_clients_and_misbehaving_ones(server):
                 w4.recv(timeout=3)
     assert httpx.get(b + "/v1/health").json()["status"] == "ok"
     assert server.pipeline.running
+
+
+def _swarm(url: str, seconds: float, q) -> None:
+    async def main():
+        import websockets
+
+        readers, idle = [], []
+        for k in range(100):
+            ws = await websockets.connect(url, max_queue=4)
+            (readers if k % 2 == 0 else idle).append(ws)  # half never read
+        counts = [0] * len(readers)
+
+        async def read(i, ws):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                await ws.recv()
+                counts[i] += 1
+
+        await asyncio.gather(*(read(i, ws) for i, ws in enumerate(readers)))
+        for ws in readers + idle:
+            await ws.close()
+        return counts
+
+    q.put(asyncio.run(main()))
 
 
 def test_recording_survives_sigkill(tmp_path):
