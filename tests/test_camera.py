@@ -56,3 +56,16 @@ def test_bad_intrinsics_are_refused_with_the_field_named():
         Intrinsics(np.eye(3), [0, 0, 0], (640, 480))
     with pytest.raises(ValueError, match="R"):
         Camera("c", Intrinsics(np.eye(3), [], (10, 10)), np.ones((3, 3)), np.zeros(3))
+
+
+def test_quaternion_matches_scipy_on_every_branch():
+    from scipy.spatial.transform import Rotation
+
+    from tracker.geometry import matrix_to_quat_xyzw
+
+    mats = list(Rotation.random(200, random_state=1).as_matrix())
+    mats += [np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)]
+    for R in mats:
+        q = matrix_to_quat_xyzw(R)
+        ref = Rotation.from_matrix(R).as_quat()
+        assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-9 and q[3] >= 0

@@ -68,7 +68,8 @@ class RerunLogger:
         self.trajectory_s = trajectory_s
         self.images = images
         self.image_scale = image_scale
-        self.camera_every = max(int(camera_every), 1)  # per-camera 2D overlays on every n-th frame set
+        # per-camera 2D overlays and trajectory strips on every n-th frame set (joints: every set)
+        self.camera_every = max(int(camera_every), 1)
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
         if mode == "save":
@@ -133,7 +134,7 @@ class RerunLogger:
             traj.append((poses.timestamp, p))
             while traj and traj[0][0] < poses.timestamp - self.trajectory_s:
                 traj.popleft()
-            if len(traj) >= 2:
+            if len(traj) >= 2 and self.logged % self.camera_every == 0:
                 rec.log(f"world/trajectories/{j.name}", rr.LineStrips3D([np.array([x for _, x in traj])],
                                                                         colors=[METHOD_COLOURS.get(j.method)]))
             rec.log(f"plots/{j.name}/position_m", rr.Scalars(p))  # three series: x, y, z
