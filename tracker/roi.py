@@ -10,6 +10,7 @@ frames to pick up tags that came back into view.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from dataclasses import replace
@@ -44,6 +45,16 @@ def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pa
             if merged:
                 break
     return [tuple(b) for b in boxes]
+
+
+def _lower_priority(niceness: int = 10) -> None:
+    """Run this (background search) thread at a lower scheduling priority, so that on a small
+    machine its 25 ms bursts do not delay the frames in flight (Linux threads have their own
+    nice value; elsewhere this does nothing)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+    except (AttributeError, OSError):
+        pass
 
 
 class RoiDetector:
@@ -91,6 +102,10 @@ class RoiDetector:
         self.full_searches += 1
         return dets
 
+    def _discover_in_background(self, image: np.ndarray, camera: str, frame: int) -> None:
+        _lower_priority()
+        self._discover(image, camera, frame)
+
     def _discover(self, image: np.ndarray, camera: str, frame: int) -> None:
         try:
             found = {d.tag_id: d for d in self._full_search(image, camera, frame) if d.tag_id in self.wanted}
@@ -121,7 +136,7 @@ class RoiDetector:
             self._last_full = now
             if self.discover_async:
                 self._busy.set()
-                threading.Thread(target=self._discover, args=(image, camera, frame), daemon=True,
+                threading.Thread(target=self._discover_in_background, args=(image, camera, frame), daemon=True,
                                  name=f"discover-{camera}").start()
             else:
                 self._busy.set()
