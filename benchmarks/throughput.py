@@ -146,9 +146,10 @@ def main() -> None:
         f"Three simulated cameras 1280x720 (pre-rendered, looped), detection with ROI tracking, fusion (nview), "
         f"the FastAPI server and one WebSocket client, all in one process; {a.seconds:.0f} s measured after "
         "2 s of warm-up per row. WS latency: capture time of the frame set -> receipt by a WebSocket client in "
-        "another process; fused latency: capture -> fusion done (the server's /v1/stats).", "",
+        "another process; fused latency: capture -> fusion done, as the server's /v1/stats reports it (its "
+        "window of the last 2000 frame sets starts in the warm-up).", "",
         md_table(["run", "cameras", "tags", "frame sets/s", "WS msgs/s", "WS latency p50 ms", "WS latency p99 ms",
-                  "fused latency p99 ms", "detect ms/frame", "fuse ms/set", "dropped frames"], rows), "",
+                  "fused latency p99 ms (last 2000 sets, warm-up included)", "detect ms/frame", "fuse ms/set", "dropped frames"], rows), "",
         f"Targets (issue 4): >= 60 frame sets/s sustained, p99 latency < 30 ms (the paper: 16 fps). "
         f"Max rate here {ref:.1f} sets/s ({ref / 16:.1f}x the paper's 16 fps); at 60 fps paced: "
         f"{paced['sets_per_s']:.1f} sets/s, p99 {paced['p99_ms']:.1f} ms.", "",
