@@ -33,7 +33,8 @@ from tracker.sim.scene import SimWorld  # noqa: E402
 def client(port: int, i: int, stop, received) -> None:
     from websockets.sync.client import connect
 
-    with connect(f"ws://127.0.0.1:{port}/v1/stream") as ws:
+    # no client-side keepalive: a client that never reads would otherwise close itself
+    with connect(f"ws://127.0.0.1:{port}/v1/stream", ping_interval=None) as ws:
         while not stop.is_set():
             if i % 3 == 2:  # every third client never reads
                 time.sleep(0.2)

@@ -102,19 +102,15 @@ def _Server(config):
 
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
-                banner=None) -> int:
+                banner=None, rerun_images: bool = False) -> int:
     """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration."""
     import uvicorn
 
     from server.app import create_app
     from tracker.service import build_pipeline
 
-    keep_images = record_frames
+    keep_images = record_frames or (rerun_mode != "off" and rerun_images)
     rr_logger = None
-    if rerun_mode != "off":
-        from tracker.rerun_log import RerunLogger, rerun_sink_wants_images
-
-        keep_images = keep_images or rerun_sink_wants_images(cfg)
     pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
     if record:
         from tracker.recorder import Recorder
@@ -124,7 +120,7 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
     if rerun_mode != "off":
         # live: the per-camera 2D overlays at every 2nd frame set keep Rerun's cost down
         rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                                world_truth=world, camera_every=2)
+                                world_truth=world, camera_every=2, images=rerun_images)
         rr_logger.attach(pipeline)
     app = create_app(settings, pipeline)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
@@ -176,7 +172,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
-                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner)
+                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -203,7 +199,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
         print("  Ctrl-C stops.")
 
     return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
-                       rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner)
+                       rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner,
+                       rerun_images=a.rerun_images)
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
@@ -259,6 +256,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--duration", type=float, help="stop after this many seconds")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
                        help="off | spawn | connect URL | save FILE.rrd | web")
+        p.add_argument("--rerun-images", action="store_true",
+                       help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
 
     s = sub.add_parser("serve", help="run cameras -> tracking -> REST/WebSocket server")
     s.add_argument("--config", required=True, help="config YAML (cameras, rig, scene, server)")

@@ -38,10 +38,6 @@ TRUTH_COLOUR = (230, 60, 60)
 MODES = ("spawn", "connect", "save", "web")
 
 
-def rerun_sink_wants_images(cfg) -> bool:
-    return False  # camera images are off by default for speed
-
-
 def blueprint(cameras: list[str]) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
