@@ -118,6 +118,8 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
         rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
         pipeline.add_sink(rec)
     if rerun_mode != "off":
+        from tracker.rerun_log import RerunLogger
+
         # live: the per-camera 2D overlays at every 2nd frame set keep Rerun's cost down
         rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
                                 world_truth=world, camera_every=2, images=rerun_images)

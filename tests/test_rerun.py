@@ -62,7 +62,8 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     cfg = tmp_path / "sim.yaml"
     src = (Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text()
     cfg.write_text(src.replace("frames: 120 ", "frames: 12 "))
-    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "4", "--rerun", "save", rrd, "--record", rec],
+    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "4", "--rerun", "save", rrd, "--record", rec,
+                        "--rerun-images"],
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"rerun {rrd}" in r.stdout
@@ -72,6 +73,8 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     logged = points_by_frame(data["/world/joints/joint2"])
     measured = {x["frame"]: x for x in lines if any(j["name"] == "joint2" for j in x["joints"])}
     assert set(logged) == set(measured)
+    images = [rb for rb in data["/world/cameras/cam1/image"] if any("EncodedImage" in n for n in rb.schema.names)]
+    assert images, "camera images were asked for (--rerun-images) but not logged"
     f = sorted(measured)[len(measured) // 2]
     pos = next(j["position_m"] for j in measured[f]["joints"] if j["name"] == "joint2")
     assert np.allclose(logged[f], pos, atol=1e-6)

@@ -216,5 +216,5 @@ def default_sim_settings(**overrides) -> SimSettings:
 __all__ = [
     "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "ServerConfig",
     "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
-    "default_sim_settings", "load_config", "np",
+    "default_sim_settings", "load_config",
 ]

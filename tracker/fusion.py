@@ -22,7 +22,6 @@ from tracker.datatypes import JointEstimate, TagDetection
 from tracker.geometry import matrix_to_quat_xyzw, tag_corners_local
 from tracker.mono import mono_position
 from tracker.triangulation import (
-    camera_centers,
     depths,
     fit_tag_square,
     kabsch,
@@ -63,12 +62,10 @@ class _Views:
     Ms: np.ndarray  # (V, 3, 4)
     centers_uv: np.ndarray  # (V, 2) ideal pixels
     corners_uv: np.ndarray  # (V, 4, 2) ideal pixels
-    cam_centers: np.ndarray  # (V, 3) metres
 
     def take(self, idx) -> _Views:
         idx = list(idx)
-        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx],
-                      self.corners_uv[idx], self.cam_centers[idx])
+        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx])
 
 
 def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera]) -> _Views:
@@ -83,8 +80,7 @@ def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera])
         cen.append(pts[0])
         cor.append(pts[1:])
     Ms_a = np.array(Ms).reshape(-1, 3, 4)
-    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2),
-                  camera_centers(Ms_a) if len(names) else np.zeros((0, 3)))
+    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2))
 
 
 def _orientation_from_corners(v: _Views, local: np.ndarray) -> np.ndarray | None:

@@ -15,6 +15,7 @@ from tracker.datatypes import FrameSet, JointEstimate, TagDetection
 from tracker.detection import DetectorSettings, TagDetector
 from tracker.fusion import FusionSettings, fuse_joint
 from tracker.poses import PosesFrame, poses_frame
+from tracker.roi import RoiDetector
 from tracker.rig import CameraRig
 from tracker.scene import SceneSpec
 
@@ -77,7 +78,11 @@ class Tracker:
         ds = detector_settings(detector)
         if detector.family != scene.tag_family:
             ds = DetectorSettings(**{**ds.__dict__, "family": scene.tag_family})
-        self.detectors = {name: TagDetector(ds) for name in rig.names}
+        wanted = {j.tag_id for j in scene.joints}
+        # offline frames come in order, so the joint tags are searched near their last positions;
+        # any frame with a tag missing gets a full-resolution full-frame search (nothing is lost)
+        self.detectors = {name: RoiDetector(ds, wanted, retry_interval_s=0.0, discover_async=False) if wanted
+                          else TagDetector(ds) for name in rig.names}
         self.times = StageTimes()
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
 

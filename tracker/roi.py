@@ -60,17 +60,21 @@ def _lower_priority(niceness: int = 10) -> None:
 class RoiDetector:
     """Detects the wanted tags, searching near their last positions when it can.
 
-    Full-frame searches: synchronous only when nothing is tracked (start-up, or every tag
-    lost); otherwise they run in a background thread (``discover_async``) on a recent frame,
-    every ``full_interval_s`` while all wanted tags are tracked and every
-    ``retry_interval_s`` while one is missing, and what they find seeds the next frame's
-    search boxes. A full search therefore never delays a frame set.
+    Full-frame searches run at the configured quad_decimate every ``full_interval_s`` while
+    every wanted tag is tracked, and at quad_decimate 1 every ``retry_interval_s`` while one
+    is missing (at 2 a small or oblique tag can be missed in the decimated image, though it
+    is found at full resolution: measured on the simulator, 6 vs 60 of 60 frames for one
+    camera). With ``discover_async`` (live) they run in a low-priority background thread on a
+    recent frame and seed the next frame's boxes, so a search never delays a frame set; the
+    only synchronous one is when nothing is tracked. Without it (offline) they run on the
+    frame itself, so nothing a full search would find is lost.
     """
 
     def __init__(self, settings: DetectorSettings, wanted: set[int], full_interval_s: float = 1.0,
-                 retry_interval_s: float = 0.25, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
+                 retry_interval_s: float = 1.0, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
                  discover_async: bool = True):
         self.full = TagDetector(settings)
+        self.fine = TagDetector(replace(settings, quad_decimate=1.0)) if settings.quad_decimate > 1 else self.full
         self.crop = TagDetector(replace(settings, quad_decimate=1.0))
         self.wanted = set(wanted)
         self.full_interval_s = full_interval_s
@@ -80,11 +84,12 @@ class RoiDetector:
         self.discover_async = discover_async
         self._prev: dict[int, TagDetection] = {}
         self._found: dict[int, TagDetection] = {}
-        self._full_lock = threading.Lock()  # the full-frame detector: background search or cold start
+        self._full_lock = threading.Lock()  # the full-frame detectors: background search or cold start
         self._found_lock = threading.Lock()  # only the hand-over of what a background search found
         self._busy = threading.Event()
         # spread the cameras' background searches over the interval
         self._last_full = time.monotonic() - full_interval_s + 0.1 * (phase % 10) * full_interval_s / 10
+        self._last_fine = -np.inf
         self.full_searches = 0
         self._closed = False
 
@@ -92,23 +97,24 @@ class RoiDetector:
         self._closed = True
         with self._full_lock:
             self.full.close()
+            self.fine.close()
         self.crop.close()
 
-    def _full_search(self, image: np.ndarray, camera: str, frame: int) -> list[TagDetection]:
+    def _full_search(self, image: np.ndarray, camera: str, frame: int, fine: bool = False) -> list[TagDetection]:
         with self._full_lock:
             if self._closed:
                 return []
-            dets = self.full.detect(image, camera, frame)
+            dets = (self.fine if fine else self.full).detect(image, camera, frame)
         self.full_searches += 1
         return dets
 
-    def _discover_in_background(self, image: np.ndarray, camera: str, frame: int) -> None:
+    def _discover_in_background(self, image: np.ndarray, camera: str, frame: int, fine: bool) -> None:
         _lower_priority()
-        self._discover(image, camera, frame)
+        self._discover(image, camera, frame, fine)
 
-    def _discover(self, image: np.ndarray, camera: str, frame: int) -> None:
+    def _discover(self, image: np.ndarray, camera: str, frame: int, fine: bool) -> None:
         try:
-            found = {d.tag_id: d for d in self._full_search(image, camera, frame) if d.tag_id in self.wanted}
+            found = {d.tag_id: d for d in self._full_search(image, camera, frame, fine) if d.tag_id in self.wanted}
             with self._found_lock:
                 self._found = found
         finally:
@@ -122,6 +128,9 @@ class RoiDetector:
         if not seeds:
             self._last_full = now
             dets = self._full_search(image, camera, frame)
+            if self.wanted - {d.tag_id for d in dets} and now - self._last_fine >= self.retry_interval_s:
+                self._last_fine = now
+                dets = self._full_search(image, camera, frame, fine=True)
             self._prev = self._best(dets)
             return dets
         dets = []
@@ -131,16 +140,22 @@ class RoiDetector:
                 dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
-        interval = self.retry_interval_s if self.wanted - set(self._prev) else self.full_interval_s
-        if now - self._last_full >= interval and not self._busy.is_set():
+        missing = bool(self.wanted - set(self._prev))
+        due = (now - self._last_fine >= self.retry_interval_s) if missing else (now - self._last_full >= self.full_interval_s)
+        if due and not self._busy.is_set():
+            if missing:
+                self._last_fine = now
             self._last_full = now
+            self._busy.set()
             if self.discover_async:
-                self._busy.set()
-                threading.Thread(target=self._discover_in_background, args=(image, camera, frame), daemon=True,
+                threading.Thread(target=self._discover_in_background, args=(image, camera, frame, missing), daemon=True,
                                  name=f"discover-{camera}").start()
             else:
-                self._busy.set()
-                self._discover(image, camera, frame)
+                self._discover(image, camera, frame, missing)
+                with self._found_lock:
+                    found, self._found = self._found, {}
+                # offline: what the search found in this very frame is this frame's result
+                self._prev = {**found, **self._prev}
         return list(self._prev.values())
 
     def _best(self, dets: list[TagDetection]) -> dict[int, TagDetection]:

@@ -12,7 +12,7 @@ from itertools import combinations
 import numpy as np
 from scipy.optimize import least_squares
 
-from tracker.geometry import matrix_to_rotvec, rotvec_to_matrix
+from tracker.geometry import rotvec_to_matrix
 
 
 # ---------------------------------------------------------------------------- linear methods

@@ -153,7 +153,7 @@ def write_truth_points(path: Path, world: SimWorld) -> None:
 
     sim = world.sim
     poses = []
-    for n, (k, first, last) in enumerate(world.holds):
+    for n, (_pose, first, last) in enumerate(world.holds):
         centres = world.true_centers(first)
         poses.append({
             "name": f"pose{n + 1}",
