@@ -21,6 +21,7 @@ def read_rrd(path):
 
 
 def points_by_frame(batches, column="Points3D:positions"):
+    """frame -> the first point (Points3D) or the value vector (Scalars) logged at it."""
     rows = {}
     for rb in batches:
         if column not in rb.schema.names:
@@ -28,7 +29,7 @@ def points_by_frame(batches, column="Points3D:positions"):
         frames = rb.column("frame").to_pylist()
         for f, pts in zip(frames, rb.column(column).to_pylist()):
             if pts:
-                rows[f] = np.array(pts[0])
+                rows[f] = np.array(pts[0] if column.startswith("Points3D") else pts)
     return rows
 
 
@@ -52,7 +53,12 @@ def test_offline_track_recording_matches_json_lines(nominal_dataset, tmp_path):
             pos = next(x["position_m"] for x in line["joints"] if x["name"] == j)
             assert np.allclose(logged[line["frame"]], pos, atol=1e-6)  # stored as float32
             assert np.linalg.norm(truth[line["frame"]] - np.array(pos)) < 0.003
-    assert "/world/arm" in data and "/plots/joint1/position_m" in data and "/plots/joint1/quality" in data
+    assert "/world/arm" in data and "/plots/joint1/quality" in data
+    plotted = points_by_frame(data["/plots/joint1/position_m"], column="Scalars:scalars")
+    assert len(plotted) == 60  # plots are sent in columns: every frame set is there
+    line = lines[30]
+    pos = next(x["position_m"] for x in line["joints"] if x["name"] == "joint1")
+    assert np.allclose(plotted[line["frame"]], pos, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -35,6 +35,12 @@ log = logging.getLogger("armtrack.rerun")
 
 METHOD_COLOURS = {"nview": (40, 200, 90), "pairwise_centroid": (60, 140, 255), "mono": (255, 170, 0)}
 TRUTH_COLOUR = (230, 60, 60)
+# Per-frame logs carry a class id, not a colour: one static AnnotationContext maps ids to
+# colours and labels (converting colours on every call cost ~0.7 ms per frame set).
+CLASSES = {"nview": 1, "pairwise_centroid": 2, "mono": 3, "truth": 4, "arm": 5, "tag": 6, "reprojection": 7,
+           "x": 8, "y": 9, "z": 10}
+CLASS_COLOURS = {**METHOD_COLOURS, "truth": TRUTH_COLOUR, "arm": (180, 180, 180), "tag": (255, 220, 0),
+                 "reprojection": (255, 0, 255), "x": (255, 0, 0), "y": (0, 255, 0), "z": (0, 0, 255)}
 MODES = ("spawn", "connect", "save", "web")
 
 
@@ -64,7 +70,8 @@ class RerunLogger:
         self.trajectory_s = trajectory_s
         self.images = images
         self.image_scale = image_scale
-        # per-camera 2D overlays and trajectory strips on every n-th frame set (joints: every set)
+        # per-camera 2D overlays, trajectory strips and orientation triads on every n-th frame set
+        # (joint positions on every set)
         self.camera_every = max(int(camera_every), 1)
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
@@ -81,6 +88,8 @@ class RerunLogger:
             rr.serve_web_viewer(connect_to=url, open_browser=False)
             log.info("Rerun web viewer on http://localhost:9090 (data %s)", url)
         self._traj: dict[str, deque] = {j.name: deque() for j in scene.joints}
+        self._plots: dict[str, list] = {}
+        self.plot_batch = 10
         self.logged = 0
         self.skipped = 0
         self._thread: threading.Thread | None = None
@@ -91,7 +100,12 @@ class RerunLogger:
     def log_static(self) -> None:
         rec = self.rec
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("/", rr.AnnotationContext([rr.AnnotationInfo(id=i, label=name, color=CLASS_COLOURS[name])
+                                            for name, i in CLASSES.items()]), static=True)
         for j in self.scene.joints:
+            rec.log(f"world/joints/{j.name}", rr.Points3D.from_fields(labels=[j.name], radii=0.006), static=True)
+            rec.log(f"world/truth/{j.name}", rr.Points3D.from_fields(radii=0.004, class_ids=[CLASSES["truth"]]),
+                    static=True)
             rec.log(f"plots/{j.name}/position_m", rr.SeriesLines(names=["x (m)", "y (m)", "z (m)"]), static=True)
             rec.log(f"plots/{j.name}/quality", rr.SeriesLines(names=["views", "reprojection RMS (px)"]), static=True)
         rec.log("world/axes", rr.Arrows3D(vectors=np.eye(3) * 0.1, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)],
@@ -118,40 +132,54 @@ class RerunLogger:
         for j in poses.joints:
             p = np.array(j.position_m)
             positions[j.name] = p
-            rec.log(f"world/joints/{j.name}", rr.Points3D([p], labels=[j.name], radii=0.006,
-                                                          colors=[METHOD_COLOURS.get(j.method, (255, 255, 255))]))
-            if j.orientation_xyzw is not None:
+            # label and radius are static (logged once): only the position and method change
+            rec.log(f"world/joints/{j.name}", rr.Points3D.from_fields(positions=[p], class_ids=[CLASSES.get(j.method, 0)]))
+            if j.orientation_xyzw is not None and self.logged % self.camera_every == 0:
                 from scipy.spatial.transform import Rotation
 
                 R = Rotation.from_quat(j.orientation_xyzw).as_matrix()
                 rec.log(f"world/joints/{j.name}/axes", rr.Arrows3D(origins=[p] * 3, vectors=R.T * 0.03,
-                                                                   colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
+                                                                   class_ids=[8, 9, 10]))
             traj = self._traj.setdefault(j.name, deque())
             traj.append((poses.timestamp, p))
             while traj and traj[0][0] < poses.timestamp - self.trajectory_s:
                 traj.popleft()
             if len(traj) >= 2 and self.logged % self.camera_every == 0:
                 rec.log(f"world/trajectories/{j.name}", rr.LineStrips3D([np.array([x for _, x in traj])],
-                                                                        colors=[METHOD_COLOURS.get(j.method)]))
-            rec.log(f"plots/{j.name}/position_m", rr.Scalars(p))  # three series: x, y, z
-            rec.log(f"plots/{j.name}/quality", rr.Scalars([len(j.views), j.reprojection_error_px]))  # views, RMS px
+                                                                        class_ids=[CLASSES.get(j.method, 0)]))
+            # plots go out in columns of plot_batch frame sets: one call instead of two per set and joint
+            self._plots.setdefault(j.name, []).append((poses.frame, float(poses.timestamp), p,
+                                                      (len(j.views), j.reprojection_error_px)))
         for j in self.scene.joints:
             if j.name not in positions:
                 rec.log(f"world/joints/{j.name}", rr.Clear(recursive=True))  # not seen: show nothing, not a stale point
         chain = [positions[j.name] for j in self.scene.joints if j.name in positions]
         if len(chain) >= 2:
-            rec.log("world/arm", rr.LineStrips3D([np.array(chain)], colors=[(180, 180, 180)]))
+            rec.log("world/arm", rr.LineStrips3D([np.array(chain)], class_ids=[CLASSES["arm"]]))
         if truth:
             for name, p in truth.items():
-                rec.log(f"world/truth/{name}", rr.Points3D([p], radii=0.004, colors=[TRUTH_COLOUR]))
+                rec.log(f"world/truth/{name}", rr.Points3D.from_fields(positions=[p]))
         if fs is not None and self.logged % self.camera_every == 0:
             self._log_cameras(fs, positions, images or {})
         self.logged += 1
+        if self.logged % self.plot_batch == 0:
+            self.flush_plots()
+
+    def flush_plots(self) -> None:
+        for name, rows in self._plots.items():
+            if not rows:
+                continue
+            idx = [rr.TimeColumn("frame", sequence=[r[0] for r in rows]),
+                   rr.TimeColumn("capture_time", duration=[r[1] for r in rows])]
+            self.rec.send_columns(f"plots/{name}/position_m", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=np.array([r[2] for r in rows])))
+            self.rec.send_columns(f"plots/{name}/quality", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=np.array([r[3] for r in rows], dtype=np.float64)))
+        self._plots = {}
 
     def _log_cameras(self, fs: FrameSet, positions: dict[str, np.ndarray], images: dict) -> None:
         rec = self.rec
         pts = np.array(list(positions.values())) if positions else np.zeros((0, 3))
-        names = list(positions)
         for cam in self.rig:
             base = f"world/cameras/{cam.name}/image"
             if self.images and cam.name in images:
@@ -166,14 +194,13 @@ class RerunLogger:
             if dets:
                 strips = [np.vstack([d.corners_px, d.corners_px[:1]]) for d in dets]
                 rec.log(f"{base}/tags", rr.LineStrips2D(strips, labels=[str(d.tag_id) for d in dets],
-                                                        colors=[(255, 220, 0)]))
+                                                        class_ids=[CLASSES["tag"]]))
             else:
                 rec.log(f"{base}/tags", rr.Clear(recursive=False))
             if len(pts):
                 uv = cam.project(pts)
                 ok = np.all(np.isfinite(uv), axis=1)
-                rec.log(f"{base}/reprojection", rr.Points2D(uv[ok], labels=[n for n, k in zip(names, ok) if k],
-                                                            radii=3.0, colors=[(255, 0, 255)]))
+                rec.log(f"{base}/reprojection", rr.Points2D(uv[ok], radii=3.0, class_ids=[CLASSES["reprojection"]]))
 
     # ------------------------------------------------------------------ live
     def attach(self, pipeline) -> None:
@@ -213,5 +240,6 @@ class RerunLogger:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5)
+        self.flush_plots()
         self.rec.flush()
         self.rec.disconnect()
