@@ -131,14 +131,18 @@ def main() -> None:
                      r["fused_p99_ms"], r["detect_ms"], r["fuse_ms"], r["dropped"]])
         return r
 
-    base = measure("lockstep (max rate)", lockstep=True)
+    # Rerun on and off interleaved, medians of each: single runs here differ by ~10% between
+    # themselves, the size of the effect to measure
+    offs, ons = [], []
+    for k in range(2 if a.quick else 3):
+        offs.append(measure(f"lockstep (max rate), run {k + 1}", lockstep=True)["sets_per_s"])
+        ons.append(measure(f"lockstep + Rerun save, run {k + 1}", lockstep=True, rerun=True)["sets_per_s"])
     paced = measure("paced 60 fps", lockstep=False, fps=60.0)
-    with_rr = measure("lockstep + Rerun save", lockstep=True, rerun=True)
-    base2 = measure("lockstep (repeat, same run)", lockstep=True)
     for k in ([2, 6] if a.quick else [2, 4, 6]):
         measure(f"lockstep, {k} cameras", n_cams=k, lockstep=True)
     measure("lockstep, 6 tags", n_joints=6, lockstep=True)
-    ref = np.median([base["sets_per_s"], base2["sets_per_s"]])
+    ref = float(np.median(offs))
+    with_rr = {"sets_per_s": float(np.median(ons))}
     cost = 100 * (1 - with_rr["sets_per_s"] / ref)
     body = [
         "## Throughput and latency (benchmarks/throughput.py)", "",
@@ -153,8 +157,8 @@ def main() -> None:
         f"Targets (issue 4): >= 60 frame sets/s sustained, p99 latency < 30 ms (the paper: 16 fps). "
         f"Max rate here {ref:.1f} sets/s ({ref / 16:.1f}x the paper's 16 fps); at 60 fps paced: "
         f"{paced['sets_per_s']:.1f} sets/s, p99 {paced['p99_ms']:.1f} ms.", "",
-        f"Rerun logging cost (images off): {with_rr['sets_per_s']:.1f} vs {ref:.1f} sets/s without "
-        f"(median of two runs without) = {cost:.1f}% (target < 10%).", "",
+        f"Rerun logging cost (images off): median {with_rr['sets_per_s']:.1f} sets/s with vs {ref:.1f} without, "
+        f"runs interleaved = {cost:.1f}% (target < 10%).", "",
     ]
     text = "\n".join(body)
     print(text)
