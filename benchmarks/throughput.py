@@ -63,7 +63,7 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
 
         tmp = tempfile.TemporaryDirectory()
         logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),
-                             camera_every=2)  # as `serve --rerun` does
+                             camera_every=4)  # as `serve --rerun` does
         logger.attach(pipeline)
     app = create_app(ServerConfig(), pipeline)
     port = free_port()

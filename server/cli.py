@@ -120,9 +120,9 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
     if rerun_mode != "off":
         from tracker.rerun_log import RerunLogger
 
-        # live: the per-camera 2D overlays at every 2nd frame set keep Rerun's cost down
+        # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
         rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                                world_truth=world, camera_every=2, images=rerun_images)
+                                world_truth=world, camera_every=4, images=rerun_images)
         rr_logger.attach(pipeline)
     app = create_app(settings, pipeline)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
