@@ -33,6 +33,8 @@ class TrackSummary:
     wall_s: float = 0.0
     skipped_images: int = 0
     coverage: dict[str, dict[str, int]] = field(default_factory=dict)  # method -> joint -> frames
+    detect_ms_per_set: float = 0.0
+    fuse_ms_per_set: float = 0.0
     outputs: dict[str, Path] = field(default_factory=dict)
     errors: dict[str, dict[str, float]] = field(default_factory=dict)  # method -> stats (mm)
 
@@ -41,7 +43,8 @@ class TrackSummary:
         return self.frame_sets / self.wall_s if self.wall_s > 0 else 0.0
 
     def lines(self, joints: list[str]) -> list[str]:
-        out = [f"{self.frame_sets} frame sets in {self.wall_s:.1f} s ({self.fps:.1f} frame sets/s), "
+        out = [f"{self.frame_sets} frame sets in {self.wall_s:.1f} s ({self.fps:.1f} frame sets/s; detection "
+               f"{self.detect_ms_per_set:.1f} ms, fusion {self.fuse_ms_per_set:.1f} ms per set), "
                f"{self.skipped_images} unreadable or mismatched images skipped"]
         for m, cov in self.coverage.items():
             parts = ", ".join(f"{j} {100.0 * cov.get(j, 0) / max(self.frame_sets, 1):.0f}%" for j in joints)
@@ -147,6 +150,9 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
             w.close()
         tracker.close()
     summary.wall_s = time.perf_counter() - t0
+    if tracker.times.frames:
+        summary.detect_ms_per_set = 1e3 * tracker.times.detect_s / tracker.times.frames
+        summary.fuse_ms_per_set = 1e3 * tracker.times.fuse_s / tracker.times.frames
     if gt is not None:
         for m, ps in results.items():
             errs = position_errors(ps, gt)

@@ -97,11 +97,6 @@ def depths(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
     return Ms[:, 2, :3] @ X + Ms[:, 2, 3]
 
 
-def camera_centers(Ms: np.ndarray) -> np.ndarray:
-    """Ms: (V, 3, 4) -> (V, 3) optical centres, the right null vectors of M."""
-    return np.array([-np.linalg.solve(M[:, :3], M[:, 3]) for M in Ms])
-
-
 def ray_directions(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (V, 3) unit viewing-ray directions in the world."""
     h = np.concatenate([uvs, np.ones((len(uvs), 1))], axis=1)
