@@ -233,7 +233,10 @@ def main() -> None:
             summ, _ = track_dataset(ds, rig_path, Path(tmp) / "p.jsonl", ["pairwise_centroid", "nview"], progress=False)
             gt = read_gt(ds / "gt.csv")
             for m, p in summ.outputs.items():
-                e = np.concatenate(list(position_errors(read_poses(p), gt).values()))
+                frames = list(read_poses(p))
+                e = np.concatenate(list(position_errors(frames, gt).values()))
+                methods = [j.method for f in frames for j in f.joints]
+                MONO[:] = [methods.count("mono"), len(methods)]
                 label = "per-camera PnP + refinement" + (" + joint-tag bundle adjustment" if refine else "")
                 rows.append(row(m, e, 1.0, (label,)))
     sections.append("### End to end: calibrated from what a user knows (board, tag sizes, world tag id)\n\n"
