@@ -294,7 +294,6 @@ class LivePipeline:
         self.method = tracker.methods[0]
         self._stop_evt = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="tracking-loop", daemon=True)
-        self._frame_counter = 0
 
     def add_sink(self, sink: Sink) -> None:
         self.sinks.append(sink)
@@ -351,9 +350,9 @@ class LivePipeline:
         frames = g.frames
         t_mean = float(np.mean([f.capture_time for f in frames.values()]))
         missing = tuple(c for c in self.workers if c not in frames)
-        fs = FrameSet(self._frame_counter, t_mean, {c: f.detections for c, f in frames.items()}, missing,
+        # frame sets count from 0: this one's number is the count of those fused before it
+        fs = FrameSet(self.stats.frame_sets, t_mean, {c: f.detections for c, f in frames.items()}, missing,
                       {c: f.capture_time for c, f in frames.items()})
-        self._frame_counter += 1
         poses = self.tracker.fuse(fs)[self.method]
         idx = {f.source_index for f in frames.values()}
         if len(idx) == 1 and None not in idx:

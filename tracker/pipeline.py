@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,7 +62,6 @@ class StageTimes:
     detect_s: float = 0.0
     fuse_s: float = 0.0
     frames: int = 0
-    per_camera_detect_s: dict[str, float] = field(default_factory=dict)
 
 
 class Tracker:
@@ -92,10 +91,7 @@ class Tracker:
             d.close()
 
     def detect(self, camera: str, image: np.ndarray, frame: int) -> list[TagDetection]:
-        t0 = time.perf_counter()
-        dets = self.detectors[camera].detect(image, camera, frame)
-        self.times.per_camera_detect_s[camera] = self.times.per_camera_detect_s.get(camera, 0.0) + time.perf_counter() - t0
-        return dets
+        return self.detectors[camera].detect(image, camera, frame)
 
     def detect_all(self, frame: int, images: dict[str, np.ndarray | None]) -> dict[str, list[TagDetection]]:
         """Detect in every camera's image concurrently; None images are left out."""

@@ -42,6 +42,10 @@ class TrackSummary:
     def fps(self) -> float:
         return self.frame_sets / self.wall_s if self.wall_s > 0 else 0.0
 
+    def count(self, key: str, p: PosesFrame) -> None:
+        for j in p.joints:
+            self.coverage[key][j.name] = self.coverage[key].get(j.name, 0) + 1
+
     def lines(self, joints: list[str]) -> list[str]:
         out = [f"{self.frame_sets} frame sets in {self.wall_s:.1f} s ({self.fps:.1f} frame sets/s; detection "
                f"{self.detect_ms_per_set:.1f} ms, fusion {self.fuse_ms_per_set:.1f} ms per set), "
@@ -56,13 +60,21 @@ class TrackSummary:
         return out
 
 
-def output_paths(out: str | Path, methods: list[str]) -> dict[str, Path]:
-    """The first method writes `out`; each further one `out` with `.<method>` before the suffix."""
+def output_paths(out: str | Path, keys: list[str]) -> dict[str, Path]:
+    """The first key (method) writes `out`; each further one (a method, or `method.cam+cam`)
+    `out` with `.<key>` before the suffix."""
     out = Path(out)
-    paths = {methods[0]: out}
-    for m in methods[1:]:
-        paths[m] = out.with_name(f"{out.stem}.{m}{out.suffix or '.jsonl'}")
+    paths = {keys[0]: out}
+    for k in keys[1:]:
+        paths[k] = out.with_name(f"{out.stem}.{k}{out.suffix or '.jsonl'}")
     return paths
+
+
+def open_outputs(paths: dict[str, Path]) -> dict[str, PosesWriter]:
+    """Fresh poses files: an earlier run's lines are never mixed with this run's."""
+    for p in paths.values():
+        p.unlink(missing_ok=True)
+    return {k: PosesWriter(p) for k, p in paths.items()}
 
 
 def check_image_size(camera: str, img: np.ndarray, rig: CameraRig, where: str) -> None:
@@ -85,16 +97,9 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     if missing:
         raise DataError(f"cameras {missing} have frames but are not in the rig (rig has {rig.names})")
     tracker = Tracker(rig.subset(list(sources)), scene, detector, fusion, methods)
-    paths = output_paths(out, methods)
-    extra: dict[str, tuple[str, list[str]]] = {}
-    for sub in subsets or []:
-        for m in methods:
-            key = f"{m}.{'+'.join(sub)}"
-            extra[key] = (m, sub)
-            paths[key] = Path(out).with_name(f"{Path(out).stem}.{key}{Path(out).suffix or '.jsonl'}")
-    for p in paths.values():
-        p.unlink(missing_ok=True)
-    writers = {m: PosesWriter(p) for m, p in paths.items()}
+    extra = {f"{m}.{'+'.join(sub)}": (m, sub) for sub in subsets or [] for m in methods}
+    paths = output_paths(out, methods + list(extra))
+    writers = open_outputs(paths)
     indices = sorted(set().union(*[set(s.indices) for s in sources.values()]))
     videos_open_ended = any(isinstance(s, VideoSource) and not s.indices for s in sources.values())
     if not indices and not videos_open_ended:
@@ -141,8 +146,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
                     p.source_frame = idx  # extra key: the data set's own frame number
                 writers[m].write(p)
                 results[m].append(p)
-                for j in p.joints:
-                    summary.coverage[m][j.name] = summary.coverage[m].get(j.name, 0) + 1
+                summary.count(m, p)
             summary.frame_sets += 1
     finally:
         bar.close()
@@ -244,17 +248,14 @@ def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fu
     tracker = Tracker(rig, scene, fusion=fusion, methods=methods)
     paths = output_paths(out, methods)
     summary = TrackSummary(outputs=paths, coverage={m: {} for m in methods})
-    for p in paths.values():
-        p.unlink(missing_ok=True)
-    writers = {m: PosesWriter(p) for m, p in paths.items()}
+    writers = open_outputs(paths)
     t0 = time.perf_counter()
     try:
         for fs in tqdm(read_detections(folder / "detections.jsonl"), desc="replaying", unit="frame set",
                        disable=not progress):
             for m, p in tracker.fuse(fs).items():
                 writers[m].write(p)
-                for j in p.joints:
-                    summary.coverage[m][j.name] = summary.coverage[m].get(j.name, 0) + 1
+                summary.count(m, p)
             summary.frame_sets += 1
     finally:
         for w in writers.values():
