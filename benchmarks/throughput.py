@@ -53,8 +53,8 @@ def ws_client(port: int, stop, out) -> None:
 
 
 def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, rerun: bool = False,
-        warmup_s: float = 2.0) -> dict:
-    cfg = ArmtrackConfig(sim=sim)
+        warmup_s: float = 3.0, camera_workers: str = "process") -> dict:
+    cfg = ArmtrackConfig(sim=sim, live={"camera_workers": camera_workers})
     pipeline, world = build_pipeline(cfg, fps=fps, lockstep=lockstep, sim_images=frames, progress=False)
     logger = None
     tmp = None
@@ -80,7 +80,7 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
         t1 = time.monotonic()
         status = pipeline.camera_status()
         fuse_ms = pipeline.stats.fuse_ms
-        fused_lat = pipeline.stats.latency_ms()
+        stages = np.array([r for r in list(pipeline.stats.recent) if t0 <= r[0] <= t1]) * 1e3
         stop.set()
         samples = out.get(timeout=10)
         proc.join(5)
@@ -91,7 +91,10 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
     return {
         "sets_per_s": (n1 - n0) / (t1 - t0),
         "ws_msgs_per_s": len(L) / (t1 - t0),
-        "fused_p99_ms": fused_lat.get("p99_ms", float("nan")),
+        "detected_p50_ms": float(np.percentile(stages[:, 2], 50)) if stages.size else float("nan"),
+        "detected_p99_ms": float(np.percentile(stages[:, 2], 99)) if stages.size else float("nan"),
+        "fused_p50_ms": float(np.percentile(stages[:, 1], 50)) if stages.size else float("nan"),
+        "fused_p99_ms": float(np.percentile(stages[:, 1], 99)) if stages.size else float("nan"),
         "p50_ms": float(np.percentile(L, 50)) if L.size else float("nan"),
         "p99_ms": float(np.percentile(L, 99)) if L.size else float("nan"),
         "detect_ms": float(np.mean([s.detect_ms for s in status.values()])),

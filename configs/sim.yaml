@@ -31,6 +31,9 @@ sync:
   max_skew_s: 0.008      # cameras within this of each other form one frame set (< half the frame period)
   timeout_s: 0.1         # how long to wait for a late camera before fusing without it
 
+live:
+  camera_workers: process  # each camera's capture + detection in its own process | thread (one process)
+
 server:
   host: 127.0.0.1        # 0.0.0.0 exposes the API to the network: set a token
   port: 8000

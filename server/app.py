@@ -66,7 +66,7 @@ class JointHistory(BaseModel):
 
 class CameraInfo(BaseModel):
     name: str
-    state: str = Field(description="starting | running | stalled | retrying | stopped")
+    state: str = Field(description="starting | running | stalled | retrying | failed | stopped")
     fps: float = Field(description="frames per second delivered")
     last_frame_time: float | None = Field(description="capture time of the newest frame, monotonic seconds")
     last_frame_age_s: float | None
@@ -88,7 +88,11 @@ class Health(BaseModel):
 class Stats(BaseModel):
     fps: float = Field(description="frame sets per second, recent")
     frame_sets: int
-    latency_ms: dict[str, float] = Field(description="capture -> fused, percentiles in milliseconds")
+    latency_ms: dict[str, float] = Field(description="capture -> fused, percentiles over the last "
+                                         "latency_window_s seconds, milliseconds")
+    detect_latency_ms: dict[str, float] = Field(description="capture -> the last camera's detections ready, "
+                                                "percentiles over the last latency_window_s seconds, milliseconds")
+    latency_window_s: float
     dropped_frames: int
     sets_with_missing_cameras: int
     fuse_ms: float
@@ -225,6 +229,7 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
     def get_stats() -> Stats:
         s = pipeline.stats
         return Stats(fps=round(s.fps(), 2), frame_sets=s.frame_sets, latency_ms=s.latency_ms(),
+                     detect_latency_ms=s.detect_latency_ms(), latency_window_s=s.window_s,
                      dropped_frames=pipeline.dropped_frames, sets_with_missing_cameras=s.sets_with_missing,
                      fuse_ms=round(s.fuse_ms, 3), ws_clients=len(hub.clients), ws_skipped_messages=hub.skipped,
                      ws_dropped_clients=hub.dropped_clients, uptime_s=round(time.monotonic() - started, 2))

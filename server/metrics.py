@@ -43,8 +43,8 @@ class Metrics:
         self._pipeline = pipeline
 
     def observe(self, fs, poses) -> None:
-        if self._pipeline.stats.latencies_s:
-            self.latency.observe(self._pipeline.stats.latencies_s[-1])
+        if self._pipeline.stats.last_latency_s is not None:
+            self.latency.observe(self._pipeline.stats.last_latency_s)
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST

@@ -104,9 +104,10 @@ def test_stalled_client_does_not_slow_another(live):
 
 
 def test_camera_stopped_mid_run_degrades_to_two_views(live):
-    src = next(w.source for w in live.pipeline.workers.values() if w.source.name == "cam2")
+    assert live.pipeline.camera_workers == "process"  # the service's default: cameras in processes
+    trigger = live.pipeline.sim.trigger
     wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 20)
-    src.fail_next = RuntimeError("camera unplugged")
+    trigger.unplug("cam2")  # the simulated cable: the camera process's source fails from now on
     try:
         cams = wait_until(lambda: {c["name"]: c for c in httpx.get(live.base + "/v1/cameras").json()
                                    if c["name"] == "cam2" and c["state"] == "retrying"}, 5)
@@ -124,8 +125,30 @@ def test_camera_stopped_mid_run_degrades_to_two_views(live):
         s = httpx.get(live.base + "/v1/stats").json()
         assert s["fps"] > 20  # no waiting for the dead camera
     finally:
-        src.fail_next = None
+        trigger.replug("cam2")
     wait_until(lambda: all(c["state"] == "running" for c in httpx.get(live.base + "/v1/cameras").json()), 10)
+
+
+def test_killed_camera_process_is_restarted_while_the_others_measure(live):
+    """A camera process that dies (a crash in a native library, the OOM killer) is restarted
+    with back-off; meanwhile the frame sets come from the two other cameras."""
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 20)
+    worker = live.pipeline.workers["cam1"]
+    pid = worker.pid
+    os.kill(pid, signal.SIGKILL)
+    cam = wait_until(lambda: next(c for c in httpx.get(live.base + "/v1/cameras").json()
+                                  if c["name"] == "cam1" and c["state"] == "retrying"), 5)
+    assert "camera process exited with code -9" in cam["last_error"]
+    with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
+        f = json.loads(ws.recv(timeout=5))
+    assert f["joints"] and all("cam1" not in j["views"] for j in f["joints"])
+    wait_until(lambda: next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")["state"]
+               == "running", 15)
+    assert worker.pid != pid and worker.restarts == 1
+    before = next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")["frames"]
+    time.sleep(0.5)
+    after = next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")
+    assert after["frames"] > before and after["failures"] >= 1  # counters carry on across the restart
 
 
 def test_token_is_required_when_set(sim_frames):

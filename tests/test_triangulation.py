@@ -147,3 +147,31 @@ def test_reported_covariance_matches_the_scatter():
     # traces agree within a factor of 1.6 either way (the 0.1 px floor and robust loss bias it)
     ratio = np.trace(rep) / np.trace(emp)
     assert 1 / 1.6 < ratio < 1.6, ratio
+
+
+@pytest.mark.parametrize("loss", ["linear", "huber"])
+def test_square_fit_reaches_the_scipy_minimum(loss):
+    """The analytic Gauss-Newton of fit_tag_square against scipy's least_squares on the same
+    cost (noisy corners, one view with a 3 px offset so that the Huber loss is active)."""
+    from scipy.optimize import least_squares
+
+    from tracker.geometry import matrix_to_rotvec
+    from tracker.triangulation import _square_residuals, fit_tag_square
+
+    rng = np.random.default_rng(5)
+    local = tag_corners_local(SIZE)
+    for trial in range(10):
+        T = tag_pose(rng)
+        dets = detections(T, RIG.names, 0.3, rng, offsets={"cam2": np.array([3.0, -1.0])} if trial % 2 else None)
+        Ms = np.array([RIG[n].projection_matrix for n in RIG.names])
+        uv = np.array([RIG[n].undistort_pixels(dets[n].corners_px) for n in RIG.names])
+        R, t, cov, rms = fit_tag_square(Ms, uv, local, loss=loss)
+        ref = least_squares(_square_residuals, np.concatenate([matrix_to_rotvec(T[:3, :3]), T[:3, 3]]),
+                            args=(Ms, uv, local), loss=loss, f_scale=1.0, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        # scipy's huber is per residual component, ours per corner (a 2-D distance): with the
+        # loss active the minima differ by a fraction of the noise; without, they coincide
+        tol = 1e-6 if loss == "linear" or trial % 2 == 0 else 2e-4
+        assert np.linalg.norm(t - ref.x[3:]) < tol, (trial, np.linalg.norm(t - ref.x[3:]))
+        if trial % 2 == 0:  # no biased view: near the truth
+            assert np.linalg.norm(t - T[:3, 3]) < 1e-3
+        assert np.all(np.linalg.eigvalsh(cov) > 0) and rms < 5

@@ -132,6 +132,12 @@ class SyncConfig(_Strict):
     timeout_s: float = Field(default=0.1, gt=0, description="wait this long for late cameras")
 
 
+class LiveConfig(_Strict):
+    camera_workers: Literal["process", "thread"] = Field(
+        default="process", description="process: each camera's capture and detection in a process of its own "
+        "(no interpreter lock shared with fusion and the server); thread: all in this process")
+
+
 class ArmtrackConfig(_Strict):
     """The config of `armtrack track --config` and `armtrack serve --config`.
 
@@ -146,6 +152,7 @@ class ArmtrackConfig(_Strict):
     detector: DetectorConfig = Field(default_factory=DetectorConfig)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     sync: SyncConfig = Field(default_factory=SyncConfig)
+    live: LiveConfig = Field(default_factory=LiveConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
     sim: SimSettings | None = None
 
@@ -214,7 +221,7 @@ def default_sim_settings(**overrides) -> SimSettings:
 
 
 __all__ = [
-    "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "ServerConfig",
+    "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "LiveConfig", "ServerConfig",
     "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
     "default_sim_settings", "load_config",
 ]

@@ -1,23 +1,27 @@
-"""The live pipeline: one worker thread per camera (source + detector), a frame-set
-assembler that groups frames by capture time, and the tracking loop that fuses each set
-and hands it to the sinks.
+"""The live pipeline: one worker per camera (source + detector), a frame-set assembler
+that groups frames by capture time, and the tracking loop that fuses each set and hands it
+to the sinks.
 
-Threads are enough: OpenCV decoding and the AprilTag C library release the GIL, so the
-workers' detections run in parallel (benchmarks/throughput.py measures it). Every hand-off
-is bounded: a worker's output queue drops its oldest frame when the loop is behind, and the
-sinks that may be slow (server, Rerun) get the newest frame set only (LatestValue).
+A worker is a thread here (CameraWorker) or a process of its own (CameraProcess in
+tracker/camera_process.py, what the service uses): OpenCV and the AprilTag C library
+release the interpreter lock, but the Python around them does not, and on a small machine
+the workers' Python competing with fusion and the server showed in the latency tail
+(benchmarks/throughput.py measures both). Every hand-off is bounded: the workers' output
+queue drops its oldest frame when the loop is behind, and the sinks that may be slow
+(server, Rerun) get the newest frame set only (LatestValue).
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -27,7 +31,14 @@ from tracker.pipeline import Tracker
 from tracker.poses import PosesFrame
 from tracker.roi import RoiDetector
 
+if TYPE_CHECKING:
+    from tracker.camera_process import CameraProcess
+
 log = logging.getLogger("armtrack.live")
+
+# camera processes (and the simulator's shared trigger) are spawned, never forked: the
+# service has threads (uvicorn, sinks) by the time they start
+MP_CONTEXT = mp.get_context("spawn")
 
 
 class LiveSource(Protocol):
@@ -90,10 +101,16 @@ class DropOldestQueue:
 
 
 # ---------------------------------------------------------------------------- camera workers
+def make_live_detector(settings: DetectorSettings, wanted: set[int], phase: int) -> TagDetector | RoiDetector:
+    """The detector of one live camera: ROI tracking of the wanted tags, when there are any
+    (phase spreads the cameras' background searches over time)."""
+    return RoiDetector(settings, wanted, phase=phase) if wanted else TagDetector(settings)
+
+
 @dataclass
 class CameraStatus:
     name: str
-    state: str = "starting"  # starting | running | stalled | retrying | stopped
+    state: str = "starting"  # starting | running | stalled | retrying | failed | stopped
     frames: int = 0
     detections: int = 0
     failures: int = 0
@@ -111,6 +128,7 @@ class CameraFrame:
     detections: list[TagDetection]
     image: np.ndarray | None = None  # kept only when a sink wants images
     source_index: int | None = None  # the source's own frame number, where it has one
+    ready_time: float | None = None  # monotonic seconds when the detections were done
 
 
 class CameraWorker(threading.Thread):
@@ -119,7 +137,8 @@ class CameraWorker(threading.Thread):
 
     def __init__(self, source: LiveSource, detector: TagDetector | RoiDetector, out: DropOldestQueue,
                  expected_size: tuple[int, int] | None = None, keep_images: bool = False,
-                 backoff_s: tuple[float, float] = (0.2, 5.0)):
+                 backoff_s: tuple[float, float] = (0.2, 5.0),
+                 on_status: Callable[[CameraStatus], None] | None = None):
         super().__init__(name=f"camera-{source.name}", daemon=True)
         self.source = source
         self.detector = detector
@@ -131,15 +150,21 @@ class CameraWorker(threading.Thread):
         self._backoff = backoff_s
         self._times: deque[float] = deque(maxlen=30)
         self._last_capture = -np.inf
+        self._on_status = on_status  # told of state changes that come without a frame
 
     def stop(self) -> None:
         self._stop_evt.set()
+
+    def _status_changed(self) -> None:
+        if self._on_status is not None:
+            self._on_status(self.status)
 
     def _fail(self, exc: Exception, delay: float) -> float:
         self.status.failures += 1
         self.status.last_error = f"{type(exc).__name__}: {exc}"
         self.status.state = "retrying"
         log.warning("camera %s: %s; retrying in %.1f s", self.source.name, self.status.last_error, delay)
+        self._status_changed()
         try:
             self.source.close()
         except Exception:  # noqa: BLE001 - closing a broken source may fail too
@@ -165,14 +190,12 @@ class CameraWorker(threading.Thread):
                 if t_cap <= self._last_capture:
                     # out-of-order or repeated timestamps would corrupt the assembly: drop the frame
                     self.status.last_error = f"timestamp {t_cap:.6f} s not after {self._last_capture:.6f} s; frame dropped"
+                    self._status_changed()
                     continue
                 self._last_capture = t_cap
                 t0 = time.perf_counter()
                 dets = self.detector.detect(img, self.source.name, seq)
                 dt = time.perf_counter() - t0
-                self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
-                                         getattr(self.source, "last_index", None)))
-                seq += 1
                 st = self.status
                 st.frames += 1
                 st.detections += len(dets)
@@ -182,6 +205,9 @@ class CameraWorker(threading.Thread):
                 self._times.append(time.monotonic())
                 if len(self._times) >= 2:
                     st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
+                self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
+                                         getattr(self.source, "last_index", None), time.monotonic()))
+                seq += 1
                 delay = self._backoff[0]
             except Exception as exc:  # noqa: BLE001 - any camera fault: report, back off, retry
                 opened = False
@@ -191,6 +217,7 @@ class CameraWorker(threading.Thread):
         finally:
             self.detector.close()
             self.status.state = "stopped"
+            self._status_changed()
 
 
 # ---------------------------------------------------------------------------- assembly
@@ -244,24 +271,52 @@ class FrameSetAssembler:
 # ---------------------------------------------------------------------------- the tracking loop
 @dataclass
 class LoopStats:
+    """The tracking loop's figures. Latencies are kept for the last window_s seconds (so
+    that start-up does not weigh on them once it is past): per frame set, capture -> fused
+    and capture -> the last camera's detections ready (its detection stage)."""
+
     frame_sets: int = 0
     started: float = field(default_factory=time.monotonic)
-    latencies_s: deque = field(default_factory=lambda: deque(maxlen=2000))  # capture -> fused
+    window_s: float = 10.0
+    # (fused at, capture -> fused, capture -> detections ready), monotonic seconds
+    recent: deque = field(default_factory=lambda: deque(maxlen=20000))
     set_times: deque = field(default_factory=lambda: deque(maxlen=300))
     sets_with_missing: int = 0
     fuse_ms: float = 0.0
+    last_latency_s: float | None = None
+
+    def add(self, fused_at: float, latency_s: float, detect_latency_s: float) -> None:
+        self.frame_sets += 1
+        self.set_times.append(fused_at)
+        self.last_latency_s = latency_s
+        self.recent.append((fused_at, latency_s, detect_latency_s))
 
     def fps(self) -> float:
         if len(self.set_times) < 2:
             return 0.0
         return (len(self.set_times) - 1) / max(self.set_times[-1] - self.set_times[0], 1e-9)
 
-    def latency_ms(self) -> dict[str, float]:
-        if not self.latencies_s:
+    def _window(self, column: int) -> np.ndarray:
+        recent = list(self.recent)
+        if not recent:
+            return np.empty(0)
+        a = np.array(recent)
+        return a[a[:, 0] >= max(a[-1, 0], time.monotonic()) - self.window_s, column] * 1e3
+
+    @staticmethod
+    def _percentiles(a: np.ndarray) -> dict[str, float]:
+        if not a.size:
             return {}
-        a = np.array(self.latencies_s) * 1e3
         return {"p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
                 "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+    def latency_ms(self) -> dict[str, float]:
+        """Capture -> fused over the last window_s seconds: p50, p90, p99, max (ms)."""
+        return self._percentiles(self._window(1))
+
+    def detect_latency_ms(self) -> dict[str, float]:
+        """Capture -> the last camera's detections ready, over the last window_s seconds (ms)."""
+        return self._percentiles(self._window(2))
 
 
 Sink = Callable[[FrameSet, PosesFrame, dict], None]  # (frame set, poses, images by camera)
@@ -272,21 +327,28 @@ class LivePipeline:
 
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
-                 queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5):
+                 queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5,
+                 camera_workers: str = "thread"):
+        """camera_workers: "thread" (CameraWorker, sources are used in this process) or
+        "process" (CameraProcess: each source is pickled to a camera process of its own)."""
+        if camera_workers not in ("thread", "process"):
+            raise ValueError(f"camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
         self.tracker = tracker
         self.stall_after_s = stall_after_s
+        self.camera_workers = camera_workers
         self.queue = DropOldestQueue(queue_size * max(len(sources), 1))
-        wanted = {j.tag_id for j in tracker.scene.joints}
+        wanted = {j.tag_id for j in tracker.scene.joints} if roi_tracking else set()
+        self.workers: dict[str, CameraWorker | CameraProcess] = {}
+        for i, s in enumerate(sources):
+            size = tracker.rig[s.name].image_size
+            if camera_workers == "process":
+                from tracker.camera_process import CameraProcess
 
-        def make_detector(i: int):
-            if roi_tracking and wanted:
-                return RoiDetector(detector, wanted, phase=i * 3)
-            return TagDetector(detector)
-
-        self.workers = {
-            s.name: CameraWorker(s, make_detector(i), self.queue, tracker.rig[s.name].image_size, keep_images)
-            for i, s in enumerate(sources)
-        }
+                self.workers[s.name] = CameraProcess(s, detector, wanted, i * 3, self.queue, size, keep_images)
+            else:
+                self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
+                                                    keep_images)
+        self.sim = None  # the simulated cameras (trigger, simulated cables) when the sources are simulated
         self.assembler = FrameSetAssembler([s.name for s in sources], max_skew_s, timeout_s)
         self.sinks: list[Sink] = []
         self.stats = LoopStats()
@@ -311,6 +373,8 @@ class LivePipeline:
         for w in self.workers.values():
             w.join(timeout)
         self.tracker.close()
+        if self.sim is not None:
+            self.sim.close()
 
     @property
     def running(self) -> bool:
@@ -359,9 +423,8 @@ class LivePipeline:
             poses.source_frame = idx.pop()  # extra key: which recorded/simulated frame this was
         now = time.monotonic()
         st = self.stats
-        st.frame_sets += 1
-        st.set_times.append(now)
-        st.latencies_s.append(now - t_mean)
+        ready = max((f.ready_time for f in frames.values() if f.ready_time is not None), default=now)
+        st.add(now, now - t_mean, ready - t_mean)
         st.sets_with_missing += bool(missing)
         st.fuse_ms = 0.9 * st.fuse_ms + 0.1 * (time.perf_counter() - t0) * 1e3
         images = {c: f.image for c, f in frames.items() if f.image is not None}

@@ -77,6 +77,7 @@ class Tracker:
         ds = detector_settings(detector)
         if detector.family != scene.tag_family:
             ds = DetectorSettings(**{**ds.__dict__, "family": scene.tag_family})
+        self.detector_settings = ds  # the scene's tag family wins over the detector config's
         wanted = {j.tag_id for j in scene.joints}
         # offline frames come in order, so the joint tags are searched near their last positions;
         # any frame with a tag missing gets a full-resolution full-frame search (nothing is lost)

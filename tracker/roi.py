@@ -4,8 +4,9 @@ A full-frame AprilTag search of a 1280x720 image costs ~25 ms at quad_decimate=2
 class of machine; three cameras at 60 frame sets/s leave ~5 ms per image on two cores. Once
 the joint tags have been found, the next frame is searched only in boxes around their last
 corners (at full resolution, so corner accuracy is the same); a full-frame search runs when
-a wanted tag was lost (at most every ``retry_every`` frames) and every ``full_every``
-frames to pick up tags that came back into view.
+a wanted tag was lost (at most every ``retry_interval_s``) and, optionally, every
+``full_interval_s`` while all are tracked (off by default: with every wanted tag tracked a
+search finds nothing new, and its 25 ms bursts showed in the live latency tail).
 """
 
 from __future__ import annotations
@@ -60,9 +61,9 @@ def _lower_priority(niceness: int = 10) -> None:
 class RoiDetector:
     """Detects the wanted tags, searching near their last positions when it can.
 
-    Full-frame searches run at the configured quad_decimate every ``full_interval_s`` while
-    every wanted tag is tracked, and at quad_decimate 1 every ``retry_interval_s`` while one
-    is missing (at 2 a small or oblique tag can be missed in the decimated image, though it
+    Full-frame searches run at quad_decimate 1 every ``retry_interval_s`` while a wanted tag
+    is missing, and (if ``full_interval_s`` is set) at the configured quad_decimate every
+    ``full_interval_s`` while every wanted tag is tracked (at 2 a small or oblique tag can be missed in the decimated image, though it
     is found at full resolution: measured on the simulator, 6 vs 60 of 60 frames for one
     camera). With ``discover_async`` (live) they run in a low-priority background thread on a
     recent frame and seed the next frame's boxes, so a search never delays a frame set; the
@@ -70,7 +71,7 @@ class RoiDetector:
     frame itself, so nothing a full search would find is lost.
     """
 
-    def __init__(self, settings: DetectorSettings, wanted: set[int], full_interval_s: float = 1.0,
+    def __init__(self, settings: DetectorSettings, wanted: set[int], full_interval_s: float | None = None,
                  retry_interval_s: float = 1.0, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
                  discover_async: bool = True):
         self.full = TagDetector(settings)
@@ -88,7 +89,7 @@ class RoiDetector:
         self._found_lock = threading.Lock()  # only the hand-over of what a background search found
         self._busy = threading.Event()
         # spread the cameras' background searches over the interval
-        self._last_full = time.monotonic() - full_interval_s + 0.1 * (phase % 10) * full_interval_s / 10
+        self._last_full = time.monotonic() - (full_interval_s or 0.0) * (1 - 0.01 * (phase % 10))
         self._last_fine = -np.inf
         self.full_searches = 0
         self._closed = False
@@ -141,7 +142,10 @@ class RoiDetector:
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
         missing = bool(self.wanted - set(self._prev))
-        due = (now - self._last_fine >= self.retry_interval_s) if missing else (now - self._last_full >= self.full_interval_s)
+        if missing:
+            due = now - self._last_fine >= self.retry_interval_s
+        else:
+            due = self.full_interval_s is not None and now - self._last_full >= self.full_interval_s
         if due and not self._busy.is_set():
             if missing:
                 self._last_fine = now

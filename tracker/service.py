@@ -11,7 +11,7 @@ import numpy as np
 from tracker.config import ArmtrackConfig
 from tracker.errors import ConfigError, DataError
 from tracker.live import LivePipeline, LiveSource
-from tracker.pipeline import Tracker, detector_settings
+from tracker.pipeline import Tracker
 from tracker.rig import CameraRig, read_rig
 from tracker.sources import OpenCVCamera, open_file_source
 
@@ -90,18 +90,19 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
 
     fps: rate of simulated cameras (default the sim block's); lockstep: simulated cameras
     as fast as the pipeline takes frames (throughput runs); sim_images: pre-rendered frames."""
-    world = None
+    world = sim = None
     sources: list[LiveSource] = []
     cams = dict(cfg.cameras)
     if cfg.sim is not None and (not cams or any(c.source == "sim" for c in cams.values())):
-        from tracker.sim.live import sim_sources
+        from tracker.sim.live import SimCameras
         from tracker.sim.scene import SimWorld
 
         world = SimWorld(cfg.sim)
         sim_fps = None if lockstep else (fps if fps is not None else cfg.sim.fps)
-        srcs, _ = sim_sources(world, sim_fps, sim_frames, progress, frames=sim_images)
+        sim = SimCameras(world, sim_fps, sim_frames, progress, frames=sim_images,
+                         for_processes=cfg.live.camera_workers == "process")
         wanted = [n for n, c in cams.items() if c.source == "sim"] or world.rig.names
-        sources += [s for s in srcs if s.name in wanted]
+        sources += [s for s in sim.sources if s.name in wanted]
         for n in wanted:
             cams.pop(n, None)
     for name, c in cams.items():
@@ -117,6 +118,7 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
         raise ConfigError(f"config: cameras {unknown} are not in the rig (it has {rig.names})")
     scene = cfg.scene_spec()
     tracker = Tracker(rig.subset([s.name for s in sources]), scene, cfg.detector, cfg.fusion)
-    pipe = LivePipeline(tracker, sources, detector_settings(cfg.detector), cfg.sync.max_skew_s, cfg.sync.timeout_s,
-                        keep_images=keep_images)
+    pipe = LivePipeline(tracker, sources, tracker.detector_settings, cfg.sync.max_skew_s, cfg.sync.timeout_s,
+                        keep_images=keep_images, camera_workers=cfg.live.camera_workers)
+    pipe.sim = sim
     return pipe, world

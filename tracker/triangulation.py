@@ -73,8 +73,18 @@ def triangulate_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
 
 
 def triangulate_points_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """Ms: (V, 3, 4); uvs: (V, P, 2) ideal pixels -> (P, 3) metres, one DLT per point."""
-    return np.array([triangulate_dlt(Ms, uvs[:, p]) for p in range(uvs.shape[1])])
+    """Ms: (V, 3, 4); uvs: (V, P, 2) ideal pixels -> (P, 3) metres, one DLT per point (as
+    triangulate_dlt, batched: one SVD call for all points)."""
+    V, P = uvs.shape[:2]
+    A = np.empty((P, 2 * V, 4))
+    A[:, 0::2] = uvs[:, :, 0].T[:, :, None] * Ms[None, :, 2] - Ms[None, :, 0]
+    A[:, 1::2] = uvs[:, :, 1].T[:, :, None] * Ms[None, :, 2] - Ms[None, :, 1]
+    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    X = np.linalg.svd(A)[2][:, -1]  # (P, 4)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = X[:, :3] / X[:, 3:]
+    out[np.abs(X[:, 3]) < 1e-12] = np.nan
+    return out
 
 
 # ---------------------------------------------------------------------------- projection
@@ -233,15 +243,14 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 def _square_system(R: np.ndarray, t: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray):
     """Residuals (V*4, 2) px and Jacobian (V*4, 2, 6) for the perturbation X = exp(d) R l + t + dt."""
     RL = local @ R.T  # (4, 3)
-    Xw = RL + t
-    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]  # (V, 4, 3)
+    A = Ms[:, :, :3]  # (V, 3, 3)
+    h = (RL + t) @ A.transpose(0, 2, 1) + Ms[:, None, :, 3]  # (V, 4, 3)
     w = h[..., 2:3]
     uv = h[..., :2] / w
     r = (uv - corners_uv).reshape(-1, 2)
-    dproj = (Ms[:, None, :2, :3] - uv[..., None] * Ms[:, None, 2:3, :3]) / w[..., None]  # (V, 4, 2, 3)
-    dX = np.concatenate([-_skew(RL), np.broadcast_to(np.eye(3), (4, 3, 3))], axis=2)  # (4, 3, 6)
-    J = np.einsum("vpij,pjk->vpik", dproj, dX).reshape(-1, 2, 6)
-    return r, J
+    dproj = (A[:, None, :2] - uv[..., None] * A[:, None, 2:3]) / w[..., None]  # (V, 4, 2, 3)
+    J = np.concatenate([dproj @ -_skew(RL), dproj], axis=3)  # d/d(rotation), d/d(translation)
+    return r, J.reshape(-1, 2, 6)
 
 
 def fit_tag_square(
@@ -296,8 +305,8 @@ def fit_tag_square(
         cost_new, w_new = cost_and_weights(r_new)
         if cost_new <= cost:
             R, t, r, J, wts = R_new, t_new, r_new, J_new, w_new
-            # a step under 1e-8 rad / 1e-8 m is far below anything a camera resolves
-            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-8
+            # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
+            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-7
             cost = cost_new
             lam = max(lam / 10, 1e-9)
             if converged:

@@ -1,47 +1,105 @@
 """The simulator as live cameras: pre-rendered frames released by a shared trigger, the
 way a hardware-triggered rig delivers them (every camera's frame k has the same capture
-time)."""
+time).
+
+The trigger's state lives in multiprocessing shared memory, so the same simulated rig
+drives camera workers that are threads of this process or processes of their own; frames
+kept in .npy files (FramesFile) are memory-mapped by each camera process, not copied.
+"""
 
 from __future__ import annotations
 
-import threading
+import tempfile
 import time
+from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from tracker.errors import DataError
+from tracker.live import MP_CONTEXT
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
+
+_FIRED_RING = 64  # lockstep: how many recent frames' release times are kept
 
 
 class SimTrigger:
     """Releases frame k to every camera. With fps set, frame k fires at t0 + k / fps and a
     camera that is late skips to the newest frame (as a real camera does). With fps None,
     lockstep: frame k fires once every camera still taking frames has asked for it (or
-    after `lockstep_timeout_s`), as fast as the slowest camera; for throughput runs."""
+    after `lockstep_timeout_s`), as fast as the slowest camera; for throughput runs.
+
+    Also the simulated cable: unplug(camera) makes that camera fail until replug(camera).
+
+    Picklable to spawned processes (CLOCK_MONOTONIC, used for t0, is system-wide). A camera
+    process may be killed at any moment (tests do), so nothing here waits on a condition
+    variable (multiprocessing's notify waits for every sleeper, a dead one never answers):
+    each camera sleeps on a semaphore of its own, and the short-held lock is taken with a
+    timeout."""
 
     def __init__(self, cameras: list[str], fps: float | None, lockstep_timeout_s: float = 0.25):
         self.fps = fps
         self.cameras = list(cameras)
         self.t0 = time.monotonic()
-        self._cond = threading.Condition()
-        self._waiting: dict[int, set[str]] = {}
-        self._fired: dict[int, float] = {}
         self._lockstep_timeout = lockstep_timeout_s
-        self._stopped: set[str] = set()
+        n = len(self.cameras)
+        self._lock = MP_CONTEXT.Lock()
+        self._wake = [MP_CONTEXT.Semaphore(0) for _ in range(n)]
+        self._sleeping = MP_CONTEXT.RawArray("b", n)  # cameras waiting on their semaphore
+        self._asked = MP_CONTEXT.RawArray("q", [-1] * n)  # the newest frame each camera asked for
+        self._stopped = MP_CONTEXT.RawArray("b", n)  # cameras not taking frames (not waited for)
+        self._unplugged = MP_CONTEXT.RawArray("b", n)
+        self._fired_k = MP_CONTEXT.RawArray("q", [-1] * _FIRED_RING)
+        self._fired_t = MP_CONTEXT.RawArray("d", _FIRED_RING)
+        self._newest = MP_CONTEXT.RawValue("q", -1)  # the newest frame fired
 
+    def _i(self, camera: str) -> int:
+        return self.cameras.index(camera)
+
+    @contextmanager
+    def _locked(self):
+        # a holder killed inside this short section would otherwise block every camera for ever
+        got = self._lock.acquire(timeout=1.0)
+        try:
+            yield
+        finally:
+            if got:
+                self._lock.release()
+
+    def _wake_sleepers(self) -> None:
+        for i, sem in enumerate(self._wake):
+            if self._sleeping[i]:
+                self._sleeping[i] = 0
+                sem.release()
+
+    # -------------------------------------------------------------------- the simulated cable
+    def unplug(self, camera: str) -> None:
+        self._unplugged[self._i(camera)] = 1
+
+    def replug(self, camera: str) -> None:
+        self._unplugged[self._i(camera)] = 0
+
+    def unplugged(self, camera: str) -> bool:
+        return bool(self._unplugged[self._i(camera)])
+
+    # -------------------------------------------------------------------- membership
     def leave(self, camera: str) -> None:
         """A camera stopped taking frames: do not wait for it."""
-        with self._cond:
-            self._stopped.add(camera)
-            self._cond.notify_all()
+        with self._locked():
+            self._stopped[self._i(camera)] = 1
+            self._wake_sleepers()
 
-    def rejoin(self, camera: str) -> None:
-        with self._cond:
-            self._stopped.discard(camera)
+    def rejoin(self, camera: str) -> int:
+        """A camera (re)starts taking frames; returns the frame it should ask for after."""
+        with self._locked():
+            self._stopped[self._i(camera)] = 0
+            return int(self._newest.value)
 
+    # -------------------------------------------------------------------- frames
     def next_frame(self, camera: str, last_k: int) -> tuple[int, float]:
-        """(k, capture time) of the next frame for this camera after last_k."""
+        """(k, capture time in monotonic seconds) of the next frame for this camera after last_k."""
         if self.fps is not None:
             k = max(last_k + 1, int((time.monotonic() - self.t0) * self.fps))
             t_k = self.t0 + k / self.fps
@@ -50,43 +108,88 @@ class SimTrigger:
                 time.sleep(delay)
             return k, t_k
         k = last_k + 1
-        with self._cond:
-            if k not in self._fired:
-                self._waiting.setdefault(k, set()).add(camera)
-                deadline = time.monotonic() + self._lockstep_timeout
-                while k not in self._fired:
-                    need = set(self.cameras) - self._stopped
-                    if self._waiting[k] >= need or time.monotonic() >= deadline:
-                        self._fired[k] = time.monotonic()
-                        self._waiting.pop(k, None)
-                        self._fired.pop(k - 50, None)
-                        self._cond.notify_all()
-                        break
-                    self._cond.wait(0.01)
-            return k, self._fired[k]
+        me = self._i(camera)
+        slot = k % _FIRED_RING
+        deadline = time.monotonic() + self._lockstep_timeout
+        while True:
+            with self._locked():
+                self._asked[me] = max(self._asked[me], k)
+                if self._fired_k[slot] == k:
+                    return k, float(self._fired_t[slot])
+                if self._newest.value >= k + _FIRED_RING:  # fell a whole ring behind: take the newest
+                    k = int(self._newest.value)
+                    return k, float(self._fired_t[k % _FIRED_RING])
+                waiting_for = [i for i in range(len(self.cameras)) if not self._stopped[i] and self._asked[i] < k]
+                if not waiting_for or time.monotonic() >= deadline:
+                    t = time.monotonic()
+                    self._fired_k[slot] = k
+                    self._fired_t[slot] = t
+                    self._newest.value = max(self._newest.value, k)
+                    self._wake_sleepers()
+                    return k, t
+                self._sleeping[me] = 1
+            self._wake[me].acquire(timeout=max(deadline - time.monotonic(), 0.0) + 0.001)
+
+
+class FramesFile:
+    """One camera's pre-rendered frames in an .npy file (N, H, W) uint8, memory-mapped on
+    first use. Pickles as its path, so a camera process maps the file instead of copying."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._frames: np.ndarray | None = None
+
+    def _array(self) -> np.ndarray:
+        if self._frames is None:
+            self._frames = np.load(self.path, mmap_mode="r")
+        return self._frames
+
+    def __len__(self) -> int:
+        return int(self._array().shape[0])
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._array()[i]
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.path = state["path"]
+        self._frames = None
+
+
+def frames_to_files(frames: dict[str, list[np.ndarray]], folder: Path) -> dict[str, FramesFile]:
+    """Write every camera's frames to folder/<camera>.npy."""
+    out = {}
+    for cam, imgs in frames.items():
+        p = Path(folder) / f"{cam}.npy"
+        np.save(p, np.stack(imgs))
+        out[cam] = FramesFile(p)
+    return out
 
 
 class SimLiveSource:
     """One simulated camera of a SimWorld: frames rendered up front, then looped."""
 
-    def __init__(self, name: str, frames: list[np.ndarray], trigger: SimTrigger):
+    def __init__(self, name: str, frames, trigger: SimTrigger):
         self.name = name
-        self.frames = frames
+        self.frames = frames  # a list of (H, W) uint8 images, or a FramesFile
         self.trigger = trigger
         self._k = -1
         self.last_index: int | None = None
-        self.fail_next: Exception | None = None  # tests inject faults here
-        self.stalled = threading.Event()
+
+    def _check_cable(self) -> None:
+        if self.trigger.unplugged(self.name):
+            raise DataError(f"camera {self.name}: simulated camera unplugged")
 
     def open(self) -> None:
-        if self.fail_next is not None:
-            raise self.fail_next
-        self.trigger.rejoin(self.name)
+        self._check_cable()
+        self._k = max(self._k, self.trigger.rejoin(self.name))
 
     def read(self) -> tuple[np.ndarray, float]:
-        if self.fail_next is not None:
+        if self.trigger.unplugged(self.name):
             self.trigger.leave(self.name)
-            raise self.fail_next
+            self._check_cable()
         k, t = self.trigger.next_frame(self.name, self._k)
         self._k = k
         self.last_index = k % len(self.frames)
@@ -107,8 +210,28 @@ def prerender(world: SimWorld, n_frames: int | None = None, progress: bool = Tru
     return out
 
 
+class SimCameras:
+    """The simulated rig as live sources: the trigger (and its simulated cables), and, for
+    camera processes, the folder that holds the frames (removed by close())."""
+
+    def __init__(self, world: SimWorld, fps: float | None, n_frames: int | None = None, progress: bool = True,
+                 frames: dict[str, list[np.ndarray]] | None = None, for_processes: bool = False):
+        frames = frames or prerender(world, n_frames, progress)
+        self._tmp = None
+        if for_processes:
+            self._tmp = tempfile.TemporaryDirectory(prefix="armtrack-sim-")
+            frames = frames_to_files(frames, Path(self._tmp.name))
+        self.trigger = SimTrigger(world.rig.names, fps)
+        self.sources = [SimLiveSource(c, frames[c], self.trigger) for c in world.rig.names]
+
+    def close(self) -> None:
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
 def sim_sources(world: SimWorld, fps: float | None, n_frames: int | None = None, progress: bool = True,
                 frames: dict[str, list[np.ndarray]] | None = None) -> tuple[list[SimLiveSource], SimTrigger]:
-    frames = frames or prerender(world, n_frames, progress)
-    trig = SimTrigger(world.rig.names, fps)
-    return [SimLiveSource(c, frames[c], trig) for c in world.rig.names], trig
+    """Thread-mode sources (frames in memory) and their trigger."""
+    sc = SimCameras(world, fps, n_frames, progress, frames)
+    return sc.sources, sc.trigger
