@@ -23,7 +23,7 @@ from tracker.geometry import matrix_to_quat_xyzw, tag_corners_local
 from tracker.mono import mono_position
 from tracker.triangulation import (
     depths,
-    fit_tag_square,
+    fit_tag_squares,
     kabsch,
     max_ray_angle_deg,
     pairwise_centroid,
@@ -144,9 +144,19 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
                          _orientation_from_corners(u, local), rejected)
 
 
-def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
-               cameras: dict[str, Camera]) -> JointEstimate | None:
-    """Gate views on the centre's DLT residuals, then fit (corners as a square, or centre)."""
+@dataclass(frozen=True)
+class _Gated:
+    """A joint whose views passed the gate and the ray-angle check: ready for the fit."""
+
+    views: _Views
+    rejected: tuple[str, ...]
+    X0: np.ndarray  # (3,) metres, the DLT point of the centres
+
+
+def _nview_gate(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
+                cameras: dict[str, Camera]) -> JointEstimate | _Gated | None:
+    """Gate views on the centre's DLT residuals; too few views or rays too parallel end in
+    the mono fallback (a JointEstimate or None), else the views go on to the fit."""
     if len(v.names) < 2:
         return _mono(name, tag_id, v, cameras, local, settings, ())
     idx, X0 = select_views(v.Ms, v.centers_uv, settings.gate_px)
@@ -156,33 +166,89 @@ def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: F
     rejected = tuple(n for n in v.names if n not in u.names)
     if max_ray_angle_deg(ray_directions(u.Ms, u.centers_uv)) < settings.min_ray_angle_deg:
         return _mono(name, tag_id, u, cameras, local, settings, rejected)
-    quat = None
-    if settings.use_corners:
-        try:
-            R_wt, X, cov, rms = fit_tag_square(u.Ms, u.corners_uv, local, f_scale_px=settings.robust_f_scale_px,
-                                               sigma_floor_px=settings.pixel_sigma_px)
-            quat = matrix_to_quat_xyzw(R_wt)
-        except ValueError:
-            X = None
-    if not settings.use_corners or X is None:
-        X = refine_point(u.Ms, u.centers_uv, X0, f_scale_px=settings.robust_f_scale_px)
+    return _Gated(u, rejected, X0)
+
+
+def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings: FusionSettings,
+                  square: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None) -> JointEstimate | None:
+    """The estimate from the square fit (R_world_tag, t, cov, rms), or, without corners or
+    when that fit failed, from the centre alone."""
+    u = g.views
+    if square is not None:
+        R_wt, X, cov, rms = square
+        quat = matrix_to_quat_xyzw(R_wt)
+    else:
+        X = refine_point(u.Ms, u.centers_uv, g.X0, f_scale_px=settings.robust_f_scale_px)
         cov, rms = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px)
         quat = _orientation_from_corners(u, local)
     if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
         return None
-    return JointEstimate(name, tag_id, X, u.names, rms, "nview", cov, quat, rejected)
+    return JointEstimate(name, tag_id, X, u.names, float(rms), "nview", cov, quat, g.rejected)
+
+
+def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: FusionSettings) -> list:
+    """Square fits of the gated joints, batched by number of views: (R, t, cov, rms) or
+    None where a fit failed."""
+    out: list = [None] * len(gated)
+    by_views: dict[int, list[int]] = {}
+    for i, g in enumerate(gated):
+        by_views.setdefault(len(g.views.names), []).append(i)
+    for idx in by_views.values():
+        R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),
+                                             np.array([gated[i].views.corners_uv for i in idx]),
+                                             np.array([locals_[i] for i in idx]),
+                                             f_scale_px=settings.robust_f_scale_px, sigma_floor_px=settings.pixel_sigma_px)
+        for k, i in enumerate(idx):
+            if ok[k]:
+                out[i] = (R[k], t[k], cov[k], float(rms[k]))
+    return out
+
+
+def fuse_nview_joints(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
+                      cameras: dict[str, Camera]) -> list[JointEstimate | None]:
+    """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
+    set, with their square fits batched; one result (or None) per joint, in order."""
+    out: list[JointEstimate | None] = []
+    pending = []  # (position in out, name, tag_id, gated, local)
+    for name, tag_id, v, local in joints:
+        g = _nview_gate(name, tag_id, v, local, settings, cameras)
+        out.append(None if isinstance(g, _Gated) else g)
+        if isinstance(g, _Gated):
+            pending.append((len(out) - 1, name, tag_id, g, local))
+    if pending:
+        squares = (_fit_squares([p[3] for p in pending], [p[4] for p in pending], settings)
+                   if settings.use_corners else [None] * len(pending))
+        for (i, name, tag_id, g, local), sq in zip(pending, squares):
+            out[i] = _nview_finish(name, tag_id, g, local, settings, sq)
+    return out
+
+
+def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
+               cameras: dict[str, Camera]) -> JointEstimate | None:
+    """Gate views on the centre's DLT residuals, then fit (corners as a square, or centre)."""
+    return fuse_nview_joints([(name, tag_id, v, local)], settings, cameras)[0]
+
+
+def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
+                method: str = "nview", settings: FusionSettings = FusionSettings()) -> list[JointEstimate | None]:
+    """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
+    every joint seen by at least one camera; one JointEstimate or None per joint, in order
+    (nview fits them in one batch)."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    prepared = [(name, tag_id, undistorted_views(dets, cameras), tag_corners_local(size))
+                for name, tag_id, size, dets in joints]
+    if method == "pairwise_centroid":
+        return [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
+    return fuse_nview_joints(prepared, settings, cameras)
 
 
 def fuse_joint(name: str, tag_id: int, size_m: float, dets: dict[str, TagDetection],
                cameras: dict[str, Camera], method: str = "nview",
                settings: FusionSettings = FusionSettings()) -> JointEstimate | None:
     """dets: camera name -> this tag's detection in that camera. None when nothing can be said."""
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     if not dets:
+        if method not in METHODS:
+            raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
         return None
-    v = undistorted_views(dets, cameras)
-    local = tag_corners_local(size_m)
-    if method == "pairwise_centroid":
-        return fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras)
-    return fuse_nview(name, tag_id, v, local, settings, cameras)
+    return fuse_joints([(name, tag_id, size_m, dets)], cameras, method, settings)[0]

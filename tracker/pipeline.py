@@ -13,7 +13,7 @@ import numpy as np
 from tracker.config import DetectorConfig, FusionConfig
 from tracker.datatypes import FrameSet, JointEstimate, TagDetection
 from tracker.detection import DetectorSettings, TagDetector
-from tracker.fusion import FusionSettings, fuse_joint
+from tracker.fusion import FusionSettings, fuse_joints
 from tracker.poses import PosesFrame, poses_frame
 from tracker.roi import RoiDetector
 from tracker.rig import CameraRig
@@ -44,15 +44,8 @@ def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, s
             # a tag seen twice in one image (a reflection, a duplicate print) is ambiguous: drop it
             if ids.count(d.tag_id) == 1:
                 by_tag.setdefault(d.tag_id, {})[cam] = d
-    out = []
-    for j in scene.joints:
-        dets = by_tag.get(j.tag_id)
-        if not dets:
-            continue
-        est = fuse_joint(j.name, j.tag_id, j.size_m, dets, rig.cameras, method, settings)
-        if est is not None:
-            out.append(est)
-    return out
+    seen = [(j.name, j.tag_id, j.size_m, by_tag[j.tag_id]) for j in scene.joints if by_tag.get(j.tag_id)]
+    return [est for est in fuse_joints(seen, rig.cameras, method, settings) if est is not None]
 
 
 @dataclass

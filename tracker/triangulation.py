@@ -206,16 +206,23 @@ def select_views(
 
 # ---------------------------------------------------------------------------- tag square fit
 def kabsch(local: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R, t) minimising ||R local + t - world||: local, world (P, 3) -> R (3, 3), t (3,)."""
-    cl, cw = local.mean(axis=0), world.mean(axis=0)
-    H = (local - cl).T @ (world - cw)
+    """Rigid (R, t) minimising ||R local + t - world||: local, world (P, 3) -> R (3, 3), t (3,).
+    Batched too: local (P, 3) or (B, P, 3), world (B, P, 3) -> R (B, 3, 3), t (B, 3)."""
+    cl, cw = local.mean(axis=-2), world.mean(axis=-2)
+    H = np.swapaxes(local - cl[..., None, :], -1, -2) @ (world - cw[..., None, :])
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return R, cw - R @ cl
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    D = np.zeros(H.shape)
+    D[..., 0, 0] = D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    R = V @ D @ Ut
+    return R, cw - (R @ cl[..., None])[..., 0]
 
 
 def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """The square fit's residuals for scipy (params: rotation vector, translation): the
+    reference the tests hold fit_tag_square to."""
     R = rotvec_to_matrix(params[:3])
     Xw = local @ R.T + params[3:]
     h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]
@@ -223,34 +230,140 @@ def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
-    """(P, 3) -> (P, 3, 3) cross-product matrices."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
     return S
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector -> (3, 3), without scipy's per-call overhead (hot path)."""
-    th = float(np.sqrt(w @ w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+    """(B, 3) rotation vectors -> (B, 3, 3), without scipy's per-call overhead (hot path)."""
+    th = np.sqrt(np.sum(w * w, axis=1))
+    k = w / np.maximum(th, 1e-300)[:, None]
+    K = _skew(k)
+    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
+    return np.eye(3) + s * K + c * (K @ K)
 
 
 def _square_system(R: np.ndarray, t: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray):
-    """Residuals (V*4, 2) px and Jacobian (V*4, 2, 6) for the perturbation X = exp(d) R l + t + dt."""
-    RL = local @ R.T  # (4, 3)
-    A = Ms[:, :, :3]  # (V, 3, 3)
-    h = (RL + t) @ A.transpose(0, 2, 1) + Ms[:, None, :, 3]  # (V, 4, 3)
+    """B fits at once: R (B, 3, 3), t (B, 3), Ms (B, V, 3, 4), corners_uv (B, V, 4, 2),
+    local (B, 4, 3) -> residuals (B, V*4, 2) px and Jacobian (B, V*4, 2, 6) for the
+    perturbation X = exp(d) R l + t + dt."""
+    RL = local @ np.swapaxes(R, 1, 2)  # (B, 4, 3)
+    A = Ms[..., :3]  # (B, V, 3, 3)
+    h = (RL + t[:, None])[:, None] @ np.swapaxes(A, 2, 3) + Ms[:, :, None, :, 3]  # (B, V, 4, 3)
     w = h[..., 2:3]
     uv = h[..., :2] / w
-    r = (uv - corners_uv).reshape(-1, 2)
-    dproj = (A[:, None, :2] - uv[..., None] * A[:, None, 2:3]) / w[..., None]  # (V, 4, 2, 3)
-    J = np.concatenate([dproj @ -_skew(RL), dproj], axis=3)  # d/d(rotation), d/d(translation)
-    return r, J.reshape(-1, 2, 6)
+    B = len(R)
+    r = (uv - corners_uv).reshape(B, -1, 2)
+    dproj = (A[:, :, None, :2] - uv[..., None] * A[:, :, None, 2:3]) / w[..., None]  # (B, V, 4, 2, 3)
+    J = np.concatenate([dproj @ -_skew(RL)[:, None], dproj], axis=4)  # d/d(rotation), d/d(translation)
+    return r, J.reshape(B, -1, 2, 6)
+
+
+def _robust_cost(r: np.ndarray, loss: str, f_scale_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """r (B, N, 2) px -> (cost (B,), weights (B, N)): Huber on each corner's 2-D distance
+    by iterative reweighting, or plain squares."""
+    d = np.sqrt(np.sum(r * r, axis=2))
+    if loss == "huber":
+        wts = np.where(d <= f_scale_px, 1.0, f_scale_px / np.maximum(d, 1e-12))
+        rho = np.where(d <= f_scale_px, d**2, 2 * f_scale_px * d - f_scale_px**2)
+    else:
+        wts = np.ones_like(d)
+        rho = d**2
+    return rho.sum(axis=1), wts
+
+
+def _normal_equations(r: np.ndarray, J: np.ndarray, wts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J^T W J (B, 6, 6), J^T W r (B, 6)) of a batch of square fits."""
+    B = len(r)
+    Jf = J.reshape(B, -1, 6)
+    wf = np.repeat(wts, 2, axis=1)
+    return np.swapaxes(Jf, 1, 2) @ (Jf * wf[..., None]), np.einsum("bni,bn->bi", Jf, r.reshape(B, -1) * wf)
+
+
+def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched solve; a singular system gives NaN for that item only."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(b.shape, np.nan)
+        for i in range(len(A)):
+            try:
+                out[i] = np.linalg.solve(A[i], b[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def fit_tag_squares(
+    Ms: np.ndarray,
+    corners_uv: np.ndarray,
+    local: np.ndarray,
+    loss: str = "huber",
+    f_scale_px: float = 1.0,
+    sigma_floor_px: float = 0.1,
+    max_iter: int = 20,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """B squares of known size, each fitted to its corners seen in the same number V of
+    views (multi-view PnP), all at once.
+
+    Ms: (B, V, 3, 4); corners_uv: (B, V, 4, 2) ideal pixels; local: (B, 4, 3) metres, the
+    corners in each tag's frame. Returns (R_world_tag (B, 3, 3), t (B, 3) metres = the tag
+    centres, cov_t (B, 3, 3) m^2, rms_px (B,), ok (B,) bool: False where the corners could
+    not be triangulated or the fit broke down).
+
+    Gauss-Newton with Levenberg damping and a Huber loss by iterative reweighting, on an
+    analytic Jacobian: 6 unknowns and 8 V residuals per square, where scipy's least_squares
+    spends ~5 ms a call on finite differences and bookkeeping (a test holds this to scipy's
+    minimum). Batched because numpy's per-call overhead, not arithmetic, is the cost here:
+    the joints of a frame set are fitted in one pass.
+    """
+    B, V = Ms.shape[:2]
+    X0 = np.array([triangulate_points_dlt(Ms[b], corners_uv[b]) for b in range(B)]).reshape(B, 4, 3)
+    ok = np.all(np.isfinite(X0), axis=(1, 2))
+    X0[~ok] = local[~ok]  # placeholders, never reported
+    R, t = kabsch(local, X0)
+    lam = np.full(B, 1e-3)
+    active = ok.copy()
+    r, J = _square_system(R, t, Ms, corners_uv, local)
+    cost, wts = _robust_cost(r, loss, f_scale_px)
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        A, g = _normal_equations(r, J, wts)
+        diag = np.einsum("bii->bi", A) + 1e-12
+        damped = A + lam[:, None, None] * (np.eye(6) * diag[:, None, :])
+        delta = -_solve_each(damped, g)
+        broken = active & ~np.all(np.isfinite(delta), axis=1)
+        active &= ~broken
+        delta[~active] = 0.0
+        R_new = _rodrigues(delta[:, :3]) @ R
+        t_new = t + delta[:, 3:]
+        r_new, J_new = _square_system(R_new, t_new, Ms, corners_uv, local)
+        cost_new, w_new = _robust_cost(r_new, loss, f_scale_px)
+        accept = active & (cost_new <= cost)
+        # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
+        converged = accept & ((cost - cost_new <= 1e-12 * np.maximum(cost, 1e-30)) | (np.abs(delta).max(axis=1) < 1e-7))
+        R[accept], t[accept], r[accept], J[accept], wts[accept] = (R_new[accept], t_new[accept], r_new[accept],
+                                                                   J_new[accept], w_new[accept])
+        cost[accept] = cost_new[accept]
+        lam[accept] = np.maximum(lam[accept] / 10, 1e-9)
+        lam[active & ~accept] *= 10
+        active &= ~converged & (lam <= 1e6)
+    rf = r.reshape(B, -1)
+    dof = max(rf.shape[1] - 6, 1)
+    sigma2 = np.maximum(np.sum(rf * rf, axis=1) / dof, sigma_floor_px**2)
+    rms = np.sqrt(np.mean(np.sum(r * r, axis=2), axis=1))
+    A, _ = _normal_equations(r, J, wts)
+    cov = np.full((B, 6, 6), np.inf)
+    for b in np.flatnonzero(ok):
+        try:
+            cov[b] = sigma2[b] * np.linalg.inv(A[b])
+        except np.linalg.LinAlgError:
+            pass
+    return R, t, cov[:, 3:, 3:], rms, ok
 
 
 def fit_tag_square(
@@ -262,66 +375,10 @@ def fit_tag_square(
     sigma_floor_px: float = 0.1,
     max_iter: int = 20,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Fit a square of known size to its corners seen in several views (multi-view PnP).
-
-    Ms: (V, 3, 4); corners_uv: (V, 4, 2) ideal pixels; local: (4, 3) metres, the corners in
-    the tag frame. Returns (R_world_tag (3, 3), t (3,) metres = the tag centre,
-    cov_t (3, 3) m^2, rms_px).
-
-    Gauss-Newton with Levenberg damping and a Huber loss by iterative reweighting, on an
-    analytic Jacobian: 6 unknowns and 8 V residuals, where scipy's least_squares spends
-    ~5 ms a call on finite differences and bookkeeping (tests compare the two minima).
-    """
-    X0 = triangulate_points_dlt(Ms, corners_uv)
-    if not np.all(np.isfinite(X0)):
+    """One square: Ms (V, 3, 4); corners_uv (V, 4, 2) ideal pixels; local (4, 3) metres ->
+    (R_world_tag (3, 3), t (3,) metres, cov_t (3, 3) m^2, rms_px). See fit_tag_squares."""
+    R, t, cov, rms, ok = fit_tag_squares(Ms[None], corners_uv[None], local[None], loss, f_scale_px, sigma_floor_px,
+                                         max_iter)
+    if not ok[0]:
         raise ValueError("fit_tag_square: corners could not be triangulated")
-    R, t = kabsch(local, X0)
-    lam = 1e-3
-
-    def cost_and_weights(r):
-        d = np.linalg.norm(r, axis=1)
-        if loss == "huber":
-            wts = np.where(d <= f_scale_px, 1.0, f_scale_px / np.maximum(d, 1e-12))
-            rho = np.where(d <= f_scale_px, d**2, 2 * f_scale_px * d - f_scale_px**2)
-        else:
-            wts = np.ones_like(d)
-            rho = d**2
-        return float(rho.sum()), wts
-
-    r, J = _square_system(R, t, Ms, corners_uv, local)
-    cost, wts = cost_and_weights(r)
-    for _ in range(max_iter):
-        Jf = J.reshape(-1, 6)
-        wf = np.repeat(wts, 2)
-        A = Jf.T @ (Jf * wf[:, None])
-        g = Jf.T @ (r.reshape(-1) * wf)
-        try:
-            delta = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-        except np.linalg.LinAlgError:
-            break
-        R_new = _rodrigues(delta[:3]) @ R
-        t_new = t + delta[3:]
-        r_new, J_new = _square_system(R_new, t_new, Ms, corners_uv, local)
-        cost_new, w_new = cost_and_weights(r_new)
-        if cost_new <= cost:
-            R, t, r, J, wts = R_new, t_new, r_new, J_new, w_new
-            # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
-            converged = cost - cost_new <= 1e-12 * max(cost, 1e-30) or np.abs(delta).max() < 1e-7
-            cost = cost_new
-            lam = max(lam / 10, 1e-9)
-            if converged:
-                break
-        else:
-            lam *= 10
-            if lam > 1e6:
-                break
-    Jf = J.reshape(-1, 6)
-    rf = r.reshape(-1)
-    dof = max(rf.size - 6, 1)
-    sigma2 = max(float(rf @ rf) / dof, sigma_floor_px**2)
-    rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-    try:
-        cov = sigma2 * np.linalg.inv(Jf.T @ (Jf * np.repeat(wts, 2)[:, None]))
-    except np.linalg.LinAlgError:
-        cov = np.full((6, 6), np.inf)
-    return R, t, cov[3:, 3:], rms
+    return R[0], t[0], cov[0], float(rms[0])
