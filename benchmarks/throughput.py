@@ -7,7 +7,8 @@ WebSocket client on loopback. Writes benchmarks/results.md.
 Modes: "lockstep" releases the next frame to every camera as soon as all have taken the
 previous one (the maximum sustainable rate); "paced 60 fps" triggers the cameras at 60 Hz
 and measures latency at that rate. Latency is from the frame set's capture time to the
-WebSocket client's receipt (same monotonic clock, same machine).
+detections, to fusion, and to the WebSocket client's receipt (same monotonic clock, same
+machine). Camera workers in processes (the default) and in threads are compared.
 """
 
 from __future__ import annotations
@@ -126,42 +127,65 @@ def main() -> None:
             cache[key] = (sim, prerender(SimWorld(sim), progress=True))
         return cache[key]
 
-    def measure(label, n_cams=3, n_joints=3, **kw):
+    def measure(label, n_cams=3, n_joints=3, workers="process", **kw):
         sim, fr = frames_for(n_cams, n_joints)
-        r = run(sim, fr, a.seconds, **kw)
-        print(label, {k: round(v, 2) for k, v in r.items()})
-        rows.append([label, n_cams, n_joints, r["sets_per_s"], r["ws_msgs_per_s"], r["p50_ms"], r["p99_ms"],
-                     r["fused_p99_ms"], r["detect_ms"], r["fuse_ms"], r["dropped"]])
+        r = run(sim, fr, a.seconds, camera_workers=workers, **kw)
+        print(label, {k: round(v, 2) for k, v in r.items()}, flush=True)
+        rows.append([label, workers, n_cams, n_joints, r["sets_per_s"], r["ws_msgs_per_s"], r["detected_p50_ms"],
+                     r["detected_p99_ms"], r["fused_p50_ms"], r["fused_p99_ms"], r["p50_ms"], r["p99_ms"],
+                     r["detect_ms"], r["fuse_ms"], r["dropped"]])
         return r
 
-    # Rerun on and off interleaved, medians of each: single runs here differ by ~10% between
-    # themselves, the size of the effect to measure
-    offs, ons = [], []
-    for k in range(2 if a.quick else 3):
+    # Every comparison is interleaved and quoted as medians: single runs on this machine
+    # differ by ~10% between themselves, the size of some effects measured
+    n = 2 if a.quick else 3
+    paced = {"process": [], "thread": []}
+    for k in range(n):
+        for w in ("process", "thread"):
+            paced[w].append(measure(f"paced 60 fps, run {k + 1}", workers=w, lockstep=False, fps=60.0))
+    paced_rr = measure("paced 60 fps + Rerun save", lockstep=False, fps=60.0, rerun=True)
+    offs, ons, thr = [], [], []
+    for k in range(n):
         offs.append(measure(f"lockstep (max rate), run {k + 1}", lockstep=True)["sets_per_s"])
         ons.append(measure(f"lockstep + Rerun save, run {k + 1}", lockstep=True, rerun=True)["sets_per_s"])
-    paced = measure("paced 60 fps", lockstep=False, fps=60.0)
-    for k in ([2, 6] if a.quick else [2, 4, 6]):
-        measure(f"lockstep, {k} cameras", n_cams=k, lockstep=True)
+        thr.append(measure(f"lockstep (max rate), run {k + 1}", workers="thread", lockstep=True)["sets_per_s"])
+    for c in ([2, 6] if a.quick else [2, 4, 6]):
+        measure(f"lockstep, {c} cameras", n_cams=c, lockstep=True)
     measure("lockstep, 6 tags", n_joints=6, lockstep=True)
-    ref = float(np.median(offs))
-    with_rr = {"sets_per_s": float(np.median(ons))}
-    cost = 100 * (1 - with_rr["sets_per_s"] / ref)
+    measure("paced 60 fps, 6 tags", n_joints=6, lockstep=False, fps=60.0)
+
+    def med(rs, key):
+        return float(np.median([r[key] for r in rs]))
+
+    ref, with_rr, thread_max = float(np.median(offs)), float(np.median(ons)), float(np.median(thr))
+    cost = 100 * (1 - with_rr / ref)
     body = [
         "## Throughput and latency (benchmarks/throughput.py)", "",
         f"Machine: {machine_info()}", "",
-        f"Three simulated cameras 1280x720 (pre-rendered, looped), detection with ROI tracking, fusion (nview), "
-        f"the FastAPI server and one WebSocket client, all in one process; {a.seconds:.0f} s measured after "
-        "2 s of warm-up per row. WS latency: capture time of the frame set -> receipt by a WebSocket client in "
-        "another process; fused latency: capture -> fusion done, as the server's /v1/stats reports it (its "
-        "window of the last 2000 frame sets starts in the warm-up).", "",
-        md_table(["run", "cameras", "tags", "frame sets/s", "WS msgs/s", "WS latency p50 ms", "WS latency p99 ms",
-                  "fused latency p99 ms (last 2000 sets, warm-up included)", "detect ms/frame", "fuse ms/set", "dropped frames"], rows), "",
-        f"Targets (issue 4): >= 60 frame sets/s sustained, p99 latency < 30 ms (the paper: 16 fps). "
-        f"Max rate here {ref:.1f} sets/s ({ref / 16:.1f}x the paper's 16 fps); at 60 fps paced: "
-        f"{paced['sets_per_s']:.1f} sets/s, p99 {paced['p99_ms']:.1f} ms.", "",
-        f"Rerun logging cost (images off): median {with_rr['sets_per_s']:.1f} sets/s with vs {ref:.1f} without, "
-        f"runs interleaved = {cost:.1f}% (target < 10%).", "",
+        "Three simulated cameras 1280x720 (pre-rendered, looped), detection with ROI tracking, fusion (nview), the "
+        "FastAPI server on uvicorn and one WebSocket client in a process of its own. Camera workers: `process` (each "
+        "camera's source and detector in a process of its own, the service's default) or `thread` (all in the server's "
+        f"process). {a.seconds:.0f} s measured per row after 3 s of warm-up.", "",
+        "Latencies from the frame set's capture time (same monotonic clock across processes): *detected* = the last "
+        "camera's detections ready; *fused* = fusion done (what /v1/stats reports); *WS* = received by the WebSocket "
+        "client. *Lockstep* releases the next frame to every camera as soon as all have taken the previous one, so the "
+        "cameras outrun the fusion loop: its dropped frames are the cameras' surplus (latest wins), and its latencies are "
+        "those of a saturated machine, not figures to quote.", "",
+        md_table(["run", "workers", "cameras", "tags", "frame sets/s", "WS msgs/s", "detected p50 ms", "detected p99 ms",
+                  "fused p50 ms", "fused p99 ms", "WS p50 ms", "WS p99 ms", "detect ms/frame", "fuse ms/set",
+                  "dropped frames"], rows), "",
+        "Targets (issue 4): >= 60 frame sets/s sustained, p99 latency < 30 ms (the paper: 16 fps).", "",
+        f"- At 60 fps paced, medians of {n} interleaved runs each: camera processes {med(paced['process'], 'sets_per_s'):.1f} "
+        f"sets/s, WS latency p50 {med(paced['process'], 'p50_ms'):.1f} ms, p99 {med(paced['process'], 'p99_ms'):.1f} ms "
+        f"(worst run {max(r['p99_ms'] for r in paced['process']):.1f} ms); camera threads "
+        f"{med(paced['thread'], 'sets_per_s'):.1f} sets/s, p50 {med(paced['thread'], 'p50_ms'):.1f} ms, p99 "
+        f"{med(paced['thread'], 'p99_ms'):.1f} ms (worst {max(r['p99_ms'] for r in paced['thread']):.1f} ms). "
+        f"With Rerun saving: p99 {paced_rr['p99_ms']:.1f} ms.",
+        f"- Maximum rate (lockstep), medians of {n} interleaved runs: camera processes {ref:.1f} sets/s "
+        f"({ref / 16:.1f}x the paper's 16 fps), camera threads {thread_max:.1f} sets/s "
+        f"({100 * (ref / thread_max - 1):+.0f}% for processes).",
+        f"- Rerun logging cost (images off, live overlays every 4th set as `serve --rerun` does): median {with_rr:.1f} "
+        f"sets/s with vs {ref:.1f} without, runs interleaved = {cost:.1f}% (target < 10%).", "",
     ]
     text = "\n".join(body)
     print(text)

@@ -3,6 +3,7 @@ what happened, recovers, never crashes; bad files and clients get clear answers.
 
 import asyncio
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -288,3 +289,68 @@ def test_fusion_of_garbage_pixels_is_none_or_finite(vals):
         est = fuse_joint("j", 1, 0.06, dets, cams, method)
         assert est is None or (np.all(np.isfinite(est.position_w)) and np.all(np.isfinite(est.covariance_m2)))
 
+
+
+def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp_path):
+    """configs/replay.yaml's kind of set-up: image folders played as live cameras, each in a
+    camera process; the poses match the data set's truth frame by frame."""
+    import yaml
+
+    from tracker.accuracy import read_gt
+    from tracker.config import load_config
+    from tracker.service import build_pipeline
+
+    ds = nominal_dataset
+    cfg_path = tmp_path / "replay.yaml"
+    cfg_path.write_text(yaml.safe_dump({
+        "rig": str(ds / "rig_true.yaml"), "scene_file": str(ds / "scene.json"), "fps": 30.0,
+        "cameras": {c: {"source": str(ds / "frames" / c)} for c in ("cam0", "cam1", "cam2")},
+    }))
+    cfg = load_config(cfg_path)
+    assert cfg.live.camera_workers == "process"
+    pipeline, _ = build_pipeline(cfg, progress=False)
+    gt = read_gt(ds / "gt.csv")
+    pipeline.start()
+    try:
+        wait_until(lambda: pipeline.stats.frame_sets > 45, 30)
+        errors = []
+        version = 0
+        for _ in range(20):
+            (fs, poses, _), version = pipeline.latest.get(version, timeout=2)
+            assert poses.source_frame is not None
+            for j in poses.joints:
+                errors.append(np.linalg.norm(np.array(j.position_m) - gt[(poses.source_frame, j.name)]))
+        assert len(errors) >= 50 and np.median(errors) < 0.001 and max(errors) < 0.003
+        assert all(w.pid is not None and w.pid != os.getpid() for w in pipeline.workers.values())
+    finally:
+        pipeline.stop()
+    assert all(st.state == "stopped" for st in pipeline.camera_status().values())
+
+
+def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
+    """A source holding something a process cannot receive (an open handle, a lambda): that
+    camera is "failed" with an error that says what to do; the other cameras measure on."""
+    import threading
+
+    from tracker.config import DetectorConfig
+    from tracker.live import LivePipeline
+    from tracker.pipeline import Tracker, detector_settings
+    from tracker.sim.live import SimCameras
+    from tracker.sim.scene import SimWorld
+
+    world = SimWorld(SIM)
+    sim = SimCameras(world, 30.0, frames=frames, progress=False, for_processes=True)
+    sim.sources[2].handle = threading.Lock()  # not picklable
+    pipeline = LivePipeline(Tracker(world.rig, world.scene_spec()), sim.sources, detector_settings(DetectorConfig()),
+                            camera_workers="process")
+    pipeline.sim = sim
+    pipeline.start()
+    try:
+        st = wait_until(lambda: (s := pipeline.camera_status())["cam2"].state == "failed" and s, 20)
+        assert "cannot be sent to a camera process" in st["cam2"].last_error
+        assert "camera_workers: thread" in st["cam2"].last_error
+        wait_until(lambda: pipeline.stats.frame_sets > 20, 20)
+        (fs, poses, _), _ = pipeline.latest.get(0, timeout=2)
+        assert "cam2" in fs.missing and poses.joints and all(set(j.views) <= {"cam0", "cam1"} for j in poses.joints)
+    finally:
+        pipeline.stop()
