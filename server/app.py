@@ -192,8 +192,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
             raise HTTPException(422, f"window_s: at most the kept history, {settings.history_s} s")
         rows = history.window(name, window_s)
         return JointHistory(joint=name, window_s=window_s, samples=[
-            HistorySample(frame=f, timestamp=t, position_m=j.position_m, method=j.method, views=j.views,
-                          reprojection_error_px=j.reprojection_error_px) for f, t, j in rows])
+            HistorySample(frame=f, timestamp=t, position_m=pos, method=method, views=list(views),
+                          reprojection_error_px=err) for f, t, pos, method, views, err in rows])
 
     @app.get("/v1/cameras", response_model=list[CameraInfo], dependencies=auth)
     def get_cameras() -> list[CameraInfo]:

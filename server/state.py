@@ -18,7 +18,12 @@ log = logging.getLogger("armtrack.server")
 
 class PoseHistory:
     """Newest PosesFrame plus a bounded ring buffer per joint (history_s seconds, and at most
-    max_samples), written by the tracking thread, read by request handlers."""
+    max_samples), written by the tracking thread, read by request handlers.
+
+    A sample is a flat tuple of numbers and strings, not the JointPose model: the garbage
+    collector stops tracking such tuples, whereas ten thousand models (each with its lists
+    and dict) made every full collection of the server's process ~100 ms long, a stall
+    in which the cameras' frames piled up and were dropped."""
 
     def __init__(self, history_s: float, max_samples: int = 20000):
         self.history_s = history_s
@@ -34,11 +39,14 @@ class PoseHistory:
             self.latest_json = json_text
             for j in p.joints:
                 dq = self._hist.setdefault(j.name, deque(maxlen=self._max))
-                dq.append((p.frame, p.timestamp, j))
+                dq.append((p.frame, p.timestamp, tuple(j.position_m), j.method, tuple(j.views),
+                           j.reprojection_error_px))
                 while dq and dq[0][1] < p.timestamp - self.history_s:
                     dq.popleft()
 
-    def window(self, joint: str, window_s: float) -> list[tuple[int, float, object]]:
+    def window(self, joint: str, window_s: float) -> list[tuple]:
+        """(frame, timestamp s, position_m, method, views, reprojection_error_px) of the
+        joint's samples in the last window_s seconds before its newest one."""
         with self._lock:
             dq = self._hist.get(joint)
             if not dq:

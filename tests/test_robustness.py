@@ -354,3 +354,35 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
         assert "cam2" in fs.missing and poses.joints and all(set(j.views) <= {"cam0", "cam1"} for j in poses.joints)
     finally:
         pipeline.stop()
+
+
+def test_recorded_cameras_share_an_epoch_and_videos_loop(tmp_path):
+    """Files played as live cameras: frame k of every camera has the same capture time
+    whenever each camera started, and a video loops (rewound) without a camera fault."""
+    import cv2
+
+    from tracker.service import FileLiveSource
+
+    path = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48), isColor=False)
+    for k in range(5):
+        vw.write(np.full((48, 64), 40 * k, np.uint8))
+    vw.release()
+    epoch = time.monotonic()
+    a = FileLiveSource("a", path, fps=50.0, epoch=epoch)
+    a.open()
+    seen = []
+    for _ in range(12):
+        img, t = a.read()
+        seen.append((a.last_index, round((t - epoch) * 50), int(img.mean() + 0.5)))
+    assert [s[0] for s in seen] == [s[1] % 5 for s in seen]  # frame k is recorded frame k mod 5
+    assert all(abs(m - 40 * i) <= 3 for i, _, m in seen)  # and its content is that frame's
+    assert len({s[0] for s in seen}) == 5  # it went round
+    time.sleep(0.1)
+    b = FileLiveSource("b", path, fps=50.0, epoch=epoch)  # started later: joins at the current frame
+    b.open()
+    _, tb = b.read()
+    _, ta = a.read()
+    kb = (tb - epoch) * 50
+    assert abs(kb - round(kb)) < 1e-6 and kb > 12  # on the shared frame grid, at the current frame
+    assert abs(ta - tb) <= 0.02 + 1e-9  # the two cameras within one frame of each other

@@ -14,6 +14,7 @@ device (OpenCVLiveSource, FileLiveSource and SimLiveSource with FramesFile frame
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import pickle
@@ -72,6 +73,8 @@ def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: 
     worker = CameraWorker(source, make_live_detector(settings, wanted, phase), out, expected_size, keep_images,
                           backoff_s, on_status=out.status)
     out.worker = worker
+    gc.collect()
+    gc.freeze()  # the imported modules live as long as we do: keep full collections short (see LivePipeline.start)
     threading.Thread(target=_watch_parent, args=(stop_flag, parent_pid, worker), daemon=True).start()
     worker.run()
     conn.close()

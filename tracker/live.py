@@ -13,6 +13,7 @@ queue drops its oldest frame when the loop is behind, and the sinks that may be 
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing as mp
 import queue
@@ -361,6 +362,11 @@ class LivePipeline:
         self.sinks.append(sink)
 
     def start(self) -> None:
+        # What is alive now (modules, the rig, configs, pre-rendered frames) lives as long as
+        # the service: freeze it out of the cyclic collector's scans, which otherwise walk
+        # ~150k objects (~100 ms on a small machine) in the middle of the tracking loop.
+        gc.collect()
+        gc.freeze()
         for w in self.workers.values():
             w.start()
         self._thread.start()

@@ -13,7 +13,7 @@ from tracker.errors import ConfigError, DataError
 from tracker.live import LivePipeline, LiveSource
 from tracker.pipeline import Tracker
 from tracker.rig import CameraRig, read_rig
-from tracker.sources import OpenCVCamera, open_file_source
+from tracker.sources import OpenCVCamera, VideoSource, open_file_source
 
 log = logging.getLogger("armtrack.service")
 
@@ -37,34 +37,43 @@ class OpenCVLiveSource:
 
 
 class FileLiveSource:
-    """An image folder or video file played as a live camera at fps, looping."""
+    """An image folder or video file played as a live camera at fps, looping.
 
-    def __init__(self, name: str, path: Path, fps: float, loop: bool = True):
+    Recorded frame k (the k-th of the folder or video) is played at epoch + k / fps on the
+    monotonic clock: give every camera of a recording the same epoch and their frames k
+    share a capture time, so they are assembled into one frame set even though the cameras
+    start (or restart after a fault) at different moments. A camera that is behind skips
+    to the current frame, as a live camera would."""
+
+    def __init__(self, name: str, path: Path, fps: float, loop: bool = True, epoch: float | None = None):
         self.name = name
         self.path = path
         self.fps = fps
         self.loop = loop
+        self.epoch = time.monotonic() if epoch is None else epoch
         self.src = None
-        self.t0 = 0.0
+        self.k = -1
         self.last_index: int | None = None
 
     def open(self) -> None:
         self.src = open_file_source(self.path)
-        self.t0 = time.monotonic()
-        self.k = -1
+        if not self.src.indices:
+            raise DataError(f"{self.path}: no frames")
 
     def read(self) -> tuple[np.ndarray, float]:
-        self.k += 1
-        t = self.t0 + self.k / self.fps
+        idx = self.src.indices
+        k = max(self.k + 1, int((time.monotonic() - self.epoch) * self.fps))
+        if k >= len(idx) and not self.loop:
+            raise DataError(f"{self.path}: stream ended")
+        t = self.epoch + k / self.fps
         d = t - time.monotonic()
         if d > 0:
             time.sleep(d)
-        idx = self.src.indices
-        if not idx:
-            raise DataError(f"{self.path}: no frames")
-        if self.k >= len(idx) and not self.loop:
-            raise DataError(f"{self.path}: stream ended")
-        i = idx[self.k % len(idx)]
+        self.k = k
+        i = idx[k % len(idx)]
+        if isinstance(self.src, VideoSource) and i < self.src.position:  # looped: rewind the video
+            self.src.close()
+            self.src = open_file_source(self.path)
         img = self.src.read(i)
         if img is None:
             raise DataError(f"{self.path}: frame {i} unreadable")
@@ -105,11 +114,12 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
         sources += [s for s in sim.sources if s.name in wanted]
         for n in wanted:
             cams.pop(n, None)
+    epoch = time.monotonic()  # recorded cameras play their frame k together (FileLiveSource)
     for name, c in cams.items():
         if c.source.isdigit() or "://" in c.source:
             sources.append(OpenCVLiveSource(name, c.source, c.width, c.height))
         else:
-            sources.append(FileLiveSource(name, cfg.resolve(c.source), cfg.fps or 30.0))
+            sources.append(FileLiveSource(name, cfg.resolve(c.source), cfg.fps or 30.0, epoch=epoch))
     if not sources:
         raise ConfigError("config: no camera sources")
     rig = load_rig_for(cfg, world)

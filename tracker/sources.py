@@ -87,6 +87,11 @@ class VideoSource:
                 return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
         return None
 
+    @property
+    def position(self) -> int:
+        """The index of the next frame a sequential read gives (earlier ones need a reopen)."""
+        return self._next
+
     def close(self) -> None:
         self.cap.release()
 
