@@ -279,8 +279,9 @@ class LoopStats:
     frame_sets: int = 0
     started: float = field(default_factory=time.monotonic)
     window_s: float = 10.0
-    # (fused at, capture -> fused, capture -> detections ready), monotonic seconds
-    recent: deque = field(default_factory=lambda: deque(maxlen=20000))
+    # (fused at, capture -> fused, capture -> detections ready), monotonic seconds; room
+    # for window_s at up to 400 sets/s
+    recent: deque = field(default_factory=lambda: deque(maxlen=4000))
     set_times: deque = field(default_factory=lambda: deque(maxlen=300))
     sets_with_missing: int = 0
     fuse_ms: float = 0.0
