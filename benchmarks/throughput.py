@@ -60,11 +60,11 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
     logger = None
     tmp = None
     if rerun:
-        from tracker.rerun_log import RerunLogger
+        from tracker.rerun_log import LiveRerun
 
         tmp = tempfile.TemporaryDirectory()
-        logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),
-                             camera_every=4)  # as `serve --rerun` does
+        logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),
+                           camera_every=4)  # as `serve --rerun` does
         logger.attach(pipeline)
     app = create_app(ServerConfig(), pipeline)
     port = free_port()

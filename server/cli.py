@@ -111,6 +111,10 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
     rr_logger = None
+    if rerun_mode != "off":
+        from tracker.rerun_log import check_target
+
+        check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
     pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
     if record:
         from tracker.recorder import Recorder
@@ -118,11 +122,12 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
         rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
         pipeline.add_sink(rec)
     if rerun_mode != "off":
-        from tracker.rerun_log import RerunLogger
+        from tracker.rerun_log import LiveRerun
 
         # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
-        rr_logger = RerunLogger(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                                world_truth=world, camera_every=4, images=rerun_images)
+        rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
+                              sim_settings=world.sim if world is not None else None, camera_every=4,
+                              images=rerun_images)
         rr_logger.attach(pipeline)
     app = create_app(settings, pipeline)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,

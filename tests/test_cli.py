@@ -52,6 +52,11 @@ def test_user_errors_are_one_clear_line(tmp_path):
     assert r.returncode == 2 and "scene.json: scene file not found" in r.stderr and "Traceback" not in r.stderr
     r = run("track", "--dataset", tmp_path, "--out", tmp_path / "p.jsonl", "--method", "centroid")
     assert r.returncode == 2 and "--method: expected" in r.stderr
+    # a Rerun file that cannot be written is said before the service starts (Rerun itself only warns)
+    r = run("serve", "--config", Path(__file__).resolve().parents[1] / "configs" / "sim.yaml", "--duration", "1",
+            "--rerun", "save", tmp_path / "no" / "such" / "x.rrd")
+    assert r.returncode == 2 and "folder" in r.stderr and "does not exist" in r.stderr and "Traceback" not in r.stderr
+    assert "rendering" not in r.stderr
 
 
 def test_a_joint_tag_that_never_appears_is_named(tmp_path):

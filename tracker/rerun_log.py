@@ -18,14 +18,17 @@ Timelines: "frame" (frame-set sequence) and "capture_time" (seconds).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from tracker.datatypes import FrameSet
+from tracker.errors import ConfigError
 from tracker.geometry import tag_corners_local, transform_points
 from tracker.poses import PosesFrame
 from tracker.rig import CameraRig
@@ -56,14 +59,28 @@ def blueprint(cameras: list[str]) -> rrb.Blueprint:
     )
 
 
+def check_target(mode: str, target: str | None) -> None:
+    """The --rerun mode and target, checked before anything is logged (Rerun itself only
+    warns, later, when it cannot write a file)."""
+    if mode not in MODES:
+        raise ConfigError(f"--rerun: expected one of {MODES}, got {mode!r}")
+    if mode == "save":
+        if not target:
+            raise ConfigError("--rerun save: a .rrd file name is required")
+        folder = Path(target).expanduser().resolve().parent
+        if not folder.is_dir():
+            raise ConfigError(f"--rerun save {target}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK):
+            raise ConfigError(f"--rerun save {target}: folder {folder} is not writable")
+
+
 class RerunLogger:
     """Log to one Rerun recording stream (never the global one)."""
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
                  world_truth=None, trajectory_s: float = 5.0, images: bool = False, image_scale: float = 0.5,
                  camera_every: int = 1):
-        if mode not in MODES:
-            raise ValueError(f"--rerun: expected one of {MODES}, got {mode!r}")
+        check_target(mode, target)
         self.rig = rig
         self.scene = scene
         self.world_truth = world_truth
@@ -76,8 +93,6 @@ class RerunLogger:
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
         if mode == "save":
-            if not target:
-                raise ValueError("--rerun save: a .rrd file name is required")
             self.rec.save(target, default_blueprint=bp)
         elif mode == "spawn":
             self.rec.spawn(default_blueprint=bp)
@@ -91,9 +106,6 @@ class RerunLogger:
         self._plots: dict[str, list] = {}
         self.plot_batch = 10
         self.logged = 0
-        self.skipped = 0
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
         self.log_static()
 
     # ------------------------------------------------------------------ static
@@ -202,44 +214,124 @@ class RerunLogger:
                 ok = np.all(np.isfinite(uv), axis=1)
                 rec.log(f"{base}/reprojection", rr.Points2D(uv[ok], radii=3.0, class_ids=[CLASSES["reprojection"]]))
 
-    # ------------------------------------------------------------------ live
+    def close(self) -> None:
+        self.flush_plots()
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+# ---------------------------------------------------------------------------- live, in a process
+def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str | None, sim_settings, kwargs: dict,
+                        conn) -> None:
+    """The child of LiveRerun: one RerunLogger fed from the pipe until None or EOF."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us (after the last frame set)
+    try:
+        world = None
+        if sim_settings is not None:
+            from tracker.sim.scene import SimWorld
+
+            world = SimWorld(sim_settings)
+        logger = RerunLogger(rig, scene, mode, target, world_truth=world, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            break
+        if msg is None:
+            break
+        fs, poses, images = msg
+        truth = None
+        src = getattr(poses, "source_frame", None)
+        if world is not None and src is not None:
+            centres = world.true_centers(src)
+            truth = {j.name: centres[j.tag_id] for j in scene.joints if j.tag_id in centres}
+        try:
+            logger.log_frame_set(fs, poses, images, truth)
+        except Exception:  # noqa: BLE001 - the viewer going away must not stop anything
+            log.exception("Rerun logging failed")
+    logger.close()
+
+
+class LiveRerun:
+    """Rerun logging of a live pipeline from a process of its own.
+
+    Logging a frame set costs ~1.6 ms of Python; in the tracking process, whose interpreter
+    fusion and the server share, that took >10% of the maximum rate once the cameras ran
+    in processes of their own. Here the tracking loop hands each frame set to a sender
+    thread over a bounded queue (never waiting; the oldest are skipped if Rerun falls
+    behind), which pickles it down a pipe to the logging process."""
+
+    def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
+                 sim_settings=None, **kwargs):
+        from tracker.live import MP_CONTEXT
+
+        check_target(mode, target)
+        self._conn, child = MP_CONTEXT.Pipe()  # two-way: the hand-shake back, frame sets forth
+        self._proc = MP_CONTEXT.Process(target=_rerun_process_main, name="armtrack-rerun", daemon=True,
+                                        args=(rig, scene, mode, target, sim_settings, kwargs, child))
+        self._proc.start()
+        child.close()
+        self._thread: threading.Thread | None = None
+        self._stop = False
+        self.sent = 0
+        self.skipped = 0
+        # wait for the recording to exist: a bad target is the caller's error, raised here
+        if not self._conn.poll(60.0):
+            self._proc.kill()
+            raise RuntimeError("Rerun logging process did not start within 60 s")
+        try:
+            kind, why = self._conn.recv()
+        except EOFError:
+            self._proc.join(5)
+            kind, why = "error", f"the Rerun logging process exited (code {self._proc.exitcode})"
+        if kind != "ready":
+            self._proc.join(5)
+            raise ConfigError(f"--rerun {mode}{' ' + target if target else ''}: {why}")
+
     def attach(self, pipeline) -> None:
-        """Log a live pipeline from a thread of its own: the tracking loop hands frame sets
-        over a bounded queue and never waits; if Rerun falls behind, the oldest are skipped."""
         from tracker.live import DropOldestQueue
 
-        q = DropOldestQueue(256)
+        self._queue = q = DropOldestQueue(256)
         pipeline.add_sink(lambda fs, poses, images: q.put((fs, poses, images)))
-        world = self.world_truth
 
-        def run():
+        def send():
             import queue as _q
 
             while True:
                 try:
-                    fs, poses, images = q.get(timeout=0.1)
+                    item = q.get(timeout=0.1)
                 except _q.Empty:
-                    if self._stop.is_set():
-                        break  # stopped, and everything handed over has been logged
+                    if self._stop:
+                        break
                     continue
-                truth = None
-                src = getattr(poses, "source_frame", None)
-                if world is not None and src is not None:
-                    centres = world.true_centers(src)
-                    truth = {j.name: centres[j.tag_id] for j in self.scene.joints}
                 try:
-                    self.log_frame_set(fs, poses, images, truth)
-                except Exception:  # noqa: BLE001 - the viewer going away must not stop anything
-                    log.exception("Rerun logging failed")
+                    self._conn.send(item)
+                    self.sent += 1
+                except (BrokenPipeError, OSError):
+                    log.error("Rerun logging process has gone; logging stopped")
+                    break
             self.skipped = q.dropped
 
-        self._thread = threading.Thread(target=run, name="rerun-logger", daemon=True)
+        self._thread = threading.Thread(target=send, name="rerun-sender", daemon=True)
         self._thread.start()
 
-    def close(self) -> None:
-        self._stop.set()
+    def close(self, timeout_s: float = 20.0) -> None:
+        """Send what is queued, then let the logging process flush its recording and exit."""
+        self._stop = True
         if self._thread is not None:
-            self._thread.join(5)
-        self.flush_plots()
-        self.rec.flush()
-        self.rec.disconnect()
+            self._thread.join(timeout_s)
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._conn.close()
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            log.warning("Rerun logging process did not finish within %.0f s; stopped", timeout_s)
+            self._proc.kill()
