@@ -41,3 +41,22 @@ def test_roi_search_matches_the_full_frame_search_and_recovers_lost_tags():
     assert roi.full_searches >= 10
     roi.close()
     full.close()
+
+
+def test_a_tag_that_stays_hidden_is_searched_for_less_and_less_often():
+    """Full-resolution searches for a tag that never shows: at once, then after 1, 2, 4, 4 s
+    (not one ~80 ms search a second for ever); when what is missing changes, at once again."""
+    roi = RoiDetector(DetectorSettings(), wanted={1, 2}, retry_interval_s=1.0, retry_max_s=4.0)
+    try:
+        launched = []
+        for step in range(120):  # 12 s at 10 Hz, tag 2 never found
+            now = 100.0 + step * 0.1
+            if roi._retry_due({2}, now):
+                roi._last_fine = now
+                launched.append(round(now - 100.0, 1))
+        assert launched == [0.0, 1.0, 3.0, 7.0, 11.0]
+        assert roi._retry_due({1, 2}, 112.5)  # another tag lost too: searched for at once
+        roi._last_fine = 112.5
+        assert not roi._retry_due({1, 2}, 113.0) and roi._retry_due({1, 2}, 113.6)  # and a second later
+    finally:
+        roi.close()

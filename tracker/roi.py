@@ -73,13 +73,20 @@ class RoiDetector:
 
     def __init__(self, settings: DetectorSettings, wanted: set[int], full_interval_s: float | None = None,
                  retry_interval_s: float = 1.0, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
-                 discover_async: bool = True):
+                 discover_async: bool = True, retry_max_s: float = 4.0):
         self.full = TagDetector(settings)
         self.fine = TagDetector(replace(settings, quad_decimate=1.0)) if settings.quad_decimate > 1 else self.full
         self.crop = TagDetector(replace(settings, quad_decimate=1.0))
         self.wanted = set(wanted)
         self.full_interval_s = full_interval_s
         self.retry_interval_s = retry_interval_s
+        # a tag that stays out of view is searched for less and less often (x2 per search, up
+        # to retry_max_s): a full-resolution search costs ~80 ms, and a camera that can never
+        # see one joint's tag would otherwise pay it every second
+        self.retry_max_s = max(retry_max_s, retry_interval_s)
+        self._retry_s = retry_interval_s
+        self._missing_last: frozenset[int] = frozenset()
+        self._retries = 0
         self.grow = grow
         self.min_pad_px = min_pad_px
         self.discover_async = discover_async
@@ -129,7 +136,7 @@ class RoiDetector:
         if not seeds:
             self._last_full = now
             dets = self._full_search(image, camera, frame)
-            if self.wanted - {d.tag_id for d in dets} and now - self._last_fine >= self.retry_interval_s:
+            if self._retry_due(self.wanted - {d.tag_id for d in dets}, now):
                 self._last_fine = now
                 dets = self._full_search(image, camera, frame, fine=True)
             self._prev = self._best(dets)
@@ -141,9 +148,9 @@ class RoiDetector:
                 dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
-        missing = bool(self.wanted - set(self._prev))
+        missing = self.wanted - set(self._prev)
         if missing:
-            due = now - self._last_fine >= self.retry_interval_s
+            due = not self._busy.is_set() and self._retry_due(missing, now)
         else:
             due = self.full_interval_s is not None and now - self._last_full >= self.full_interval_s
         if due and not self._busy.is_set():
@@ -152,15 +159,31 @@ class RoiDetector:
             self._last_full = now
             self._busy.set()
             if self.discover_async:
-                threading.Thread(target=self._discover_in_background, args=(image, camera, frame, missing), daemon=True,
+                threading.Thread(target=self._discover_in_background, args=(image, camera, frame, bool(missing)), daemon=True,
                                  name=f"discover-{camera}").start()
             else:
-                self._discover(image, camera, frame, missing)
+                self._discover(image, camera, frame, bool(missing))
                 with self._found_lock:
                     found, self._found = self._found, {}
                 # offline: what the search found in this very frame is this frame's result
                 self._prev = {**found, **self._prev}
         return list(self._prev.values())
+
+    def _retry_due(self, missing: set[int], now: float) -> bool:
+        """Is a full-resolution search for the missing tags due? Its interval starts at
+        retry_interval_s whenever the set of missing tags changes and doubles with each search."""
+        if not missing:
+            return False
+        if missing != self._missing_last:
+            self._missing_last = frozenset(missing)
+            self._retry_s = self.retry_interval_s
+            self._retries = 0
+        if now - self._last_fine < self._retry_s:
+            return False
+        if self._retries:  # the first search after a loss is at once, the next one retry_interval_s later
+            self._retry_s = min(self._retry_s * 2, self.retry_max_s)
+        self._retries += 1
+        return True
 
     def _best(self, dets: list[TagDetection]) -> dict[int, TagDetection]:
         best: dict[int, TagDetection] = {}
