@@ -223,10 +223,9 @@ def fuse_nview_joints(joints: list[tuple[str, int, _Views, np.ndarray]], setting
     return out
 
 
-def fuse_nview(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
-               cameras: dict[str, Camera]) -> JointEstimate | None:
-    """Gate views on the centre's DLT residuals, then fit (corners as a square, or centre)."""
-    return fuse_nview_joints([(name, tag_id, v, local)], settings, cameras)[0]
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
 
 
 def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
@@ -234,8 +233,7 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
     """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
     every joint seen by at least one camera; one JointEstimate or None per joint, in order
     (nview fits them in one batch)."""
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    _check_method(method)
     prepared = [(name, tag_id, undistorted_views(dets, cameras), tag_corners_local(size))
                 for name, tag_id, size, dets in joints]
     if method == "pairwise_centroid":
@@ -248,7 +246,6 @@ def fuse_joint(name: str, tag_id: int, size_m: float, dets: dict[str, TagDetecti
                settings: FusionSettings = FusionSettings()) -> JointEstimate | None:
     """dets: camera name -> this tag's detection in that camera. None when nothing can be said."""
     if not dets:
-        if method not in METHODS:
-            raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+        _check_method(method)
         return None
     return fuse_joints([(name, tag_id, size_m, dets)], cameras, method, settings)[0]

@@ -297,7 +297,7 @@ class LiveRerun:
     def attach(self, pipeline) -> None:
         from tracker.live import DropOldestQueue
 
-        self._queue = q = DropOldestQueue(256)
+        q = DropOldestQueue(256)
         pipeline.add_sink(lambda fs, poses, images: q.put((fs, poses, images)))
 
         def send():
