@@ -26,6 +26,7 @@ fusion:
   use_corners: true      # nview fits the tag square (4 corners) rather than the centre alone
   allow_mono: true       # one view left: monocular PnP from the tag size, flagged "mono"
   pixel_sigma_px: 0.3    # pixel noise the reported covariances assume at least
+  calibration_check_px: 0.15 # camera pairs disagreeing by more (median px, and > 4x the best pair) flag a camera
 
 sync:
   max_skew_s: 0.008      # cameras within this of each other form one frame set (< half the frame period)

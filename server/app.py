@@ -75,14 +75,20 @@ class CameraInfo(BaseModel):
     last_error: str | None
     detect_ms: float = Field(description="mean detection time per frame, milliseconds")
     reprojection_error_px: float | None = Field(description="of the camera's extrinsic calibration")
+    pair_agreement_px: float | None = Field(
+        default=None, description="while measuring, last 10 s: the lowest, over the camera's pairs, of the median "
+        "RMS residual of tag centres triangulated from that pair alone, pixels (tenths of a pixel: it agrees)")
+    calibration_suspect: bool = Field(default=False, description="it disagrees with every other camera while other "
+                                      "cameras agree: moved, or its calibration is wrong")
 
 
 class Health(BaseModel):
-    status: str = Field(description="ok | degraded (a camera down) | starting | down")
+    status: str = Field(description="ok | degraded (a camera down, or the calibration suspect) | starting | down")
     cameras_running: int
     cameras_total: int
     frame_sets: int
     last_frame_set_age_s: float | None
+    warnings: list[str] = Field(default_factory=list, description="calibration findings, one line each")
 
 
 class Stats(BaseModel):
@@ -198,6 +204,9 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
     @app.get("/v1/cameras", response_model=list[CameraInfo], dependencies=auth)
     def get_cameras() -> list[CameraInfo]:
         now = time.monotonic()
+        check = pipeline.tracker.calibration_check
+        agreement = check.camera_medians()
+        suspects = set(check.suspects()[0])
         out = []
         for name, st in pipeline.camera_status().items():
             cam = pipeline.tracker.rig[name]
@@ -205,12 +214,15 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
                 name=name, state=st.state, fps=round(st.fps, 2), last_frame_time=st.last_frame_time,
                 last_frame_age_s=None if st.last_frame_time is None else round(now - st.last_frame_time, 4),
                 frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
-                reprojection_error_px=cam.reprojection_error_px))
+                reprojection_error_px=cam.reprojection_error_px,
+                pair_agreement_px=round(agreement[name], 4) if name in agreement else None,
+                calibration_suspect=name in suspects))
         return out
 
     @app.get("/v1/health", response_model=Health, dependencies=auth)
     def get_health() -> Health:
         sts = pipeline.camera_status().values()
+        warnings = pipeline.tracker.calibration_check.warnings()
         running = sum(s.state == "running" for s in sts)
         last = pipeline.stats.set_times[-1] if pipeline.stats.set_times else None
         age = None if last is None else time.monotonic() - last
@@ -218,12 +230,12 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
             state = "down"
         elif last is None:
             state = "starting"
-        elif running < len(sts):
+        elif running < len(sts) or warnings:
             state = "degraded"
         else:
             state = "ok"
         return Health(status=state, cameras_running=running, cameras_total=len(sts), frame_sets=pipeline.stats.frame_sets,
-                      last_frame_set_age_s=None if age is None else round(age, 4))
+                      last_frame_set_age_s=None if age is None else round(age, 4), warnings=warnings)
 
     @app.get("/v1/stats", response_model=Stats, dependencies=auth)
     def get_stats() -> Stats:

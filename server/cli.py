@@ -44,8 +44,11 @@ def status_line(pipeline) -> str:
     latest = pipeline.latest.get(0, timeout=0)[0]
     n_joints = len(latest[1].joints) if latest else 0
     total = len(pipeline.tracker.scene.joints)
+    bad, whole_rig = pipeline.tracker.calibration_check.suspects()
+    calib = " | calibration suspect: " + ("the whole rig" if whole_rig else ", ".join(bad)) if bad or whole_rig else ""
     return (f"{s.frame_sets} frame sets | {s.fps():5.1f} sets/s | latency p50 {lat.get('p50_ms', 0):5.1f} ms "
-            f"p99 {lat.get('p99_ms', 0):5.1f} ms | joints {n_joints}/{total} | cameras {running}/{len(cams)} running")
+            f"p99 {lat.get('p99_ms', 0):5.1f} ms | joints {n_joints}/{total} | cameras {running}/{len(cams)} running"
+            f"{calib}")
 
 
 def _status_thread(pipeline, stop: threading.Event, interval_s: float = 1.0) -> threading.Thread:

@@ -67,6 +67,9 @@ def test_rest_matches_truth(live):
     cams = httpx.get(live.base + "/v1/cameras").json()
     assert [c["name"] for c in cams] == ["cam0", "cam1", "cam2"] and all(c["state"] == "running" for c in cams)
     assert all(25 < c["fps"] < 35 for c in cams)
+    # the true rig: every camera agrees with the others to noise level, nothing is suspect
+    assert all(not c["calibration_suspect"] and c["pair_agreement_px"] < 0.15 for c in cams), cams
+    assert httpx.get(live.base + "/v1/health").json()["warnings"] == []
     s = httpx.get(live.base + "/v1/stats").json()
     assert 25 < s["fps"] < 35 and s["latency_ms"]["p50_ms"] > 0
     m = httpx.get(live.base + "/metrics").text
@@ -212,3 +215,26 @@ def test_watch_reports_an_unreachable_server():
     r = subprocess.run([str(exe), "watch", f"ws://127.0.0.1:{free_port()}/v1/stream"], capture_output=True, text=True,
                        timeout=30, env={**os.environ})
     assert r.returncode == 2 and "cannot connect" in r.stderr
+
+
+def test_a_bumped_camera_is_reported_by_the_api(sim_frames, tmp_path):
+    """The service measuring with a rig file in which cam2 is 0.5 degrees off (as if it had
+    been knocked after calibration): /v1/cameras names it, /v1/health is degraded and says why."""
+    from tracker.camera import Camera
+    from tracker.geometry import rotvec_to_matrix
+    from tracker.rig import CameraRig, write_rig
+
+    rig = SimWorld(SIM).rig
+    c2 = rig["cam2"]
+    write_rig(tmp_path / "rig.yaml", CameraRig({**rig.cameras, "cam2": Camera(
+        "cam2", c2.intrinsics, rotvec_to_matrix([0, np.radians(0.5), 0]) @ c2.R, c2.t)}))
+    cfg = ArmtrackConfig(sim=SIM, rig=str(tmp_path / "rig.yaml"))
+    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    with ServerThread(create_app(ServerConfig(), pipeline), free_port()) as srv:
+        cams = wait_until(lambda: (c := {x["name"]: x for x in httpx.get(srv.base + "/v1/cameras").json()})["cam2"][
+            "calibration_suspect"] and c, 20)
+        assert not cams["cam0"]["calibration_suspect"] and not cams["cam1"]["calibration_suspect"]
+        assert cams["cam2"]["pair_agreement_px"] > 0.15 > cams["cam0"]["pair_agreement_px"]
+        h = httpx.get(srv.base + "/v1/health").json()
+        assert h["status"] == "degraded" and h["cameras_running"] == 3
+        assert len(h["warnings"]) == 1 and h["warnings"][0].startswith("cam2: disagrees with every other camera")

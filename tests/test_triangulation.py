@@ -175,3 +175,21 @@ def test_square_fit_reaches_the_scipy_minimum(loss):
         if trial % 2 == 0:  # no biased view: near the truth
             assert np.linalg.norm(t - T[:3, 3]) < 1e-3
         assert np.all(np.linalg.eigvalsh(cov) > 0) and rms < 5
+
+
+def test_pair_residuals_match_two_view_triangulation():
+    """The batched pairwise agreement equals triangulating each pair on its own; exact
+    projections agree to ~0 px, a 2 px shift in one camera shows in its pairs only."""
+    from tracker.triangulation import pair_residuals, reprojection_residuals
+
+    rng = np.random.default_rng(3)
+    T = tag_pose(rng)
+    dets = detections(T, RIG.names, offsets={"cam2": np.array([2.0, 0.0])})
+    Ms = np.array([RIG[n].projection_matrix for n in RIG.names])
+    uv = np.array([RIG[n].undistort_pixels(dets[n].center_px[None])[0] for n in RIG.names])
+    pairs = list(combinations(range(3), 2))
+    got = pair_residuals(Ms, uv, pairs)
+    for (i, j), g in zip(pairs, got):
+        X = triangulate_dlt(Ms[[i, j]], uv[[i, j]])
+        assert g == pytest.approx(np.sqrt(np.mean(reprojection_residuals(Ms[[i, j]], uv[[i, j]], X) ** 2)), abs=1e-9)
+    assert got[0] < 1e-6 and got[1] > 0.2 and got[2] > 0.2  # (cam0, cam1) exact; the pairs with cam2 are not

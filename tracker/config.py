@@ -110,6 +110,9 @@ class FusionConfig(_Strict):
     use_corners: bool = True
     allow_mono: bool = True
     pixel_sigma_px: float = Field(default=0.3, gt=0, description="pixel noise the covariances assume at least")
+    calibration_check_px: float = Field(default=0.15, gt=0, description="camera pairs whose tag centres, triangulated "
+                                        "from the pair alone, reproject worse than this (median px) and than 4x the "
+                                        "best pair disagree; a camera in no agreeing pair is calibration suspect")
 
 
 class CameraSourceConfig(_Strict):

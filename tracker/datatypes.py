@@ -52,7 +52,9 @@ class JointEstimate:
     """A fused joint position. position_w: (3,) metres in the world frame.
 
     covariance_m2: (3, 3) m^2 position covariance (None when unknown);
-    quat_xyzw_w: (4,) tag orientation in the world frame, where >= 2 views saw its corners.
+    quat_xyzw_w: (4,) tag orientation in the world frame, where >= 2 views saw its corners;
+    pair_residuals_px: for every pair of cameras that saw the tag (used or gated out), the RMS
+    reprojection residual (pixels) of the tag centre triangulated from that pair alone.
     """
 
     name: str
@@ -64,3 +66,4 @@ class JointEstimate:
     covariance_m2: np.ndarray | None = None
     quat_xyzw_w: np.ndarray | None = None
     rejected_views: tuple[str, ...] = ()
+    pair_residuals_px: dict[tuple[str, str], float] | None = None

@@ -12,7 +12,7 @@ A joint that no camera sees is not estimated at all (the caller leaves it out).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import combinations
 
 import numpy as np
@@ -26,6 +26,7 @@ from tracker.triangulation import (
     fit_tag_squares,
     kabsch,
     max_ray_angle_deg,
+    pair_residuals,
     pairwise_centroid,
     point_covariance,
     ray_directions,
@@ -237,8 +238,23 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
     prepared = [(name, tag_id, undistorted_views(dets, cameras), tag_corners_local(size))
                 for name, tag_id, size, dets in joints]
     if method == "pairwise_centroid":
-        return [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
-    return fuse_nview_joints(prepared, settings, cameras)
+        out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
+    else:
+        out = fuse_nview_joints(prepared, settings, cameras)
+    return [None if e is None else _with_pair_residuals(e, p[2]) for e, p in zip(out, prepared)]
+
+
+def _with_pair_residuals(e: JointEstimate, v: _Views) -> JointEstimate:
+    """e, with the epipolar consistency of every pair of cameras that saw the tag: the RMS
+    reprojection residual (px) of the centre triangulated from that pair alone. A pair of
+    well-calibrated cameras agrees to noise level (tenths of a pixel) whatever the fused
+    estimate did; tracker/calib_check.py finds the camera common to the pairs that do not."""
+    if len(v.names) < 2:
+        return e
+    pairs = list(combinations(range(len(v.names)), 2))
+    r = pair_residuals(v.Ms, v.centers_uv, pairs)
+    return replace(e, pair_residuals_px={(v.names[i], v.names[j]): float(x)
+                                         for (i, j), x in zip(pairs, r) if np.isfinite(x)})
 
 
 def fuse_joint(name: str, tag_id: int, size_m: float, dets: dict[str, TagDetection],

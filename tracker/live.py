@@ -330,13 +330,14 @@ class LivePipeline:
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
                  queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5,
-                 camera_workers: str = "thread"):
+                 camera_workers: str = "thread", startup_timeout_s: float = 10.0):
         """camera_workers: "thread" (CameraWorker, sources are used in this process) or
         "process" (CameraProcess: each source is pickled to a camera process of its own)."""
         if camera_workers not in ("thread", "process"):
             raise ValueError(f"camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
         self.tracker = tracker
         self.stall_after_s = stall_after_s
+        self.startup_timeout_s = startup_timeout_s
         self.camera_workers = camera_workers
         self.queue = DropOldestQueue(queue_size * max(len(sources), 1))
         wanted = {j.tag_id for j in tracker.scene.joints} if roi_tracking else set()
@@ -406,11 +407,25 @@ class LivePipeline:
         self.camera_status()
         return {n for n, w in self.workers.items() if w.status.state in ("running", "starting") and w.is_alive()}
 
+    def _all_started(self, since: float) -> bool:
+        """Every camera has delivered a frame or reported a fault (or startup_timeout_s is up)."""
+        if time.monotonic() - since >= self.startup_timeout_s:
+            return True
+        return all(st.state != "starting" for st in self.camera_status().values())
+
     def _loop(self) -> None:
+        # Until every camera is up, frames are not fused: camera processes start seconds apart
+        # on a small machine, and the first camera's frames would otherwise come out as a burst
+        # of one-camera (mono) frame sets that say nothing about the rig.
+        since, starting = time.monotonic(), True
         while not self._stop_evt.is_set():
             try:
                 f = self.queue.get(timeout=0.01)
-                self.assembler.add(f, time.monotonic())
+                if starting and self._all_started(since):
+                    starting = False
+                    log.info("all cameras up after %.1f s", time.monotonic() - since)
+                if not starting:
+                    self.assembler.add(f, time.monotonic())
             except queue.Empty:
                 pass
             for g in self.assembler.ready(self._live_cameras(), time.monotonic()):

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tracker.calib_check import CalibrationCheck
 from tracker.config import DetectorConfig, FusionConfig
 from tracker.datatypes import FrameSet, JointEstimate, TagDetection
 from tracker.detection import DetectorSettings, TagDetector
@@ -77,6 +78,7 @@ class Tracker:
         self.detectors = {name: RoiDetector(ds, wanted, retry_interval_s=0.0, discover_async=False) if wanted
                           else TagDetector(ds) for name in rig.names}
         self.times = StageTimes()
+        self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px)
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
 
     def close(self) -> None:
@@ -107,6 +109,8 @@ class Tracker:
         for m in self.methods:
             est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion)
             out[m] = poses_frame(fs.frame, fs.timestamp, est, fs.missing)
+            if m == self.methods[0]:
+                self.calibration_check.add(fs.timestamp, est)
         self.times.fuse_s += time.perf_counter() - t0
         self.times.frames += 1
         return out

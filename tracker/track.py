@@ -37,6 +37,7 @@ class TrackSummary:
     fuse_ms_per_set: float = 0.0
     outputs: dict[str, Path] = field(default_factory=dict)
     errors: dict[str, dict[str, float]] = field(default_factory=dict)  # method -> stats (mm)
+    calibration_warnings: list[str] = field(default_factory=list)  # tracker/calib_check.py, last 10 s
 
     @property
     def fps(self) -> float:
@@ -57,6 +58,7 @@ class TrackSummary:
                 e = self.errors[m]
                 out.append(f"[{m}] error vs truth: median {e['median_mm']:.2f} mm, p96 {e['p96_mm']:.2f} mm, "
                            f"max {e['max_mm']:.2f} mm, {e['pct_under_3mm']:.1f}% under 3 mm (n={e['n']})")
+        out += [f"warning: {w}" for w in self.calibration_warnings]
         return out
 
 
@@ -153,6 +155,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
         for w in writers.values():
             w.close()
         tracker.close()
+    summary.calibration_warnings = tracker.calibration_check.warnings()
     summary.wall_s = time.perf_counter() - t0
     if tracker.times.frames:
         summary.detect_ms_per_set = 1e3 * tracker.times.detect_s / tracker.times.frames
@@ -165,7 +168,8 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     for m, p in paths.items():
         Path(str(p) + ".summary.json").write_text(json.dumps({
             "frame_sets": summary.frame_sets, "wall_s": summary.wall_s, "frame_sets_per_s": summary.fps,
-            "coverage_frame_sets": summary.coverage[m], "skipped_images": summary.skipped_images}) + "\n")
+            "coverage_frame_sets": summary.coverage[m], "skipped_images": summary.skipped_images,
+            "calibration_warnings": summary.calibration_warnings}) + "\n")
     never = [f"{j.name} (tag {j.tag_id})" for j in scene.joints if not any(c.get(j.name) for c in summary.coverage.values())]
     if never and summary.frame_sets:
         log.warning("joints %s were never measured in any frame set: check the tag ids, sizes and family in the scene",
@@ -261,5 +265,6 @@ def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fu
         for w in writers.values():
             w.close()
         tracker.close()
+    summary.calibration_warnings = tracker.calibration_check.warnings()
     summary.wall_s = time.perf_counter() - t0
     return summary, scene

@@ -87,6 +87,25 @@ def triangulate_points_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     return out
 
 
+def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
+    """For each pair of views, the RMS reprojection residual (px) of the point triangulated
+    (DLT) from that pair alone: how well the two cameras agree. Ms: (V, 3, 4); uvs: (V, 2)
+    ideal pixels -> (len(pairs),) pixels, NaN where a pair's point is at infinity."""
+    idx = np.array(pairs).reshape(-1, 2)
+    M, uv = Ms[idx], uvs[idx]  # (P, 2, 3, 4), (P, 2, 2)
+    A = np.empty((len(idx), 4, 4))
+    A[:, 0::2] = uv[:, :, 0:1] * M[:, :, 2] - M[:, :, 0]
+    A[:, 1::2] = uv[:, :, 1:2] * M[:, :, 2] - M[:, :, 1]
+    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    X = np.linalg.svd(A)[2][:, -1]  # (P, 4) homogeneous
+    h = np.einsum("pvij,pj->pvi", M, X)  # (P, 2, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.linalg.norm(h[..., :2] / h[..., 2:3] - uv, axis=2)  # (P, 2)
+    out = np.sqrt(np.mean(r**2, axis=1))
+    out[np.abs(X[:, 3]) < 1e-12] = np.nan
+    return out
+
+
 # ---------------------------------------------------------------------------- projection
 def project_points(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """M: (3, 4); X: (P, 3) metres -> (P, 2) ideal pixels."""
