@@ -1,5 +1,6 @@
 """`armtrack calibrate --dataset DIR`: intrinsics of every camera from DIR/calib/<camera>/,
-extrinsics from the world and anchor tags of DIR/scene.json seen in DIR/frames/<camera>/."""
+extrinsics from the world and anchor tags of DIR/scene.json seen in DIR/frames/<camera>/ or
+DIR/video/<camera>.mp4."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from tracker.errors import DataError
 from tracker.pipeline import detector_settings
 from tracker.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
 from tracker.scene import SceneSpec, read_scene
-from tracker.sources import IMAGE_SUFFIXES, FolderSource, read_gray
+from tracker.sources import IMAGE_SUFFIXES, FolderSource, VideoSource, read_gray
 from tracker.track import dataset_sources
 
 log = logging.getLogger("armtrack.calibration")
@@ -70,9 +71,12 @@ def intrinsics_from_folder(folder: Path, board: Board, model: str = "pinhole", n
         raise DataError(f"{folder}: {exc}") from None
 
 
-def detect_tags(source: FolderSource, camera: str, detector: TagDetector, tag_ids: set[int],
-                max_frames: int, progress: bool) -> dict[int, list[TagDetection]]:
-    """Detections of the given tags in up to max_frames evenly spaced frames: {frame: [...]}."""
+def detect_tags(source: FolderSource | VideoSource, camera: str, detector: TagDetector, tag_ids: set[int],
+                max_frames: int, progress: bool, sizes: dict[str, tuple[int, int]] | None = None
+                ) -> dict[int, list[TagDetection]]:
+    """Detections of the given tags in up to max_frames evenly spaced frames: {frame: [...]}.
+    Frames are read in increasing order, so a video is decoded once, forward. sizes, when
+    given, gets the camera's image size (width, height) px from the first frame read."""
     idx = source.indices
     step = max(1, len(idx) // max_frames)
     frames = {}
@@ -80,6 +84,8 @@ def detect_tags(source: FolderSource, camera: str, detector: TagDetector, tag_id
         img = source.read(i)
         if img is None:
             continue
+        if sizes is not None:
+            sizes.setdefault(camera, (img.shape[1], img.shape[0]))
         frames[i] = [d for d in detector.detect(img, camera, i) if d.tag_id in tag_ids]
     return frames
 
@@ -116,16 +122,14 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
     cams = []
     seen_any: set[int] = set()
     all_dets: dict[str, dict[int, list[TagDetection]]] = {}
+    sizes: dict[str, tuple[int, int]] = {}
     for cam, src in sources.items():
-        if not isinstance(src, FolderSource):
-            raise DataError(f"{dataset}: extrinsics from video files are not supported yet; extract frames to "
-                            f"frames/{cam}/")
         det = TagDetector(ds)
-        all_dets[cam] = detect_tags(src, cam, det, world_ids | set(joint_sizes), max_frames, progress)
+        all_dets[cam] = detect_tags(src, cam, det, world_ids | set(joint_sizes), max_frames, progress, sizes)
+        det.close()
         frames = [[d for d in ds_ if d.tag_id in world_ids] for ds_ in all_dets[cam].values()]
-        first = next((f for f in (src.read(i) for i in src.indices[:1]) if f is not None), None)
-        if first is not None and (first.shape[1], first.shape[0]) != intr[cam].image_size:
-            raise DataError(f"{dataset / 'frames' / cam}: frames are {first.shape[1]}x{first.shape[0]} px but the "
+        if cam in sizes and sizes[cam] != intr[cam].image_size:
+            raise DataError(f"{src.path}: frames are {sizes[cam][0]}x{sizes[cam][1]} px but the "
                             f"intrinsics are for {intr[cam].image_size[0]}x{intr[cam].image_size[1]} px")
         e = calibrate_extrinsics(cam, intr[cam], frames, scene)
         result.extrinsics[cam] = e

@@ -234,3 +234,31 @@ def test_charuco_board_tolerates_partial_views():
     assert len(views) >= 12 and partial, "expected some partial views"
     r = calibrate_views(views, (1280, 720), board)
     assert abs(r.intrinsics.fx / 1000.0 - 1) < 0.01 and abs(r.intrinsics.fy / 1000.0 - 1) < 0.01 and r.rms_px < 0.5
+
+
+def test_dataset_extrinsics_from_videos(nominal_dataset, tmp_path):
+    """A data set whose cameras are video/<camera>.mp4 (the conventions allow it), given the
+    intrinsics: the world tags in the (compressed) video frames place every camera."""
+    import shutil
+
+    from calibration.dataset import calibrate_dataset
+    from tracker.sources import FolderSource
+
+    ds = tmp_path / "vds"
+    (ds / "video").mkdir(parents=True)
+    shutil.copy(nominal_dataset / "scene.json", ds / "scene.json")
+    true = read_rig(nominal_dataset / "rig_true.yaml")
+    for cam in true.names:
+        src = FolderSource(nominal_dataset / "frames" / cam)
+        wr = cv2.VideoWriter(str(ds / "video" / f"{cam}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, (1280, 720), False)
+        for i in src.indices:
+            wr.write(src.read(i))
+        wr.release()
+    result, _ = calibrate_dataset(ds, intrinsics_given={c.name: c.intrinsics for c in true}, max_frames=20,
+                                  progress=False)
+    assert sorted(result.rig.names) == sorted(true.names)
+    for cam in result.rig:
+        t = true[cam.name]
+        # the PNG data set's bounds hold through mp4v compression (measured ~0.7 mm, 0.02 deg)
+        assert np.linalg.norm(cam.center_w - t.center_w) < 0.003, cam.name
+        assert rotation_angle_deg(cam.R, t.R) < 0.1
