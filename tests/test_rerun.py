@@ -68,7 +68,8 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     cfg = tmp_path / "sim.yaml"
     src = (Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text()
     cfg.write_text(src.replace("frames: 120 ", "frames: 12 "))
-    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "4", "--rerun", "save", rrd, "--record", rec,
+    # 6 s: the duration counts from start, and the camera processes take a second or two to come up
+    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "6", "--rerun", "save", rrd, "--record", rec,
                         "--rerun-images"],
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
