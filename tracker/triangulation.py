@@ -55,36 +55,40 @@ def pairwise_centroid(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, in
     return P.mean(axis=0), P
 
 
+def _dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """N linear triangulations at once (smallest singular vector of the stacked rows).
+
+    Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels -> (N, 4) homogeneous points. Rows are
+    normalised per view so that distant cameras are not under-weighted."""
+    N, V = uvs.shape[:2]
+    A = np.empty((N, 2 * V, 4))
+    A[:, 0::2] = uvs[:, :, 0:1] * Ms[:, :, 2] - Ms[:, :, 0]
+    A[:, 1::2] = uvs[:, :, 1:2] * Ms[:, :, 2] - Ms[:, :, 1]
+    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    return np.linalg.svd(A)[2][:, -1]
+
+
+def _dehomogenise(X: np.ndarray) -> np.ndarray:
+    """(N, 4) -> (N, 3) metres, NaN for points at infinity."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = X[:, :3] / X[:, 3:]
+    out[np.abs(X[:, 3]) < 1e-12] = np.nan
+    return out
+
+
 def triangulate_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """Homogeneous linear triangulation (DLT, smallest singular vector) over all views.
+    """Homogeneous linear triangulation (DLT) over all views.
 
     Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (3,) metres (NaN if the point is at infinity).
-    Rows are normalised per view so that distant cameras are not under-weighted.
     """
-    A = np.empty((2 * len(Ms), 4))
-    A[0::2] = uvs[:, 0:1] * Ms[:, 2] - Ms[:, 0]
-    A[1::2] = uvs[:, 1:2] * Ms[:, 2] - Ms[:, 1]
-    A /= np.linalg.norm(A, axis=1, keepdims=True)
-    _, _, Vt = np.linalg.svd(A)
-    X = Vt[-1]
-    if abs(X[3]) < 1e-12:
-        return np.full(3, np.nan)
-    return X[:3] / X[3]
+    return _dehomogenise(_dlt_homogeneous(Ms[None], uvs[None]))[0]
 
 
 def triangulate_points_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """Ms: (V, 3, 4); uvs: (V, P, 2) ideal pixels -> (P, 3) metres, one DLT per point (as
     triangulate_dlt, batched: one SVD call for all points)."""
-    V, P = uvs.shape[:2]
-    A = np.empty((P, 2 * V, 4))
-    A[:, 0::2] = uvs[:, :, 0].T[:, :, None] * Ms[None, :, 2] - Ms[None, :, 0]
-    A[:, 1::2] = uvs[:, :, 1].T[:, :, None] * Ms[None, :, 2] - Ms[None, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
-    X = np.linalg.svd(A)[2][:, -1]  # (P, 4)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = X[:, :3] / X[:, 3:]
-    out[np.abs(X[:, 3]) < 1e-12] = np.nan
-    return out
+    P = uvs.shape[1]
+    return _dehomogenise(_dlt_homogeneous(np.broadcast_to(Ms, (P, *Ms.shape)), uvs.transpose(1, 0, 2)))
 
 
 def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
@@ -93,11 +97,7 @@ def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]
     ideal pixels -> (len(pairs),) pixels, NaN where a pair's point is at infinity."""
     idx = np.array(pairs).reshape(-1, 2)
     M, uv = Ms[idx], uvs[idx]  # (P, 2, 3, 4), (P, 2, 2)
-    A = np.empty((len(idx), 4, 4))
-    A[:, 0::2] = uv[:, :, 0:1] * M[:, :, 2] - M[:, :, 0]
-    A[:, 1::2] = uv[:, :, 1:2] * M[:, :, 2] - M[:, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
-    X = np.linalg.svd(A)[2][:, -1]  # (P, 4) homogeneous
+    X = _dlt_homogeneous(M, uv)  # (P, 4)
     h = np.einsum("pvij,pj->pvi", M, X)  # (P, 2, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.linalg.norm(h[..., :2] / h[..., 2:3] - uv, axis=2)  # (P, 2)
