@@ -111,5 +111,6 @@ def refine_rig(rig: CameraRig, frames: list[dict[str, list[TagDetection]]], worl
                         xtol=1e-10, ftol=1e-10)
     after = per_camera_rms(sol.x)
     cams = sol.x[: 6 * n_cam].reshape(n_cam, 6)
-    new = [Camera(n, rig[n].intrinsics, rotvec_to_matrix(cams[i, :3]), cams[i, 3:], after[n]) for i, n in enumerate(names)]
+    new = [Camera(n, rig[n].intrinsics, rotvec_to_matrix(cams[i, :3]), cams[i, 3:], after[n], rig[n].time_offset_s)
+           for i, n in enumerate(names)]
     return RefineResult(CameraRig.from_cameras(new), before, after, len(joint_obs))

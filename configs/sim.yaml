@@ -28,9 +28,13 @@ fusion:
   pixel_sigma_px: 0.3    # pixel noise the reported covariances assume at least
   calibration_check_px: 0.15 # camera pairs disagreeing by more (median px, and > 4x the best pair) flag a camera
 
-sync:
-  max_skew_s: 0.008      # cameras within this of each other form one frame set (< half the frame period)
-  timeout_s: 0.1         # how long to wait for a late camera before fusing without it
+sync:                    # free-running cameras: every camera's tags brought to each output instant
+  mode: interpolate      # interpolate between each camera's frames (live: up to one frame period later)
+                         # | predict (extrapolate from the last two frames: no wait, less accurate)
+  reference_camera: null # whose frames are the output instants; default the first camera
+  output_rate_hz: null   # or a fixed output rate (Hz)
+  max_gap_s: null        # frames further apart around an instant leave it; default 1.5 frame periods
+  timeout_s: 0.1         # live: how long to wait for a late camera before fusing without it
 
 live:
   camera_workers: process  # each camera's capture + detection in its own process | thread (one process)
@@ -48,12 +52,17 @@ sim:
   frames: 120            # frame sets in one pass of the trajectory (the live demo loops)
   image_size: [1280, 720]
   tag_family: tag36h11
-  cameras:               # name, optical centre, the point it looks at, intrinsics, distortion
-    - {name: cam0, position_m: [1.05, -0.85, 0.95]}
-    - {name: cam1, position_m: [0.0, -1.3, 1.2], fx_px: 1100.0, fy_px: 1100.0, cx_px: 645.0, cy_px: 355.0}
-    - {name: cam2, position_m: [-1.2, -1.0, 0.85], distortion: [-0.1, 0.04, -0.0003, 0.0005, 0.0]}
+  cameras:               # name, optical centre, the point it looks at, intrinsics, distortion, clock
+    - {name: cam0, position_m: [1.05, -0.85, 0.95], phase_s: 0.0, timestamp_jitter_s: 0.0005}
+    - {name: cam1, position_m: [0.0, -1.3, 1.2], fx_px: 1100.0, fy_px: 1100.0, cx_px: 645.0, cy_px: 355.0,
+       phase_s: 0.011, timestamp_jitter_s: 0.0005}
+    - {name: cam2, position_m: [-1.2, -1.0, 0.85], distortion: [-0.1, 0.04, -0.0003, 0.0005, 0.0],
+       phase_s: 0.022, timestamp_jitter_s: 0.0005}
   # defaults of each camera: look_at_m [0.0, 0.25, 0.2], fx_px = fy_px = 1050, principal point
-  # at the image centre, distortion [-0.12, 0.06, 0.0004, -0.0003, 0.0] (k1 k2 p1 p2 k3)
+  # at the image centre, distortion [-0.12, 0.06, 0.0004, -0.0003, 0.0] (k1 k2 p1 p2 k3).
+  # Clock: free-running like real USB cameras: frame k exposed at phase_s + k / fps (fps: default
+  # sim.fps), reported with timestamp_jitter_s of noise and time_offset_s late (unknown to the
+  # tracker; `armtrack calibrate --dataset` estimates it). All zero: triggered together.
   world_tags:            # id 0 is the world origin; the others are anchors with known poses
     - {id: 0, size_m: 0.2}
     - {id: 10, size_m: 0.12, T_world_tag: [[1, 0, 0, 0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]}
@@ -71,7 +80,7 @@ sim:
     tag_tilt_rad: 0.45   # tags face the cameras, tilted up from vertical
   n_hold_poses: 3        # fixed poses the arm holds (the paper's truth points)
   hold_frames: 15
-  move_frames: 25        # frames of smooth swing between holds
+  move_frames: 25        # frames of smooth swing between holds (fewer: faster; 25 -> wrist up to 0.7 m/s)
   noise_sigma_dn: 2.0    # Gaussian sensor noise, grey levels
   blur_sigma_px: 0.6     # optical blur, Gaussian sigma
   supersample: 4         # anti-aliasing factor of the renderer

@@ -9,5 +9,5 @@ cameras:
   # an IP camera: {source: "rtsp://user:pass@192.0.2.10/stream1"}
 detector: {quad_decimate: 2.0, refine_edges: true, min_decision_margin: 20.0}
 fusion: {method: nview}
-sync: {max_skew_s: 0.016, timeout_s: 0.1}   # free-running 30 fps cameras: up to half a frame apart
+sync: {mode: interpolate, timeout_s: 0.1}   # free-running cameras: corners interpolated to the first camera's frames
 server: {host: 127.0.0.1, port: 8000}

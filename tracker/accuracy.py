@@ -65,3 +65,50 @@ def error_stats_mm(errors_m: np.ndarray) -> dict[str, float]:
         "pct_under_3mm": float(np.mean(e < 3.0) * 100),
         "pct_under_10mm": float(np.mean(e < 10.0) * 100),
     }
+
+
+def read_gt_series(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """gt.csv -> {joint: (timestamps (N,) s increasing, positions (N, 3) m)}, for truth at
+    any instant (free-running cameras report at their own instants)."""
+    rows: dict[str, list[tuple[float, np.ndarray]]] = {}
+    gt = read_gt(path)  # validates the file
+    with open(path, newline="") as fh:
+        rd = csv.reader(fh)
+        next(rd)
+        for row in rd:
+            if row:
+                rows.setdefault(row[3], []).append((float(row[1]), gt[(int(row[0]), row[3])]))
+    out = {}
+    for joint, r in rows.items():
+        r.sort(key=lambda x: x[0])
+        out[joint] = (np.array([x[0] for x in r]), np.array([x[1] for x in r]))
+    return out
+
+
+def truth_at(series: tuple[np.ndarray, np.ndarray], t: float, max_dt_s: float = 0.1) -> np.ndarray | None:
+    """Linear interpolation of a joint's truth at t (s); None outside the series or across
+    a gap wider than max_dt_s."""
+    ts, xs = series
+    i = int(np.searchsorted(ts, t))
+    if i < len(ts) and abs(ts[i] - t) <= 1e-6:
+        return xs[i]
+    if i > 0 and abs(ts[i - 1] - t) <= 1e-6:
+        return xs[i - 1]
+    if i == 0 or i >= len(ts) or ts[i] - ts[i - 1] > max_dt_s:
+        return None
+    w = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+    return (1 - w) * xs[i - 1] + w * xs[i]
+
+
+def position_errors_at_times(poses: Iterable[PosesFrame], series: dict[str, tuple[np.ndarray, np.ndarray]],
+                             ) -> dict[str, np.ndarray]:
+    """Like position_errors, each pose compared with the truth at its own timestamp."""
+    errs: dict[str, list[float]] = {}
+    for p in poses:
+        for j in p.joints:
+            if j.name not in series:
+                continue
+            t = truth_at(series[j.name], p.timestamp)
+            if t is not None:
+                errs.setdefault(j.name, []).append(float(np.linalg.norm(np.array(j.position_m) - t)))
+    return {k: np.array(v) for k, v in errs.items()}

@@ -86,6 +86,8 @@ class Camera:
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     t: np.ndarray = field(default_factory=lambda: np.zeros(3))
     reprojection_error_px: float | None = None
+    # its capture times are late by this (s) against the common clock (temporal calibration)
+    time_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         R = _as_rotation(self.R, f"camera {self.name!r} R")
@@ -117,7 +119,10 @@ class Camera:
         return self.K @ np.hstack([self.R, self.t[:, None]])
 
     def with_pose(self, R: np.ndarray, t: np.ndarray, reprojection_error_px: float | None = None) -> Camera:
-        return Camera(self.name, self.intrinsics, R, t, reprojection_error_px)
+        return Camera(self.name, self.intrinsics, R, t, reprojection_error_px, self.time_offset_s)
+
+    def with_time_offset(self, time_offset_s: float) -> Camera:
+        return Camera(self.name, self.intrinsics, self.R, self.t, self.reprojection_error_px, float(time_offset_s))
 
     def world_to_camera(self, points_w: np.ndarray) -> np.ndarray:
         """points_w: (N, 3) metres -> (N, 3) metres in the camera frame."""

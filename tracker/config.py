@@ -27,6 +27,16 @@ class SimCameraSpec(_Strict):
     cy_px: float | None = None
     distortion: list[float] = Field(default_factory=lambda: [-0.12, 0.06, 0.0004, -0.0003, 0.0],
                                     description="OpenCV k1 k2 p1 p2 k3")
+    # free-running cameras (all defaults: triggered together with the others, frame k at k / sim.fps)
+    phase_s: float = Field(default=0.0, ge=0, description="frame k is exposed at phase_s + k / fps (true clock)")
+    fps: float | None = Field(default=None, gt=0, description="this camera's own rate; default sim.fps")
+    timestamp_jitter_s: float = Field(default=0.0, ge=0, description="std of the noise on its reported capture times")
+    time_offset_s: float = Field(default=0.0, description="its reported capture times are late by this constant "
+                                 "(driver and transport latency), unknown to the tracker")
+
+    @property
+    def triggered(self) -> bool:
+        return self.phase_s == 0 and self.fps is None and self.timestamp_jitter_s == 0 and self.time_offset_s == 0
 
 
 class SimArmSpec(_Strict):
@@ -130,9 +140,19 @@ class ServerConfig(_Strict):
 
 
 class SyncConfig(_Strict):
-    max_skew_s: float = Field(default=0.008, gt=0, description="cameras within this of each other form one frame set; "
-                              "keep it under half the frame period (8 ms at 60 fps)")
-    timeout_s: float = Field(default=0.1, gt=0, description="wait this long for late cameras")
+    """How the cameras' frames are brought to common instants (tracker/timealign.py)."""
+
+    mode: Literal["interpolate", "predict"] = Field(
+        default="interpolate", description="interpolate: each camera's tag corners interpolated between its frames "
+        "around the instant (accurate; live, waits for every camera's next frame, up to one frame period); predict: "
+        "extrapolated from each camera's last two frames (live: no wait, less accurate on fast motion)")
+    reference_camera: str | None = Field(default=None, description="the camera whose frames are the output instants; "
+                                         "default the first camera (the next live one when it is down)")
+    output_rate_hz: float | None = Field(default=None, gt=0, description="a fixed output rate instead of the "
+                                         "reference camera's frames")
+    max_gap_s: float | None = Field(default=None, gt=0, description="a camera whose frames around an instant are "
+                                    "further apart leaves it; default 1.5 of that camera's frame periods")
+    timeout_s: float = Field(default=0.1, gt=0, description="live: wait this long for late cameras")
 
 
 class LiveConfig(_Strict):
@@ -200,13 +220,23 @@ def load_config(path: str | Path) -> ArmtrackConfig:
     return cfg
 
 
-def default_sim_settings(**overrides) -> SimSettings:
-    """The three-camera rig of configs/sim.yaml, for tests and benchmarks."""
+FREE_RUNNING_PHASES_S = (0.0, 0.011, 0.022)  # three untriggered 30 fps cameras, a third of a period apart
+FREE_RUNNING_JITTER_S = 0.0005  # timestamp noise of a host-stamped USB camera
+
+
+def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings:
+    """The three-camera rig of configs/sim.yaml (free_running=True: as there, the cameras
+    untriggered at phases 0 / 11 / 22 ms with 0.5 ms timestamp noise; False: triggered
+    together), for tests and benchmarks."""
+    clock = [dict(phase_s=p, timestamp_jitter_s=FREE_RUNNING_JITTER_S) if free_running else {}
+             for p in FREE_RUNNING_PHASES_S]
     base = dict(
         cameras=[
-            SimCameraSpec(name="cam0", position_m=(1.05, -0.85, 0.95)),
-            SimCameraSpec(name="cam1", position_m=(0.0, -1.3, 1.2), fx_px=1100, fy_px=1100, cx_px=645.0, cy_px=355.0),
-            SimCameraSpec(name="cam2", position_m=(-1.2, -1.0, 0.85), distortion=[-0.1, 0.04, -0.0003, 0.0005, 0.0]),
+            SimCameraSpec(name="cam0", position_m=(1.05, -0.85, 0.95), **clock[0]),
+            SimCameraSpec(name="cam1", position_m=(0.0, -1.3, 1.2), fx_px=1100, fy_px=1100, cx_px=645.0, cy_px=355.0,
+                          **clock[1]),
+            SimCameraSpec(name="cam2", position_m=(-1.2, -1.0, 0.85), distortion=[-0.1, 0.04, -0.0003, 0.0005, 0.0],
+                          **clock[2]),
         ],
         world_tags=[
             SimWorldTag(id=0, size_m=0.2),

@@ -23,6 +23,9 @@ class TagDetection:
     center_px: np.ndarray
     decision_margin: float = 0.0
     hamming: int = 0
+    # pixel noise that bringing the detection to another instant added (interpolation between
+    # frames, timestamp noise), px, beyond the detector's own; 0 for a frame used as taken
+    alignment_sigma_px: float = 0.0
 
     def __post_init__(self) -> None:
         c = np.asarray(self.corners_px, dtype=np.float64).reshape(4, 2)
@@ -35,9 +38,13 @@ class TagDetection:
 class FrameSet:
     """The detections of every camera at one instant.
 
-    timestamp: seconds (mean capture time of the cameras present).
+    timestamp: seconds, common clock: the instant the detections refer to (each camera's
+    observations brought to it by tracker/timealign.py; for triggered cameras their shared
+    capture time).
     detections: camera name -> list of that camera's detections (empty list: seen, no tags).
-    missing: cameras expected but absent from this set (late, failed or dropped frames).
+    missing: cameras expected but absent from this set (late, failed or dropped frames, or
+    no frames close enough to the instant).
+    capture_times: camera -> capture time (s, common clock) of its frame nearest the instant.
     """
 
     frame: int

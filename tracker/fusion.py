@@ -63,10 +63,16 @@ class _Views:
     Ms: np.ndarray  # (V, 3, 4)
     centers_uv: np.ndarray  # (V, 2) ideal pixels
     corners_uv: np.ndarray  # (V, 4, 2) ideal pixels
+    sigma_px: np.ndarray  # (V,) pixel noise the time alignment added to each view
 
     def take(self, idx) -> _Views:
         idx = list(idx)
-        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx])
+        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx],
+                      self.sigma_px[idx])
+
+    def gates_px(self, gate_px: float) -> np.ndarray:
+        """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
+        return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
 
 
 def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera]) -> _Views:
@@ -81,7 +87,8 @@ def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera])
         cen.append(pts[0])
         cor.append(pts[1:])
     Ms_a = np.array(Ms).reshape(-1, 3, 4)
-    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2))
+    sig = np.array([dets[n].alignment_sigma_px for n in names], dtype=np.float64)
+    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2), sig)
 
 
 def _orientation_from_corners(v: _Views, local: np.ndarray) -> np.ndarray | None:
@@ -136,7 +143,7 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
     u = v.take(used)
     if np.any(depths(u.Ms, X) <= 0):
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    cov, _ = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px)
+    cov, _ = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px, u.sigma_px)
     rms = float(np.sqrt(np.mean(reprojection_residuals(u.Ms, u.centers_uv, X) ** 2)))
     if not _confident(cov, settings):
         return None
@@ -160,7 +167,7 @@ def _nview_gate(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: 
     the mono fallback (a JointEstimate or None), else the views go on to the fit."""
     if len(v.names) < 2:
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    idx, X0 = select_views(v.Ms, v.centers_uv, settings.gate_px)
+    idx, X0 = select_views(v.Ms, v.centers_uv, v.gates_px(settings.gate_px))
     if idx.size < 2:
         return _mono(name, tag_id, v, cameras, local, settings, ())
     u = v.take(idx)
@@ -180,7 +187,7 @@ def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings
         quat = matrix_to_quat_xyzw(R_wt)
     else:
         X = refine_point(u.Ms, u.centers_uv, g.X0, f_scale_px=settings.robust_f_scale_px)
-        cov, rms = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px)
+        cov, rms = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px, u.sigma_px)
         quat = _orientation_from_corners(u, local)
     if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
         return None
@@ -198,7 +205,8 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),
                                              np.array([gated[i].views.corners_uv for i in idx]),
                                              np.array([locals_[i] for i in idx]),
-                                             f_scale_px=settings.robust_f_scale_px, sigma_floor_px=settings.pixel_sigma_px)
+                                             f_scale_px=settings.robust_f_scale_px, sigma_floor_px=settings.pixel_sigma_px,
+                                             view_sigma_px=np.array([gated[i].views.sigma_px for i in idx]))
         for k, i in enumerate(idx):
             if ok[k]:
                 out[i] = (R[k], t[k], cov[k], float(rms[k]))

@@ -1,6 +1,6 @@
-"""The live pipeline: one worker per camera (source + detector), a frame-set assembler
-that groups frames by capture time, and the tracking loop that fuses each set and hands it
-to the sinks.
+"""The live pipeline: one worker per camera (source + detector), the time aligner that
+brings every camera's frames to common instants (tracker/aligner.py), and the tracking loop
+that fuses each set and hands it to the sinks.
 
 A worker is a thread here (CameraWorker) or a process of its own (CameraProcess in
 tracker/camera_process.py, what the service uses): OpenCV and the AprilTag C library
@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from tracker.aligner import AlignedSet, TimeAligner
+from tracker.config import SyncConfig
 from tracker.datatypes import FrameSet, TagDetection
 from tracker.detection import DetectorSettings, TagDetector
 from tracker.pipeline import Tracker
@@ -221,54 +223,6 @@ class CameraWorker(threading.Thread):
             self._status_changed()
 
 
-# ---------------------------------------------------------------------------- assembly
-@dataclass
-class _Group:
-    t_ref: float
-    first_arrival: float
-    frames: dict[str, CameraFrame] = field(default_factory=dict)
-
-
-class FrameSetAssembler:
-    """Groups camera frames whose capture times lie within max_skew_s of the group's first
-    frame. A group is complete when every live camera is in it, or when timeout_s has
-    passed since its first frame arrived; then it is emitted with the absent cameras listed.
-    Groups are emitted in time order; a frame older than the last emitted set is dropped."""
-
-    def __init__(self, cameras: list[str], max_skew_s: float, timeout_s: float):
-        self.cameras = list(cameras)
-        self.max_skew_s = max_skew_s
-        self.timeout_s = timeout_s
-        self.pending: list[_Group] = []
-        self.last_emitted_t = -np.inf
-        self.late_frames = 0
-
-    def add(self, f: CameraFrame, now: float) -> None:
-        near = [g for g in self.pending if f.camera not in g.frames and abs(f.capture_time - g.t_ref) <= self.max_skew_s]
-        if near:
-            min(near, key=lambda g: abs(f.capture_time - g.t_ref)).frames[f.camera] = f
-            return
-        if f.capture_time <= self.last_emitted_t + self.max_skew_s:
-            self.late_frames += 1  # its frame set was already fused without it
-            return
-        self.pending.append(_Group(f.capture_time, now, {f.camera: f}))
-        self.pending.sort(key=lambda g: g.t_ref)
-
-    def ready(self, live: set[str], now: float) -> list[_Group]:
-        """Groups to fuse now, oldest first."""
-        out = []
-        while self.pending:
-            g = self.pending[0]
-            complete = live.issubset(g.frames)
-            newer_complete = any(live.issubset(h.frames) for h in self.pending[1:])
-            if complete or now - g.first_arrival >= self.timeout_s or newer_complete:
-                out.append(self.pending.pop(0))
-                self.last_emitted_t = g.t_ref
-            else:
-                break
-        return out
-
-
 # ---------------------------------------------------------------------------- the tracking loop
 @dataclass
 class LoopStats:
@@ -325,14 +279,15 @@ Sink = Callable[[FrameSet, PosesFrame, dict], None]  # (frame set, poses, images
 
 
 class LivePipeline:
-    """Cameras -> assembler -> fusion -> sinks, until stop()."""
+    """Cameras -> time aligner -> fusion -> sinks, until stop()."""
 
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
-                 max_skew_s: float = 0.008, timeout_s: float = 0.1, keep_images: bool = False,
+                 sync: SyncConfig = SyncConfig(), keep_images: bool = False,
                  queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5,
                  camera_workers: str = "thread", startup_timeout_s: float = 10.0):
         """camera_workers: "thread" (CameraWorker, sources are used in this process) or
-        "process" (CameraProcess: each source is pickled to a camera process of its own)."""
+        "process" (CameraProcess: each source is pickled to a camera process of its own).
+        sync: how frames are brought to common instants (the rig's time_offset_s applied)."""
         if camera_workers not in ("thread", "process"):
             raise ValueError(f"camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
         self.tracker = tracker
@@ -352,7 +307,10 @@ class LivePipeline:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
                                                     keep_images)
         self.sim = None  # the simulated cameras (trigger, simulated cables) when the sources are simulated
-        self.assembler = FrameSetAssembler([s.name for s in sources], max_skew_s, timeout_s)
+        names = [s.name for s in sources]
+        self.aligner = TimeAligner(names, [j.tag_id for j in tracker.scene.joints], sync.mode,
+                                   {n: tracker.rig[n].time_offset_s for n in names}, sync.reference_camera,
+                                   sync.output_rate_hz, sync.max_gap_s, sync.timeout_s, tracker.fusion.pixel_sigma_px)
         self.sinks: list[Sink] = []
         self.stats = LoopStats()
         self.latest = LatestValue()  # (FrameSet, PosesFrame, images) for slow consumers
@@ -400,7 +358,7 @@ class LivePipeline:
 
     @property
     def dropped_frames(self) -> int:
-        return self.queue.dropped + self.assembler.late_frames
+        return self.queue.dropped + self.aligner.late_frames
 
     def _live_cameras(self) -> set[str]:
         """Cameras a frame set waits for: not failed, retrying or stalled."""
@@ -425,29 +383,28 @@ class LivePipeline:
                     starting = False
                     log.info("all cameras up after %.1f s", time.monotonic() - since)
                 if not starting:
-                    self.assembler.add(f, time.monotonic())
+                    self.aligner.add(f, time.monotonic(), self._live_cameras())
             except queue.Empty:
                 pass
-            for g in self.assembler.ready(self._live_cameras(), time.monotonic()):
+            for g in self.aligner.ready(self._live_cameras(), time.monotonic()):
                 self._fuse(g)
 
-    def _fuse(self, g: _Group) -> None:
+    def _fuse(self, g: AlignedSet) -> None:
         t0 = time.perf_counter()
-        frames = g.frames
-        t_mean = float(np.mean([f.capture_time for f in frames.values()]))
-        missing = tuple(c for c in self.workers if c not in frames)
+        frames = g.nearest
         # frame sets count from 0: this one's number is the count of those fused before it
-        fs = FrameSet(self.stats.frame_sets, t_mean, {c: f.detections for c, f in frames.items()}, missing,
-                      {c: f.capture_time for c, f in frames.items()})
+        fs = g.frame_set
+        fs = FrameSet(self.stats.frame_sets, fs.timestamp, fs.detections, fs.missing, fs.capture_times)
         poses = self.tracker.fuse(fs)[self.method]
-        idx = {f.source_index for f in frames.values()}
-        if len(idx) == 1 and None not in idx:
-            poses.source_frame = idx.pop()  # extra key: which recorded/simulated frame this was
+        if fs.capture_times:
+            poses.capture_times = {c: round(t, 6) for c, t in fs.capture_times.items()}
+        if g.source_frame is not None:
+            poses.source_frame = g.source_frame  # extra key: which recorded/simulated frame this was
         now = time.monotonic()
         st = self.stats
         ready = max((f.ready_time for f in frames.values() if f.ready_time is not None), default=now)
-        st.add(now, now - t_mean, ready - t_mean)
-        st.sets_with_missing += bool(missing)
+        st.add(now, now - fs.timestamp, ready - fs.timestamp)
+        st.sets_with_missing += bool(fs.missing)
         st.fuse_ms = 0.9 * st.fuse_ms + 0.1 * (time.perf_counter() - t0) * 1e3
         images = {c: f.image for c, f in frames.items() if f.image is not None}
         self.latest.put((fs, poses, images))

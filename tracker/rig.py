@@ -161,6 +161,8 @@ def rig_to_dict(rig: CameraRig) -> dict:
             entry["distortion_model"] = intr.model
         if cam.reprojection_error_px is not None:
             entry["reprojection_error_px"] = float(cam.reprojection_error_px)
+        if cam.time_offset_s != 0.0:
+            entry["time_offset_s"] = float(cam.time_offset_s)
         cams[cam.name] = entry
     return {"cameras": cams}
 
@@ -196,11 +198,28 @@ def rig_from_dict(d: object, source: str) -> CameraRig:
                     np.array(c["R"], dtype=np.float64),
                     np.array(c["t"], dtype=np.float64),
                     None if c.get("reprojection_error_px") is None else float(c["reprojection_error_px"]),
+                    _time_offset(c, where),
                 )
             )
         except (ValueError, TypeError) as exc:
             raise CalibrationFileError(f"{where}: {exc}") from None
     return CameraRig.from_cameras(cams)
+
+
+def _time_offset(c: dict, where: str) -> float:
+    v = c.get("time_offset_s", 0.0)
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{where}: time_offset_s: expected seconds (a number), got {v!r}") from None
+    if not np.isfinite(v) or abs(v) > 10.0:
+        raise CalibrationFileError(f"{where}: time_offset_s: expected a finite offset under 10 s, got {v}")
+    return v
+
+
+def time_offsets(rig: CameraRig) -> dict[str, float]:
+    """camera -> time_offset_s (s): how late its capture times are against the common clock."""
+    return {c.name: c.time_offset_s for c in rig}
 
 
 def read_rig(path: str | Path) -> CameraRig:

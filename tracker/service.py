@@ -128,7 +128,7 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
         raise ConfigError(f"config: cameras {unknown} are not in the rig (it has {rig.names})")
     scene = cfg.scene_spec()
     tracker = Tracker(rig.subset([s.name for s in sources]), scene, cfg.detector, cfg.fusion)
-    pipe = LivePipeline(tracker, sources, tracker.detector_settings, cfg.sync.max_skew_s, cfg.sync.timeout_s,
+    pipe = LivePipeline(tracker, sources, tracker.detector_settings, cfg.sync,
                         keep_images=keep_images, camera_workers=cfg.live.camera_workers)
     pipe.sim = sim
     return pipe, world

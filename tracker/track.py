@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tracker.accuracy import error_stats_mm, position_errors, read_gt
-from tracker.config import ArmtrackConfig, DetectorConfig, FusionConfig
+from tracker.accuracy import error_stats_mm, position_errors, position_errors_at_times, read_gt, read_gt_series
+from tracker.config import ArmtrackConfig, DetectorConfig, FusionConfig, SyncConfig
 from tracker.errors import DataError
 from tracker.datatypes import FrameSet
 from tracker.pipeline import Tracker, fuse_frameset
@@ -23,6 +23,8 @@ from tracker.poses import PosesFrame, PosesWriter, poses_frame
 from tracker.rig import CameraRig, read_rig
 from tracker.scene import SceneSpec, read_scene
 from tracker.sources import VIDEO_SUFFIXES, FolderSource, VideoSource, open_file_source
+from tracker.timealign import CameraTimeline, align_sequence, corrected_times, tags_by_id
+from tracker.timestamps import read_timestamps, timestamps_path
 
 log = logging.getLogger("armtrack.track")
 
@@ -86,15 +88,50 @@ def check_image_size(camera: str, img: np.ndarray, rig: CameraRig, where: str) -
                         f"calibration is for {w}x{h} px; calibrate this camera at this resolution")
 
 
+def _read_images(sources: dict[str, FolderSource | VideoSource], idx: int, rig: CameraRig, checked: set[str],
+                 summary: TrackSummary) -> dict[str, np.ndarray | None]:
+    """Every camera's frame idx; an unreadable image, or one of the wrong size after the
+    first, is None (that camera leaves the set). A wrong size on the first frame is an error."""
+    images: dict[str, np.ndarray | None] = {}
+    for cam, src in sources.items():
+        img = src.read(idx)
+        if img is not None:
+            if cam not in checked:
+                check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
+                checked.add(cam)
+            else:
+                try:
+                    check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
+                except DataError as exc:
+                    log.warning("frame %d: %s; frame skipped", idx, exc)
+                    img = None
+        if img is None:
+            summary.skipped_images += 1
+        images[cam] = img
+    return images
+
+
+def needs_time_alignment(rig: CameraRig, timestamps: dict[str, dict[int, float]] | None, sync: SyncConfig) -> bool:
+    """Frame index pairing is exact only for triggered cameras with no clock offsets."""
+    return bool(timestamps) or any(c.time_offset_s != 0.0 for c in rig) or sync.output_rate_hz is not None
+
+
 def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
                  out: str | Path, methods: list[str], detector: DetectorConfig = DetectorConfig(),
                  fusion: FusionConfig = FusionConfig(), gt_path: Path | None = None,
                  progress: bool = True, max_frames: int | None = None, rerun=None,
-                 subsets: list[list[str]] | None = None) -> TrackSummary:
+                 subsets: list[list[str]] | None = None, timestamps: dict[str, dict[int, float]] | None = None,
+                 sync: SyncConfig = SyncConfig()) -> TrackSummary:
     """rerun: an optional RerunLogger; every frame set is logged with it (first method), with
     the ground truth beside it when gt_path is given. subsets: camera subsets to fuse as
     well (each method, each subset, one more file: `<out>.<method>.<cam+cam>.jsonl`), so a
-    binocular/trinocular comparison costs one detection pass."""
+    binocular/trinocular comparison costs one detection pass.
+
+    timestamps: camera -> {frame: capture time s} (timestamps.csv); cameras without are at
+    frame / fps. With timestamps, clock offsets in the rig or a fixed output rate, every
+    frame is detected first and the frame sets are then built by time alignment
+    (tracker/timealign.py) at the reference camera's frames (or sync.output_rate_hz);
+    otherwise frame k of every camera is one frame set, fused as it is read."""
     missing = [c for c in sources if c not in rig.cameras]
     if missing:
         raise DataError(f"cameras {missing} have frames but are not in the rig (rig has {rig.names})")
@@ -111,45 +148,54 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     summary = TrackSummary(outputs=paths, coverage={m: {} for m in paths})
     results: dict[str, list[PosesFrame]] = {m: [] for m in paths}
     gt = read_gt(gt_path) if gt_path is not None and gt_path.is_file() else None
+    timed = needs_time_alignment(rig, timestamps, sync)
     checked: set[str] = set()
+
+    def emit(fs: FrameSet, poses: dict[str, PosesFrame], src: int | None) -> None:
+        for key, (m, sub) in extra.items():
+            sub_fs = FrameSet(fs.frame, fs.timestamp, {c: d for c, d in fs.detections.items() if c in sub},
+                              tuple(c for c in fs.missing if c in sub), fs.capture_times)
+            est = fuse_frameset(sub_fs, rig.subset(sub), scene, m, tracker.fusion)
+            poses[key] = poses_frame(fs.frame, fs.timestamp, est, sub_fs.missing)
+        if rerun is not None:
+            truth = None if gt is None or src is None else {j.name: gt[(src, j.name)] for j in scene.joints
+                                                            if (src, j.name) in gt}
+            rerun.log_frame_set(fs, poses[methods[0]], None, truth)
+        for m, p in poses.items():
+            if src is not None and (timed or src != fs.frame):
+                p.source_frame = src  # extra key: the data set's own frame number
+            writers[m].write(p)
+            results[m].append(p)
+            summary.count(m, p)
+        summary.frame_sets += 1
+
     t0 = time.perf_counter()
-    bar = tqdm(indices, desc="tracking", unit="frame set", disable=not progress)
+    bar = tqdm(indices, desc="detecting" if timed else "tracking", unit="frame set", disable=not progress)
+    frames: dict[str, list] = {c: [] for c in sources}  # time-aligned path: (time s, index, detections)
     try:
         for n, idx in enumerate(bar):
-            images: dict[str, np.ndarray | None] = {}
-            for cam, src in sources.items():
-                img = src.read(idx)
-                if img is not None:
-                    if cam not in checked:
-                        check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
-                        checked.add(cam)
-                    else:
-                        try:
-                            check_image_size(cam, img, rig, str(getattr(src, "path", cam)))
-                        except DataError as exc:
-                            log.warning("frame %d: %s; frame skipped", idx, exc)
-                            img = None
-                if img is None:
-                    summary.skipped_images += 1
-                images[cam] = img
+            images = _read_images(sources, idx, rig, checked, summary)
             if all(v is None for v in images.values()) and videos_open_ended:
                 break
-            fs, poses = tracker.process(n, idx / fps, images)
-            for key, (m, sub) in extra.items():
-                sub_fs = FrameSet(fs.frame, fs.timestamp, {c: d for c, d in fs.detections.items() if c in sub},
-                                  tuple(c for c in fs.missing if c in sub))
-                est = fuse_frameset(sub_fs, rig.subset(sub), scene, m, tracker.fusion)
-                poses[key] = poses_frame(fs.frame, fs.timestamp, est, sub_fs.missing)
-            if rerun is not None:
-                truth = None if gt is None else {j.name: gt[(idx, j.name)] for j in scene.joints if (idx, j.name) in gt}
-                rerun.log_frame_set(fs, poses[methods[0]], None, truth)
-            for m, p in poses.items():
-                if idx != n:
-                    p.source_frame = idx  # extra key: the data set's own frame number
-                writers[m].write(p)
-                results[m].append(p)
-                summary.count(m, p)
-            summary.frame_sets += 1
+            if not timed:
+                fs, poses = tracker.process(n, idx / fps, images)
+                emit(fs, poses, idx)
+                continue
+            for cam, dets in tracker.detect_all(idx, images).items():
+                t = timestamps[cam].get(idx) if timestamps and cam in timestamps else idx / fps
+                if t is None:
+                    raise DataError(f"camera {cam!r}: frame {idx} has no row in its timestamps.csv")
+                frames[cam].append((t, idx, dets))
+        bar.close()
+        if timed:
+            timelines = build_timelines(frames, rig)
+            ref = sync.reference_camera or next(c for c in rig.names if c in timelines)
+            if ref not in timelines:
+                raise DataError(f"sync.reference_camera: {ref!r} has no frames (cameras: {sorted(timelines)})")
+            instants = align_sequence(timelines, [j.tag_id for j in scene.joints], ref, sync.mode,
+                                      sync.output_rate_hz, sync.max_gap_s, fusion.pixel_sigma_px)
+            for fs, src in tqdm(instants, desc="fusing", unit="frame set", disable=not progress):
+                emit(fs, tracker.fuse(fs), src)
     finally:
         bar.close()
         for w in writers.values():
@@ -161,8 +207,9 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
         summary.detect_ms_per_set = 1e3 * tracker.times.detect_s / tracker.times.frames
         summary.fuse_ms_per_set = 1e3 * tracker.times.fuse_s / tracker.times.frames
     if gt is not None:
+        series = read_gt_series(gt_path) if timed else None
         for m, ps in results.items():
-            errs = position_errors(ps, gt)
+            errs = position_errors(ps, gt) if series is None else position_errors_at_times(ps, series)
             allv = np.concatenate(list(errs.values())) if errs else np.zeros(0)
             summary.errors[m] = error_stats_mm(allv)
     for m, p in paths.items():
@@ -175,6 +222,19 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
         log.warning("joints %s were never measured in any frame set: check the tag ids, sizes and family in the scene",
                     ", ".join(never))
     return summary
+
+
+def build_timelines(frames: dict[str, list[tuple[float, int, list]]], rig: CameraRig) -> dict[str, CameraTimeline]:
+    """camera -> its frames [(reported capture time s, frame index, detections)] as a
+    CameraTimeline on the common clock (the rig's time_offset_s taken off)."""
+    out = {}
+    for cam, rows in frames.items():
+        if not rows:
+            continue
+        rows = sorted(rows, key=lambda r: r[0])
+        times = corrected_times(np.array([r[0] for r in rows]), rig[cam].time_offset_s)
+        out[cam] = CameraTimeline(cam, times, [tags_by_id(r[2]) for r in rows], [r[1] for r in rows])
+    return out
 
 
 def dataset_sources(dataset: Path, cameras: list[str]) -> dict[str, FolderSource | VideoSource]:
@@ -195,13 +255,25 @@ def dataset_sources(dataset: Path, cameras: list[str]) -> dict[str, FolderSource
     return out
 
 
+def dataset_timestamps(dataset: Path, sources: dict[str, FolderSource | VideoSource]) -> dict[str, dict[int, float]]:
+    """camera -> {frame: capture time s} for the cameras that have a timestamps.csv (checked
+    against their frames: a row for every frame, none for a frame they lack)."""
+    out = {}
+    for cam, src in sources.items():
+        p = timestamps_path(dataset, cam)
+        if p is not None:
+            out[cam] = read_timestamps(p, src.indices or None)
+    return out
+
+
 def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, methods: list[str],
                   detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
                   progress: bool = True, rerun_save: str | Path | None = None,
-                  subsets: list[list[str]] | None = None) -> tuple[TrackSummary, SceneSpec]:
+                  subsets: list[list[str]] | None = None, sync: SyncConfig = SyncConfig(),
+                  rig: CameraRig | None = None) -> tuple[TrackSummary, SceneSpec]:
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
-    rig = read_rig(rig_path)
+    rig = rig if rig is not None else read_rig(rig_path)
     cams = [c for c in scene.cameras if c in rig.cameras]
     absent = [c for c in scene.cameras if c not in rig.cameras]
     if absent:
@@ -209,6 +281,7 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
     if not cams:
         raise DataError(f"{rig_path}: none of the data set's cameras {scene.cameras} is in the rig ({rig.names})")
     sources = dataset_sources(dataset, cams)
+    timestamps = dataset_timestamps(dataset, sources)
     logger = None
     if rerun_save is not None:
         from tracker.rerun_log import RerunLogger
@@ -216,7 +289,8 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
         logger = RerunLogger(rig.subset(cams), scene, "save", str(rerun_save))
     try:
         summary = run_tracking(rig, scene, sources, scene.fps, out, methods, detector, fusion,
-                               gt_path=dataset / "gt.csv", progress=progress, rerun=logger, subsets=subsets)
+                               gt_path=dataset / "gt.csv", progress=progress, rerun=logger, subsets=subsets,
+                               timestamps=timestamps, sync=sync)
     finally:
         if logger is not None:
             logger.close()
@@ -237,7 +311,8 @@ def track_config(cfg: ArmtrackConfig, out: str | Path, methods: list[str], progr
                             f"got {sc.source!r} (use `armtrack serve` for live sources)")
         sources[cam] = open_file_source(cfg.resolve(sc.source))
     fps = cfg.fps or scene.fps
-    summary = run_tracking(rig, scene, sources, fps, out, methods, cfg.detector, cfg.fusion, progress=progress)
+    summary = run_tracking(rig, scene, sources, fps, out, methods, cfg.detector, cfg.fusion, progress=progress,
+                           sync=cfg.sync)
     return summary, scene
 
 

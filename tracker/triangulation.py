@@ -175,16 +175,22 @@ def refine_point(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, loss: str = "h
     return res.x
 
 
-def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor_px: float = 0.1) -> tuple[np.ndarray, float]:
+def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor_px: float = 0.1,
+                     view_sigma_px: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """First-order position covariance of a triangulated point.
 
     Returns (cov (3, 3) m^2, rms_px). The pixel noise is estimated from the residuals
     (with the degrees of freedom left), never below sigma_floor_px, the detector's noise.
+    view_sigma_px: (V,) extra noise per view (time alignment), weighting as in fit_tag_squares.
     """
     r, J = _point_residuals_and_jacobian(X, Ms, uvs)
+    rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
+    if view_sigma_px is not None and np.any(view_sigma_px > 0):
+        floor = max(sigma_floor_px, 1e-6)
+        s = np.repeat(floor / np.sqrt(floor**2 + np.asarray(view_sigma_px, dtype=np.float64) ** 2), 2)
+        r, J = r * s, J * s[:, None]
     dof = max(r.size - 3, 1)
     sigma2 = max(float(r @ r) / dof, sigma_floor_px**2)
-    rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
     JtJ = J.T @ J
     try:
         cov = sigma2 * np.linalg.inv(JtJ)
@@ -203,8 +209,10 @@ def select_views(
     Ms: (V, 3, 4); uvs: (V, 2). Returns (inlier indices (k,), X (3,) metres); k == 0 if no
     subset of at least min_views passes. Every subset is tried, so with up to 6 cameras a
     single bad view can never pull the result the way it spoils pairs in the centroid.
+    gate_px: one gate for every view, or (V,) one per view.
     """
     V = len(Ms)
+    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (V,))
     for k in range(V, min_views - 1, -1):
         best: tuple[float, tuple[int, ...], np.ndarray] | None = None
         for subset in combinations(range(V), k):
@@ -213,7 +221,7 @@ def select_views(
             if not np.all(np.isfinite(X)) or np.any(depths(Ms[idx], X) <= 0):
                 continue
             r = reprojection_residuals(Ms[idx], uvs[idx], X)
-            if r.max() > gate_px:
+            if np.any(r > gate[idx]):
                 continue
             rms = float(np.sqrt(np.mean(r**2)))
             if best is None or rms < best[0]:
@@ -324,6 +332,7 @@ def fit_tag_squares(
     f_scale_px: float = 1.0,
     sigma_floor_px: float = 0.1,
     max_iter: int = 20,
+    view_sigma_px: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """B squares of known size, each fitted to its corners seen in the same number V of
     views (multi-view PnP), all at once.
@@ -338,15 +347,31 @@ def fit_tag_squares(
     spends ~5 ms a call on finite differences and bookkeeping (a test holds this to scipy's
     minimum). Batched because numpy's per-call overhead, not arithmetic, is the cost here:
     the joints of a frame set are fitted in one pass.
+
+    view_sigma_px: (B, V) pixel noise of each view beyond the detector's (time alignment,
+    tracker/timealign.py), or None: each view's residuals are weighted by
+    sigma_floor / sqrt(sigma_floor^2 + view_sigma^2), so a view brought from another
+    instant counts less and the covariance says so; rms_px stays unweighted.
     """
     B, V = Ms.shape[:2]
+    scale = None
+    if view_sigma_px is not None and np.any(view_sigma_px > 0):
+        floor = max(sigma_floor_px, 1e-6)
+        scale = np.repeat(floor / np.sqrt(floor**2 + np.asarray(view_sigma_px, dtype=np.float64) ** 2), 4, axis=1)
+
+    def system(R_, t_):
+        r_, J_ = _square_system(R_, t_, Ms, corners_uv, local)
+        if scale is None:
+            return r_, J_
+        return r_ * scale[..., None], J_ * scale[..., None, None]
+
     X0 = np.array([triangulate_points_dlt(Ms[b], corners_uv[b]) for b in range(B)]).reshape(B, 4, 3)
     ok = np.all(np.isfinite(X0), axis=(1, 2))
     X0[~ok] = local[~ok]  # placeholders, never reported
     R, t = kabsch(local, X0)
     lam = np.full(B, 1e-3)
     active = ok.copy()
-    r, J = _square_system(R, t, Ms, corners_uv, local)
+    r, J = system(R, t)
     cost, wts = _robust_cost(r, loss, f_scale_px)
     for _ in range(max_iter):
         if not active.any():
@@ -360,7 +385,7 @@ def fit_tag_squares(
         delta[~active] = 0.0
         R_new = _rodrigues(delta[:, :3]) @ R
         t_new = t + delta[:, 3:]
-        r_new, J_new = _square_system(R_new, t_new, Ms, corners_uv, local)
+        r_new, J_new = system(R_new, t_new)
         cost_new, w_new = _robust_cost(r_new, loss, f_scale_px)
         accept = active & (cost_new <= cost)
         # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
@@ -374,7 +399,8 @@ def fit_tag_squares(
     rf = r.reshape(B, -1)
     dof = max(rf.shape[1] - 6, 1)
     sigma2 = np.maximum(np.sum(rf * rf, axis=1) / dof, sigma_floor_px**2)
-    rms = np.sqrt(np.mean(np.sum(r * r, axis=2), axis=1))
+    r_px = r if scale is None else r / scale[..., None]
+    rms = np.sqrt(np.mean(np.sum(r_px * r_px, axis=2), axis=1))
     A, _ = _normal_equations(r, J, wts)
     cov = np.full((B, 6, 6), np.inf)
     for b in np.flatnonzero(ok):

@@ -18,6 +18,7 @@ from tracker.rig import write_rig
 from tracker.scene import write_scene
 from tracker.sim.render import TexturedQuad, distortion_maps, finish_image, render_ideal
 from tracker.sim.scene import SimWorld
+from tracker.timestamps import write_timestamps
 
 BOARD_TEXELS_PER_SQUARE = 16
 
@@ -128,6 +129,10 @@ def write_dataset(sim: SimSettings, out: str | Path, with_calib: bool = True, pr
             d.mkdir(parents=True, exist_ok=True)
             for k, img in enumerate(render_board_views(world, cam.name)):
                 cv2.imwrite(str(d / f"{k:03d}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if world.free_running:
+        for cam in world.rig.names:
+            write_timestamps(out / "frames" / cam / "timestamps.csv",
+                             {f: world.reported_time(cam, f) for f in range(sim.frames)})
     write_scene(out / "scene.json", world.scene_spec())
     write_gt(out / "gt.csv", world)
     write_rig(out / "rig_true.yaml", world.rig)
@@ -135,16 +140,30 @@ def write_dataset(sim: SimSettings, out: str | Path, with_calib: bool = True, pr
     return out
 
 
+def gt_instants(world: SimWorld) -> list[tuple[int, float]]:
+    """(frame, timestamp_s) of the truth rows: frame / fps for triggered cameras; for
+    free-running ones, the first (reference) camera's frames at its reported capture times,
+    the instants that tracking reports by default."""
+    sim = world.sim
+    if not world.free_running:
+        return [(f, f / sim.fps) for f in range(sim.frames)]
+    ref = world.rig.names[0]
+    return [(f, world.reported_time(ref, f)) for f in range(sim.frames)]
+
+
 def write_gt(path: Path, world: SimWorld) -> None:
+    """gt.csv: every joint tag's centre at each instant of gt_instants, exact (the truth at
+    timestamp_s on the common clock, whatever the cameras' timestamp noise)."""
     sim = world.sim
     with open(path, "w", newline="") as fh:
         wr = csv.writer(fh)
         wr.writerow(["frame", "timestamp_s", "tag_id", "joint", "x_m", "y_m", "z_m"])
-        for f in range(sim.frames):
-            centres = world.true_centers(f)
+        for f, t in gt_instants(world):
+            centres = world.true_centers(f) if not world.free_running else world.true_centers_at(t)
             for j in sim.joints:
                 x, y, z = centres[j.tag_id]
-                wr.writerow([f, f"{f / sim.fps:.6f}", j.tag_id, j.name, f"{x:.7f}", f"{y:.7f}", f"{z:.7f}"])
+                wr.writerow([f, f"{t:.7f}" if world.free_running else f"{t:.6f}", j.tag_id, j.name,
+                             f"{x:.7f}", f"{y:.7f}", f"{z:.7f}"])
 
 
 def write_truth_points(path: Path, world: SimWorld) -> None:

@@ -1,6 +1,7 @@
-"""The simulator as live cameras: pre-rendered frames released by a shared trigger, the
-way a hardware-triggered rig delivers them (every camera's frame k has the same capture
-time).
+"""The simulator as live cameras: pre-rendered frames released by a shared clock, the way
+a hardware-triggered rig delivers them (every camera's frame k has the same capture time),
+or, with the sim cameras' `phase_s` / `fps` / `time_offset_s` / `timestamp_jitter_s`, the
+way free-running cameras do (each at its own phase and rate, reported late and noisily).
 
 The trigger's state lives in multiprocessing shared memory, so the same simulated rig
 drives camera workers that are threads of this process or processes of their own; frames
@@ -39,9 +40,15 @@ class SimTrigger:
     each camera sleeps on a semaphore of its own, and the short-held lock is taken with a
     timeout."""
 
-    def __init__(self, cameras: list[str], fps: float | None, lockstep_timeout_s: float = 0.25):
+    def __init__(self, cameras: list[str], fps: float | None, lockstep_timeout_s: float = 0.25,
+                 clocks: dict[str, tuple[float, float | None, float, float]] | None = None, seed: int = 0):
+        """clocks: camera -> (phase_s, fps or None for `fps`, time_offset_s, timestamp_jitter_s):
+        free-running cameras (paced mode only): camera c's frame k is exposed at
+        t0 + phase_s + k / fps and reported time_offset_s late, with timestamp noise."""
         self.fps = fps
         self.cameras = list(cameras)
+        self.clocks = {c: (clocks or {}).get(c, (0.0, None, 0.0, 0.0)) for c in self.cameras}
+        self.seed = seed
         self.t0 = time.monotonic()
         self._lockstep_timeout = lockstep_timeout_s
         n = len(self.cameras)
@@ -101,12 +108,17 @@ class SimTrigger:
     def next_frame(self, camera: str, last_k: int) -> tuple[int, float]:
         """(k, capture time in monotonic seconds) of the next frame for this camera after last_k."""
         if self.fps is not None:
-            k = max(last_k + 1, int((time.monotonic() - self.t0) * self.fps))
-            t_k = self.t0 + k / self.fps
+            phase, fps_c, offset, jitter = self.clocks[camera]
+            fps_c = fps_c or self.fps
+            k = max(last_k + 1, int(max(time.monotonic() - self.t0 - phase, 0.0) * fps_c))
+            t_k = self.t0 + phase + k / fps_c
             delay = t_k - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            return k, t_k
+            if jitter > 0:
+                rng = np.random.default_rng([self.seed, 7919, self._i(camera), k])
+                offset += float(np.clip(rng.normal(0.0, jitter), -0.4 / fps_c, 0.4 / fps_c))
+            return k, t_k + offset
         k = last_k + 1
         me = self._i(camera)
         slot = k % _FIRED_RING
@@ -221,7 +233,8 @@ class SimCameras:
         if for_processes:
             self._tmp = tempfile.TemporaryDirectory(prefix="armtrack-sim-")
             frames = frames_to_files(frames, Path(self._tmp.name))
-        self.trigger = SimTrigger(world.rig.names, fps)
+        clocks = {c.name: (c.phase_s, c.fps, c.time_offset_s, c.timestamp_jitter_s) for c in world.sim.cameras}
+        self.trigger = SimTrigger(world.rig.names, fps, clocks=clocks, seed=world.sim.seed)
         self.sources = [SimLiveSource(c, frames[c], self.trigger) for c in world.rig.names]
 
     def close(self) -> None:

@@ -100,39 +100,54 @@ def arm_tag_transforms(sim: SimSettings, q: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def trajectory(sim: SimSettings) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
-    """Joint angles for every frame and the holds.
+class Trajectory:
+    """The arm's joint angles at any moment: it holds each of ``n_hold_poses`` poses for
+    ``hold_frames`` and swings smoothly between them in ``move_frames`` (cosine blend plus a
+    gentle sinusoid, so no two frames are alike), looping through the poses.
 
-    Returns (q (n_frames, max(n_joints, 4)) rad, holds [(pose_index, first_frame, last_frame)]). The arm
-    holds each of ``n_hold_poses`` poses for ``hold_frames`` and swings smoothly between
-    them (cosine blend plus a gentle sinusoid, so no two frames are alike).
+    Time is given as u = t * sim.fps, the nominal frame number (a float: free-running
+    cameras expose between the nominal frames); the motion is continuous in u and at
+    integer u it is the frame-by-frame trajectory of triggered cameras.
     """
-    rng = np.random.default_rng(sim.seed)
-    arm = sim.arm
-    n_q = max(len(sim.joints), 4)  # base yaw + one pitch per link (longer arms repeat the last limits)
-    lo = np.resize(np.array(arm.joint_min_rad), n_q)
-    hi = np.resize(np.array(arm.joint_max_rad), n_q)
-    lo[4:], hi[4:] = arm.joint_min_rad[-1], arm.joint_max_rad[-1]
-    n_poses = max(sim.n_hold_poses, 1)
-    poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(n_poses, n_q))
-    n = sim.frames
-    q = np.zeros((n, n_q))
-    holds: list[tuple[int, int, int]] = []
-    seg = sim.hold_frames + sim.move_frames
-    for i in range(n):
-        k = (i // seg) % n_poses
-        j = i % seg
-        if j < sim.hold_frames:
-            q[i] = poses[k]
-            if j == 0:
-                holds.append((k, i, min(i + sim.hold_frames - 1, n - 1)))
-        else:
-            s = (j - sim.hold_frames + 1) / (sim.move_frames + 1)
-            w = 0.5 - 0.5 * np.cos(np.pi * s)
-            nxt = poses[(k + 1) % n_poses]
-            wiggle = 0.12 * np.sin(np.pi * s) * np.sin(2 * np.pi * s * (1 + 0.5 * np.arange(n_q)))
-            q[i] = (1 - w) * poses[k] + w * nxt + wiggle * (hi - lo)
-    return q, holds
+
+    def __init__(self, sim: SimSettings):
+        rng = np.random.default_rng(sim.seed)
+        arm = sim.arm
+        n_q = max(len(sim.joints), 4)  # base yaw + one pitch per link (longer arms repeat the last limits)
+        lo = np.resize(np.array(arm.joint_min_rad), n_q)
+        hi = np.resize(np.array(arm.joint_max_rad), n_q)
+        lo[4:], hi[4:] = arm.joint_min_rad[-1], arm.joint_max_rad[-1]
+        self.lo, self.hi = lo, hi
+        self.poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(max(sim.n_hold_poses, 1), n_q))
+        self.hold, self.move = sim.hold_frames, sim.move_frames
+        self.n_q = n_q
+
+    def q_at(self, u: float) -> np.ndarray:
+        """(n_q,) joint angles, radians, at nominal frame u (>= 0)."""
+        seg = self.hold + self.move
+        n_poses = len(self.poses)
+        k = int(u // seg) % n_poses
+        j = u % seg
+        if j <= self.hold - 1 or self.move == 0:
+            return self.poses[k].copy()
+        # s runs from 0 (last hold frame) to 1 (first frame of the next hold)
+        s = min((j - self.hold + 1) / (self.move + 1), 1.0)
+        w = 0.5 - 0.5 * np.cos(np.pi * s)
+        nxt = self.poses[(k + 1) % n_poses]
+        wiggle = 0.12 * np.sin(np.pi * s) * np.sin(2 * np.pi * s * (1 + 0.5 * np.arange(self.n_q)))
+        return (1 - w) * self.poses[k] + w * nxt + wiggle * (self.hi - self.lo)
+
+    def holds(self, n_frames: int) -> list[tuple[int, int, int]]:
+        """[(pose_index, first_frame, last_frame)] of the holds within n_frames nominal frames."""
+        seg = self.hold + self.move
+        return [((i // seg) % len(self.poses), i, min(i + self.hold - 1, n_frames - 1))
+                for i in range(0, n_frames, seg)]
+
+
+def trajectory(sim: SimSettings) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
+    """Joint angles for every nominal frame (n_frames, n_q) rad and the holds (see Trajectory)."""
+    tr = Trajectory(sim)
+    return np.array([tr.q_at(float(i)) for i in range(sim.frames)]), tr.holds(sim.frames)
 
 
 # ---------------------------------------------------------------------------- the whole scene
@@ -149,7 +164,9 @@ class SimWorld:
     def __init__(self, sim: SimSettings):
         self.sim = sim
         self.rig = true_rig(sim)
-        self.q, self.holds = trajectory(sim)
+        self.trajectory = Trajectory(sim)
+        self.holds = self.trajectory.holds(sim.frames)
+        self.cameras = {c.name: c for c in sim.cameras}
         self.static_quads = [
             tag_quad(t.id, t.size_m, np.array(t.T_world_tag), sim.tag_family) for t in sim.world_tags
         ]
@@ -161,12 +178,62 @@ class SimWorld:
     def scene_spec(self) -> SceneSpec:
         return SceneSpec.from_sim(self.sim)
 
+    # ------------------------------------------------------------------ time
+    @property
+    def free_running(self) -> bool:
+        """Any camera not triggered with the others (its own phase, rate, timestamp noise or offset)."""
+        return not all(c.triggered for c in self.sim.cameras)
+
+    def camera_fps(self, camera: str) -> float:
+        return self.cameras[camera].fps or self.sim.fps
+
+    def exposure_time(self, camera: str, k: int) -> float:
+        """True (common-clock) time of the middle of camera's frame k's exposure, seconds."""
+        spec = self.cameras[camera]
+        return spec.phase_s + k / self.camera_fps(camera)
+
+    def reported_time(self, camera: str, k: int) -> float:
+        """The capture time the camera reports for frame k: true time + its constant offset +
+        timestamp noise (deterministic per camera and frame; never out of order)."""
+        spec = self.cameras[camera]
+        t = self.exposure_time(camera, k) + spec.time_offset_s
+        if spec.timestamp_jitter_s > 0:
+            rng = np.random.default_rng([self.sim.seed, 7919, self.rig.names.index(camera), k])
+            period = 1.0 / self.camera_fps(camera)
+            t += float(np.clip(rng.normal(0.0, spec.timestamp_jitter_s), -0.4 * period, 0.4 * period))
+        return t
+
+    def _nominal(self, camera: str, k: int) -> float:
+        """Camera's frame k as a nominal frame number u (exactly k for a triggered camera)."""
+        spec = self.cameras[camera]
+        if spec.phase_s == 0 and spec.fps is None:
+            return float(k)
+        return self.exposure_time(camera, k) * self.sim.fps
+
+    # ------------------------------------------------------------------ truth
+    def truth_at_nominal(self, u: float) -> SimFrameTruth:
+        Ts = arm_tag_transforms(self.sim, self.trajectory.q_at(u))
+        return SimFrameTruth(int(round(u)), u / self.sim.fps, {j.tag_id: T for j, T in zip(self.sim.joints, Ts)})
+
     def truth(self, frame: int) -> SimFrameTruth:
-        Ts = arm_tag_transforms(self.sim, self.q[frame])
-        return SimFrameTruth(frame, frame / self.sim.fps, {j.tag_id: T for j, T in zip(self.sim.joints, Ts)})
+        """The truth at nominal frame `frame` (time frame / fps): what triggered cameras see."""
+        return self.truth_at_nominal(float(frame))
+
+    def truth_at(self, t: float) -> SimFrameTruth:
+        """The truth at time t (seconds, common clock), any instant."""
+        return self.truth_at_nominal(t * self.sim.fps)
+
+    def true_centers_at(self, t: float) -> dict[int, np.ndarray]:
+        """Joint tag id -> (3,) metres, world frame, at time t (seconds)."""
+        return {tid: T[:3, 3].copy() for tid, T in self.truth_at(t).T_world_tags.items()}
 
     def quads(self, frame: int, camera: str | None = None) -> list[TexturedQuad]:
-        tr = self.truth(frame)
+        """What `camera` sees in its frame `frame` (at its own exposure time when free-running;
+        with camera None, the scene at nominal frame `frame`)."""
+        return self._quads(self.truth_at_nominal(float(frame) if camera is None else self._nominal(camera, frame)),
+                           camera)
+
+    def _quads(self, tr: SimFrameTruth, camera: str | None) -> list[TexturedQuad]:
         quads = list(self.static_quads)
         for j in self.sim.joints:
             # layer 1: mounted on the links' front faces, so never behind a link

@@ -1,0 +1,165 @@
+"""Live time alignment: the cameras' frames, as they arrive, -> one FrameSet per output
+instant, every camera's tags brought to that instant (tracker/timealign.py).
+
+The instants are the reference camera's frames (the first live camera in rig order unless
+one is named), or a fixed rate. An instant is fused when every live camera can be brought
+to it: in `interpolate` mode when each has a frame at or after it (up to one frame period
+of waiting), in `predict` mode at once (the others extrapolated from their last two
+frames), and in either mode after `timeout_s` with the cameras that can. Instants are
+emitted in time order, each once; a frame never joins an instant it is not close to.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from tracker.datatypes import FrameSet
+from tracker.timealign import EXACT_S, MODES, CameraTimeline, align_frame_set, tags_by_id, timestamp_jitter_s
+
+if TYPE_CHECKING:
+    from tracker.live import CameraFrame
+
+HISTORY = 16  # frames kept per camera: enough for timeout_s at up to ~100 fps
+JITTER_WINDOW = 120  # capture times per camera behind the running timestamp-noise estimate
+
+
+@dataclass
+class AlignedSet:
+    """An emitted instant: the FrameSet and, per camera, its frame nearest the instant
+    (for images, source frame numbers and the detection latency)."""
+
+    frame_set: FrameSet
+    nearest: dict[str, CameraFrame]
+    source_frame: int | None = None  # the source's frame number of the frame taken at the instant itself
+
+
+class _Camera:
+    def __init__(self, name: str, time_offset_s: float):
+        self.name = name
+        self.offset = time_offset_s
+        self.times: deque[float] = deque(maxlen=HISTORY)  # common clock, increasing
+        self.frames: deque = deque(maxlen=HISTORY)
+        self.tags: deque[dict] = deque(maxlen=HISTORY)
+        self.recent_times: deque[float] = deque(maxlen=JITTER_WINDOW)
+        self.jitter_s = 0.0
+        self._n = 0
+
+    def add(self, f: CameraFrame) -> float | None:
+        t = f.capture_time - self.offset
+        if self.times and t <= self.times[-1]:
+            return None  # out of order or repeated: the worker already drops these
+        self.times.append(t)
+        self.frames.append(f)
+        self.tags.append(tags_by_id(f.detections))
+        self.recent_times.append(t)
+        self._n += 1
+        if self._n % 30 == 0 and len(self.recent_times) >= 10:
+            self.jitter_s = timestamp_jitter_s(np.array(self.recent_times))
+        return t
+
+    def timeline(self) -> CameraTimeline:
+        rt = self.recent_times
+        period = float(np.median(np.diff(np.array(rt)))) if len(rt) >= 2 else 0.0
+        return CameraTimeline(self.name, np.array(self.times), list(self.tags), jitter_s=self.jitter_s,
+                              period_s=period)
+
+    def has_frame_at_or_after(self, t: float) -> bool:
+        return bool(self.times) and self.times[-1] >= t - EXACT_S
+
+
+class TimeAligner:
+    """Frames in (add), aligned frame sets out (ready), oldest instant first."""
+
+    def __init__(self, cameras: list[str], tag_ids: list[int], mode: str = "interpolate",
+                 time_offsets_s: dict[str, float] | None = None, reference: str | None = None,
+                 rate_hz: float | None = None, max_gap_s: float | None = None, timeout_s: float = 0.1,
+                 detector_sigma_px: float = 0.3):
+        if mode not in MODES:
+            raise ValueError(f"sync.mode: expected one of {MODES}, got {mode!r}")
+        if reference is not None and reference not in cameras:
+            raise ValueError(f"sync.reference_camera: {reference!r} is not one of the cameras {cameras}")
+        offsets = time_offsets_s or {}
+        self.cameras = {c: _Camera(c, offsets.get(c, 0.0)) for c in cameras}
+        self.order = list(cameras)
+        self.tag_ids = list(tag_ids)
+        self.mode = mode
+        self.reference = reference
+        self.rate_hz = rate_hz
+        self.max_gap_s = max_gap_s
+        self.timeout_s = timeout_s
+        self.detector_sigma_px = detector_sigma_px
+        self.pending: deque[tuple[float, float]] = deque()  # (instant s, arrival monotonic s)
+        self.last_emitted_t = -np.inf
+        self.late_frames = 0  # frames that arrived after every instant they could serve
+        self.emitted = 0
+
+    def _reference(self, live: set[str]) -> str | None:
+        if self.reference is not None and self.reference in live:
+            return self.reference
+        return next((c for c in self.order if c in live), None)
+
+    def add(self, f: CameraFrame, now: float, live: set[str] | None = None) -> None:
+        cam = self.cameras.get(f.camera)
+        if cam is None:
+            return
+        t = cam.add(f)
+        if t is None:
+            return
+        if t < self.last_emitted_t - 2 * (self.max_gap_s or self.timeout_s):
+            self.late_frames += 1
+        if self.rate_hz is not None:
+            # the fixed-rate clock: every instant up to this frame's time becomes pending
+            k0 = np.floor(max(self.last_emitted_t, t - 1.0) * self.rate_hz) + 1
+            last = self.pending[-1][0] if self.pending else -np.inf
+            for k in range(int(k0), int(np.floor(t * self.rate_hz)) + 1):
+                tk = k / self.rate_hz
+                if tk > max(last, self.last_emitted_t) + EXACT_S:
+                    self.pending.append((tk, now))
+            return
+        ref = self._reference(live if live is not None else set(self.cameras))
+        if f.camera == ref and t > self.last_emitted_t + EXACT_S:
+            self.pending.append((t, now))
+
+    def _complete(self, t: float, live: set[str]) -> bool:
+        if self.mode == "predict":
+            return True
+        return all(self.cameras[c].has_frame_at_or_after(t) for c in live if c in self.cameras)
+
+    def ready(self, live: set[str], now: float) -> list[AlignedSet]:
+        """Instants to fuse now, oldest first."""
+        out: list[AlignedSet] = []
+        while self.pending:
+            t, arrived = self.pending[0]
+            if t <= self.last_emitted_t + EXACT_S:
+                self.pending.popleft()
+                continue
+            if not (self._complete(t, live) or now - arrived >= self.timeout_s):
+                break
+            self.pending.popleft()
+            out.append(self._emit(t))
+        return out
+
+    def _emit(self, t: float) -> AlignedSet:
+        timelines = {c: cam.timeline() for c, cam in self.cameras.items() if cam.times}
+        fs = align_frame_set(timelines, self.tag_ids, self.emitted, t, self.mode, self.max_gap_s,
+                             self.detector_sigma_px, max_after=1)
+        absent = tuple(c for c in self.order if c not in timelines)
+        if absent:
+            fs = FrameSet(fs.frame, fs.timestamp, fs.detections, absent + fs.missing, fs.capture_times)
+        nearest, at_instant = {}, []
+        for c in fs.detections:
+            cam = self.cameras[c]
+            dt = np.abs(np.array(cam.times) - t)
+            k = int(np.argmin(dt))
+            nearest[c] = cam.frames[k]
+            if dt[k] <= EXACT_S and cam.frames[k].source_index is not None:
+                at_instant.append(cam.frames[k].source_index)
+        self.last_emitted_t = t
+        self.emitted += 1
+        # recorded or simulated frames played together: the frame number, when it is one for all
+        source = at_instant[0] if at_instant and len(set(at_instant)) == 1 else None
+        return AlignedSet(fs, nearest, source)

@@ -1,0 +1,231 @@
+"""Time alignment: every camera's tag observations brought to one instant.
+
+Free-running cameras expose at their own phases (and slightly different rates), so frame k
+of two cameras is not one instant. For an instant T, each camera's detection of a tag is
+interpolated between that camera's frames around T: Lagrange interpolation of the 2D
+corners (distorted pixels) through up to two frames before and two after T (cubic; fewer
+where the tag or a frame is missing), or, when extrapolation is allowed (live `predict`),
+linear extrapolation from the last two frames. A camera whose frames around T are further
+apart than `max_gap_s` (a dropped frame, a stall) or that has no frame after T (when
+extrapolation is not allowed) leaves the instant: never a silent extrapolation over a gap.
+
+Honest uncertainty: each aligned view carries `alignment_sigma_px`, the pixel noise the
+alignment added: the tag's image speed times the camera's timestamp noise, the change
+between the interpolant and the next lower order (its truncation error), and the detector
+noise amplified by extrapolation weights. Fusion weights views by it (tracker/fusion.py).
+
+Times here are on the common clock: a camera's reported capture time minus its
+`time_offset_s` (rig file), see `corrected_times`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tracker.datatypes import FrameSet, TagDetection
+
+EXACT_S = 1e-6  # a frame this close to the instant is used as taken (triggered cameras)
+MODES = ("interpolate", "predict")
+
+
+@dataclass
+class CameraTimeline:
+    """One camera's frames in time order. times_s: (N,) seconds, common clock, strictly
+    increasing; tags[k]: tag id -> detection in frame k (tags seen twice in one frame are
+    left out: ambiguous); source_index[k]: the data set's or source's frame number."""
+
+    name: str
+    times_s: np.ndarray
+    tags: list[dict[int, TagDetection]]
+    source_index: list[int | None] = field(default_factory=list)
+    jitter_s: float = 0.0  # timestamp noise (std, s), estimated by timestamp_jitter_s
+    period_s: float = 0.0  # median frame interval (s)
+
+    def __post_init__(self) -> None:
+        self.times_s = np.asarray(self.times_s, dtype=np.float64)
+        if self.times_s.size >= 2:
+            self.period_s = float(np.median(np.diff(self.times_s)))
+        if self.times_s.size >= 5 and self.jitter_s == 0.0:
+            self.jitter_s = timestamp_jitter_s(self.times_s)
+
+
+def tags_by_id(dets: list[TagDetection]) -> dict[int, TagDetection]:
+    """One frame's detections by tag id; a tag seen twice (a reflection, a duplicate print)
+    is ambiguous and left out."""
+    ids = [d.tag_id for d in dets]
+    return {d.tag_id: d for d in dets if ids.count(d.tag_id) == 1}
+
+
+def timestamp_jitter_s(times_s: np.ndarray) -> float:
+    """Robust std (s) of the noise on a regular camera's capture times: second differences
+    of white timestamp noise have variance 6 sigma^2; the median absolute deviation keeps
+    dropped frames and rate changes out of it."""
+    d2 = np.diff(np.asarray(times_s, dtype=np.float64), 2)
+    if d2.size < 3:
+        return 0.0
+    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    return 1.4826 * mad / np.sqrt(6.0)
+
+
+def corrected_times(reported_s: np.ndarray, time_offset_s: float) -> np.ndarray:
+    """Reported capture times -> common clock: a camera whose timestamps are late by
+    time_offset_s (rig file) captured each frame that much earlier."""
+    return np.asarray(reported_s, dtype=np.float64) - time_offset_s
+
+
+def lagrange_weights(t_nodes: np.ndarray, t: float) -> np.ndarray:
+    """(n,) weights w with p(t) = sum_i w_i y_i for the polynomial through (t_nodes, y)."""
+    n = len(t_nodes)
+    w = np.ones(n)
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                w[i] *= (t - t_nodes[j]) / (t_nodes[i] - t_nodes[j])
+    return w
+
+
+def _run(tl: CameraTimeline, tag_id: int, start: int, step: int, count: int, max_gap_s: float) -> list[int]:
+    """Up to `count` frames from `start` going `step` (+1/-1) in which the tag is seen,
+    consecutive, each within max_gap_s of the previous one taken."""
+    out: list[int] = []
+    k = start
+    while len(out) < count and 0 <= k < len(tl.tags):
+        if tag_id not in tl.tags[k]:
+            break
+        if out and abs(tl.times_s[k] - tl.times_s[out[-1]]) > max_gap_s:
+            break
+        out.append(k)
+        k += step
+    return out
+
+
+def _points(tl: CameraTimeline, k: int, tag_id: int) -> np.ndarray:
+    d = tl.tags[k][tag_id]
+    return np.vstack([d.center_px[None], d.corners_px])  # (5, 2)
+
+
+def _speed_px_s(tl: CameraTimeline, nodes: list[int], tag_id: int) -> float:
+    if len(nodes) < 2:
+        return 0.0
+    a, b = nodes[0], nodes[-1]
+    dp = _points(tl, b, tag_id) - _points(tl, a, tag_id)
+    return float(np.linalg.norm(dp, axis=1).max() / (tl.times_s[b] - tl.times_s[a]))
+
+
+def align_tag(tl: CameraTimeline, tag_id: int, t: float, max_gap_s: float, extrapolate: bool = False,
+              detector_sigma_px: float = 0.3, max_after: int = 2) -> TagDetection | None:
+    """The camera's detection of tag_id brought to instant t (s), or None when its frames
+    cannot say where the tag was then. max_after: frames after t to use (live interpolation
+    uses one, so as not to wait for a second)."""
+    times = tl.times_s
+    i = int(np.searchsorted(times, t, side="right"))  # times[i-1] <= t < times[i]
+    a = i - 1
+    if a >= 0 and t - times[a] <= EXACT_S:
+        if tag_id not in tl.tags[a]:
+            return None
+        d = tl.tags[a][tag_id]
+        nodes = _run(tl, tag_id, a, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, a + 1, 1, 1, max_gap_s)
+        sigma = _speed_px_s(tl, nodes, tag_id) * tl.jitter_s
+        return d if sigma == 0.0 else TagDetection(d.camera, d.frame, d.tag_id, d.corners_px, d.center_px,
+                                                   d.decision_margin, d.hamming, sigma)
+    before = _run(tl, tag_id, a, -1, 2, max_gap_s) if a >= 0 else []
+    after = _run(tl, tag_id, i, 1, max_after, max_gap_s) if max_after > 0 else []
+    if before and after and times[after[0]] - times[before[0]] <= max_gap_s:
+        nodes = before[::-1] + after
+    elif extrapolate and len(before) == 2 and t - times[before[0]] <= max_gap_s:
+        nodes = before[::-1]
+    else:
+        return None
+    t_nodes = times[nodes]
+    pts = np.array([_points(tl, k, tag_id) for k in nodes])  # (n, 5, 2)
+    w = lagrange_weights(t_nodes, t)
+    p = np.tensordot(w, pts, axes=1)
+    # truncation error: the change from the interpolant of one node fewer (the farthest one)
+    model_px = 0.0
+    if len(nodes) >= 3:
+        far = int(np.argmax(np.abs(t_nodes - t)))
+        keep = [k for k in range(len(nodes)) if k != far]
+        p_lower = np.tensordot(lagrange_weights(t_nodes[keep], t), pts[keep], axes=1)
+        model_px = float(np.linalg.norm(p - p_lower, axis=1).max())
+    noise_gain2 = max(float(w @ w) - 1.0, 0.0)  # > 0 only when extrapolating
+    timing_px = _speed_px_s(tl, [nodes[0], nodes[-1]], tag_id) * tl.jitter_s
+    sigma = float(np.sqrt(timing_px**2 + model_px**2 + noise_gain2 * detector_sigma_px**2))
+    nearest = nodes[int(np.argmin(np.abs(t_nodes - t)))]
+    d0 = tl.tags[nearest][tag_id]
+    margin = min(tl.tags[k][tag_id].decision_margin for k in nodes)
+    return TagDetection(tl.name, d0.frame, tag_id, p[1:], p[0], margin, d0.hamming, sigma)
+
+
+def covering_frame(tl: CameraTimeline, t: float, max_gap_s: float, extrapolate: bool = False) -> int | None:
+    """The camera's frame nearest to t when its frames cover t: one at t, or one on each
+    side at most max_gap_s apart (or, extrapolating, one at most max_gap_s before t); else
+    None (the camera leaves the instant)."""
+    times = tl.times_s
+    i = int(np.searchsorted(times, t, side="right"))
+    a, b = i - 1, i
+    if a >= 0 and t - times[a] <= EXACT_S:
+        return a
+    if a >= 0 and b < times.size and times[b] - times[a] <= max_gap_s:
+        return a if t - times[a] <= times[b] - t else b
+    if extrapolate and a >= 0 and t - times[a] <= max_gap_s:
+        return a
+    return None
+
+
+def max_gap_for(tl: CameraTimeline, max_gap_s: float | None) -> float:
+    """The largest frame interval bridged: max_gap_s, or 1.5 frame periods of the camera."""
+    if max_gap_s is not None:
+        return max_gap_s
+    return 1.5 * tl.period_s if tl.period_s > 0 else np.inf
+
+
+def align_frame_set(timelines: dict[str, CameraTimeline], tag_ids: list[int], frame: int, t: float,
+                    mode: str = "interpolate", max_gap_s: float | None = None, detector_sigma_px: float = 0.3,
+                    max_after: int = 2) -> FrameSet:
+    """Every camera's observations of the wanted tags at instant t (s): a FrameSet whose
+    missing cameras are those with no frame within the gap of t."""
+    if mode not in MODES:
+        raise ValueError(f"sync.mode: expected one of {MODES}, got {mode!r}")
+    detections: dict[str, list[TagDetection]] = {}
+    capture_times: dict[str, float] = {}
+    missing = []
+    for cam, tl in timelines.items():
+        gap = max_gap_for(tl, max_gap_s)
+        k = covering_frame(tl, t, gap, mode == "predict")
+        if k is None:
+            missing.append(cam)
+            continue
+        capture_times[cam] = float(tl.times_s[k])
+        dets = [align_tag(tl, tid, t, gap, mode == "predict", detector_sigma_px, max_after) for tid in tag_ids]
+        detections[cam] = [d for d in dets if d is not None]
+    return FrameSet(frame, t, detections, tuple(missing), capture_times)
+
+
+def reference_instants(tl: CameraTimeline, others: list[CameraTimeline], rate_hz: float | None = None,
+                       ) -> list[tuple[float, int | None]]:
+    """Output instants (t s, source frame or None) within the span that every camera
+    covers (no camera can be interpolated before its first frame or after its last): every
+    frame of the reference camera `tl` there, or a fixed rate."""
+    spans = [x.times_s for x in [tl, *others] if x.times_s.size]
+    if not spans:
+        return []
+    t0, t1 = max(s[0] for s in spans), min(s[-1] for s in spans)
+    if rate_hz is None:
+        return [(float(t), tl.source_index[k] if tl.source_index else k) for k, t in enumerate(tl.times_s)
+                if t0 - EXACT_S <= t <= t1 + EXACT_S]
+    n = int(np.floor((t1 - t0) * rate_hz + 1e-9)) + 1 if t1 >= t0 else 0
+    start = np.ceil(t0 * rate_hz - 1e-9) / rate_hz
+    return [(float(start + k / rate_hz), None) for k in range(n) if start + k / rate_hz <= t1]
+
+
+def align_sequence(timelines: dict[str, CameraTimeline], tag_ids: list[int], reference: str,
+                   mode: str = "interpolate", rate_hz: float | None = None, max_gap_s: float | None = None,
+                   detector_sigma_px: float = 0.3) -> Iterator[tuple[FrameSet, int | None]]:
+    """Offline: (FrameSet, reference source frame or None) for every output instant."""
+    ref = timelines[reference]
+    others = [tl for n, tl in timelines.items() if n != reference]
+    for n, (t, src) in enumerate(reference_instants(ref, others, rate_hz)):
+        yield align_frame_set(timelines, tag_ids, n, t, mode, max_gap_s, detector_sigma_px), src
