@@ -167,7 +167,8 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     given = None
     if a.intrinsics_dir:
         given = load_intrinsics_dir(Path(a.intrinsics_dir), read_scene(Path(a.dataset) / "scene.json").cameras)
-    result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet, refine=a.refine_with_joints)
+    result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet, refine=a.refine_with_joints,
+                                  time_offsets=a.time_offsets)
     for line in result.report_lines():
         print(line)
     for p in write_calibration(result, a.out):
@@ -177,6 +178,9 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("calibrate", help="calibrate cameras: intrinsics from boards, extrinsics from world tags")
+    c.add_argument("--time-offsets", dest="time_offsets", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate each camera's clock offset (time_offset_s) from the moving joint tags "
+                        "(default: when the data set has timestamps.csv files)")
     c.add_argument("--dataset", help="data-set folder: calib/<camera>/ board images, frames/<camera>/, scene.json")
     c.add_argument("--out", help="rig YAML to write (with --dataset)")
     c.add_argument("--intrinsics-dir", help="use <camera>.yaml intrinsics from this folder instead of calib/")

@@ -24,7 +24,8 @@ from tracker.pipeline import detector_settings
 from tracker.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
 from tracker.scene import SceneSpec, read_scene
 from tracker.sources import IMAGE_SUFFIXES, FolderSource, VideoSource, read_gray
-from tracker.track import dataset_sources
+from tracker.timeoffset import OffsetEstimate, estimate_time_offsets
+from tracker.track import dataset_sources, dataset_timestamps, detect_timelines
 
 log = logging.getLogger("armtrack.calibration")
 
@@ -35,6 +36,8 @@ class RigCalibration:
     intrinsics: dict[str, IntrinsicsResult | None] = field(default_factory=dict)
     extrinsics: dict[str, ExtrinsicsResult] = field(default_factory=dict)
     refinement: RefineResult | None = None
+    time_offsets: dict[str, OffsetEstimate] = field(default_factory=dict)
+    reference_camera: str | None = None
     warnings: list[str] = field(default_factory=list)
 
     def report_lines(self) -> list[str]:
@@ -50,6 +53,12 @@ class RigCalibration:
             for cam in self.rig:
                 out.append(f"{cam.name}: reprojection {r.rms_before_px[cam.name]:.3f} px -> {r.rms_after_px[cam.name]:.3f} px, "
                            f"{np.linalg.norm(cam.center_w):.3f} m from the origin")
+        if self.time_offsets:
+            out.append(f"## clock offsets (temporal calibration against {self.reference_camera}, moving joint tags)")
+            for e in self.time_offsets.values():
+                out.append(f"{e.camera}: time_offset_s {e.time_offset_s * 1e3:+.2f} ms (its capture times are that late); "
+                           f"pair residual {e.cost_at_zero_px:.3f} px at 0 ms -> {e.cost_px:.3f} px, "
+                           f"{e.observations} tag centres")
         out += [f"WARNING: {w}" for w in self.warnings]
         return out
 
@@ -97,7 +106,11 @@ def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, 
 
 def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
-                      max_frames: int = 60, progress: bool = True, refine: bool = False) -> tuple[RigCalibration, SceneSpec]:
+                      max_frames: int = 60, progress: bool = True, refine: bool = False,
+                      time_offsets: bool | None = None, offset_frames: int = 300) -> tuple[RigCalibration, SceneSpec]:
+    """time_offsets: estimate each camera's clock offset from the moving joint tags (None:
+    when the data set has timestamps.csv files, i.e. free-running cameras), from the first
+    offset_frames frames."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
@@ -148,6 +161,20 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
 
         result.refinement = refine_rig(result.rig, frames_all, world_corners(scene), joint_sizes, max_frames)
         result.rig = result.refinement.rig
+    timestamps = dataset_timestamps(dataset, sources)
+    if result.refinement is not None and timestamps:
+        result.warnings.append("the joint-tag refinement paired frames by index, but the cameras have their own "
+                               "capture times (timestamps.csv): only the arm's holds are consistent there")
+    if time_offsets is None:
+        time_offsets = bool(timestamps)
+    if time_offsets and len(cams) >= 2 and joint_sizes:
+        timelines = detect_timelines(result.rig, scene, sources, timestamps, scene.fps, detector_cfg, offset_frames,
+                                     progress)
+        ref = next(c for c in scene.cameras if c in timelines)
+        result.reference_camera = ref
+        result.time_offsets = estimate_time_offsets(timelines, result.rig.cameras, sorted(joint_sizes), ref)
+        result.rig = CameraRig.from_cameras([c.with_time_offset(result.time_offsets[c.name].time_offset_s)
+                                             if c.name in result.time_offsets else c for c in result.rig])
     return result, scene
 
 

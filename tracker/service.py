@@ -14,6 +14,7 @@ from tracker.live import LivePipeline, LiveSource
 from tracker.pipeline import Tracker
 from tracker.rig import CameraRig, read_rig
 from tracker.sources import OpenCVCamera, VideoSource, open_file_source
+from tracker.timestamps import read_timestamps
 
 log = logging.getLogger("armtrack.service")
 
@@ -37,13 +38,15 @@ class OpenCVLiveSource:
 
 
 class FileLiveSource:
-    """An image folder or video file played as a live camera at fps, looping.
+    """An image folder or video file played as a live camera, looping.
 
-    Recorded frame k (the k-th of the folder or video) is played at epoch + k / fps on the
-    monotonic clock: give every camera of a recording the same epoch and their frames k
-    share a capture time, so they are assembled into one frame set even though the cameras
-    start (or restart after a fault) at different moments. A camera that is behind skips
-    to the current frame, as a live camera would."""
+    Recorded frame k (the k-th of the folder or video) is played at epoch + its capture
+    time since the first frame: from the folder's timestamps.csv (or the video's
+    <name>.timestamps.csv) when it has one, else k / fps. Give every camera of a recording
+    the same epoch and their frames keep their recorded timing, so triggered cameras' frames
+    k share a capture time and free-running cameras keep their phases, even though the
+    cameras start (or restart after a fault) at different moments. A camera that is behind
+    skips to the current frame, as a live camera would."""
 
     def __init__(self, name: str, path: Path, fps: float, loop: bool = True, epoch: float | None = None):
         self.name = name
@@ -54,18 +57,37 @@ class FileLiveSource:
         self.src = None
         self.k = -1
         self.last_index: int | None = None
+        self._offsets: np.ndarray | None = None  # (n,) s of each frame after the first
+        self._span = 0.0  # one pass, s
 
     def open(self) -> None:
         self.src = open_file_source(self.path)
-        if not self.src.indices:
+        idx = self.src.indices
+        if not idx:
             raise DataError(f"{self.path}: no frames")
+        ts_file = self.path / "timestamps.csv" if self.path.is_dir() else self.path.with_suffix(".timestamps.csv")
+        if ts_file.is_file():
+            ts = read_timestamps(ts_file, idx)
+            t = np.array([ts[i] for i in idx])
+        else:
+            t = np.arange(len(idx)) / self.fps
+        self._offsets = t - t[0]
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / self.fps
+        self._span = float(self._offsets[-1]) + step
+
+    def _time(self, k: int) -> float:
+        n = len(self._offsets)
+        return self.epoch + (k // n) * self._span + float(self._offsets[k % n])
 
     def read(self) -> tuple[np.ndarray, float]:
         idx = self.src.indices
-        k = max(self.k + 1, int((time.monotonic() - self.epoch) * self.fps))
+        k = self.k + 1
+        now = time.monotonic()
+        while self._time(k + 1) <= now:  # behind: skip to the current frame
+            k += 1
         if k >= len(idx) and not self.loop:
             raise DataError(f"{self.path}: stream ended")
-        t = self.epoch + k / self.fps
+        t = self._time(k)
         d = t - time.monotonic()
         if d > 0:
             time.sleep(d)

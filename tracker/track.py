@@ -224,6 +224,28 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     return summary
 
 
+def detect_timelines(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource],
+                     timestamps: dict[str, dict[int, float]], fps: float, detector: DetectorConfig = DetectorConfig(),
+                     max_frames: int | None = None, progress: bool = True) -> dict[str, CameraTimeline]:
+    """Every camera's joint-tag detections in its first max_frames frames, as timelines on
+    the common clock (for temporal calibration: consecutive frames, all of them)."""
+    tracker = Tracker(rig.subset(list(sources)), scene, detector)
+    indices = sorted(set().union(*[set(s.indices) for s in sources.values()]))[:max_frames]
+    frames: dict[str, list] = {c: [] for c in sources}
+    summary = TrackSummary()
+    checked: set[str] = set()
+    try:
+        for idx in tqdm(indices, desc="joint tags for time offsets", unit="frame set", disable=not progress):
+            images = _read_images(sources, idx, rig, checked, summary)
+            for cam, dets in tracker.detect_all(idx, images).items():
+                t = timestamps[cam].get(idx) if cam in timestamps else idx / fps
+                if t is not None:
+                    frames[cam].append((t, idx, dets))
+    finally:
+        tracker.close()
+    return build_timelines(frames, rig)
+
+
 def build_timelines(frames: dict[str, list[tuple[float, int, list]]], rig: CameraRig) -> dict[str, CameraTimeline]:
     """camera -> its frames [(reported capture time s, frame index, detections)] as a
     CameraTimeline on the common clock (the rig's time_offset_s taken off)."""

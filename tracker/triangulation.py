@@ -96,7 +96,12 @@ def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]
     (DLT) from that pair alone: how well the two cameras agree. Ms: (V, 3, 4); uvs: (V, 2)
     ideal pixels -> (len(pairs),) pixels, NaN where a pair's point is at infinity."""
     idx = np.array(pairs).reshape(-1, 2)
-    M, uv = Ms[idx], uvs[idx]  # (P, 2, 3, 4), (P, 2, 2)
+    return two_view_residuals(Ms[idx], uvs[idx])
+
+
+def two_view_residuals(M: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """M: (P, 2, 3, 4), uv: (P, 2, 2) ideal pixels -> (P,) the RMS reprojection residual
+    (px) of each two-view DLT point, NaN where it is at infinity."""
     X = _dlt_homogeneous(M, uv)  # (P, 4)
     h = np.einsum("pvij,pj->pvi", M, X)  # (P, 2, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
