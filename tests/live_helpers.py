@@ -108,3 +108,24 @@ def sim_pipeline(sim, frames, fps: float = 30.0, wrap=None):
         sources = [wrap(s) for s in sources]
     tracker = Tracker(world.rig, world.scene_spec())
     return LivePipeline(tracker, sources, detector_settings(DetectorConfig())), world, sources
+
+
+class BusyCores:
+    """n processes that spin on the CPU until the block ends: a busy machine (the other
+    job a user's computer, or CI's, is running)."""
+
+    def __init__(self, n: int = 2):
+        self.n = n
+        self.procs = []
+
+    def __enter__(self):
+        import subprocess
+        import sys
+
+        self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            p.kill()
+            p.wait()

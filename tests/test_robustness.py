@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from live_helpers import FaultySource, ServerThread, free_port, sim_pipeline, wait_until
+from live_helpers import BusyCores, FaultySource, ServerThread, free_port, sim_pipeline, wait_until
 from server.app import create_app
 from tracker.config import ServerConfig, default_sim_settings
 from tracker.sim.live import prerender
@@ -293,7 +293,8 @@ def test_fusion_of_garbage_pixels_is_none_or_finite(vals):
 
 def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp_path):
     """configs/replay.yaml's kind of set-up: image folders played as live cameras, each in a
-    camera process; the poses match the data set's truth frame by frame."""
+    camera process; the poses match the data set's truth frame by frame, while two busy
+    loops keep both cores busy (load may delay a measurement, never mix instants)."""
     import yaml
 
     from tracker.accuracy import read_gt
@@ -310,9 +311,10 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
     assert cfg.live.camera_workers == "process"
     pipeline, _ = build_pipeline(cfg, progress=False)
     gt = read_gt(ds / "gt.csv")
+    busy = BusyCores(2).__enter__()
     pipeline.start()
     try:
-        wait_until(lambda: pipeline.stats.frame_sets > 45, 30)
+        wait_until(lambda: pipeline.stats.frame_sets > 45, 90)
         errors = []
         version = 0
         for _ in range(20):
@@ -323,6 +325,7 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
         assert len(errors) >= 50 and np.median(errors) < 0.001 and max(errors) < 0.003
         assert all(w.pid is not None and w.pid != os.getpid() for w in pipeline.workers.values())
     finally:
+        busy.__exit__()
         pipeline.stop()
     assert all(st.state == "stopped" for st in pipeline.camera_status().values())
 

@@ -235,3 +235,43 @@ def test_fixed_output_rate_reports_at_its_own_instants(offset_dataset, tmp_path)
     assert np.allclose(np.diff(stamps), 0.05, atol=1e-6) and len(poses) >= 20 * (sim.frames - 2) / sim.fps - 1
     e = errors_mm(tmp_path / "p.jsonl", SimWorld(sim))
     assert np.median(e) < 0.3 and e.max() < 3.0
+
+
+# ---------------------------------------------------------------------------- live
+def _live_run(mode: str, n_sets: int = 90):
+    """The simulated demo's free-running cameras (phases 0 / 11 / 22 ms, 0.5 ms noise) in
+    camera processes, on a periodic trajectory of 40 frames; (frame sets, poses) and the
+    world."""
+    from live_helpers import wait_until
+    from tracker.config import ArmtrackConfig
+    from tracker.service import build_pipeline
+
+    sim = default_sim_settings(free_running=True, frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
+    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False)
+    got = []
+    pipeline.add_sink(lambda fs, poses, images: got.append((fs, poses)))
+    pipeline.start()
+    try:
+        wait_until(lambda: len(got) >= n_sets, 120)
+    finally:
+        pipeline.stop()
+    return got[:n_sets], world, pipeline.sim.trigger.t0, sim
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["interpolate", "predict"])
+def test_live_free_running_cameras_make_trinocular_sets(mode):
+    got, world, t0, sim = _live_run(mode)
+    period_s = sim.frames / sim.fps  # the simulated cameras loop over the trajectory
+    trinocular = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
+    assert trinocular > 0.95, f"{100 * trinocular:.0f}% of frame sets had all three cameras"
+    e = []
+    for fs, p in got:
+        truth = world.true_centers_at((p.timestamp - t0) % period_s)
+        e += [1e3 * np.linalg.norm(np.array(j.position_m) - truth[j.tag_id]) for j in p.joints]
+    e = np.array(e)
+    assert len(e) >= 3 * 0.9 * len(got)
+    # interpolation: as offline (3-point, one frame after); prediction: extrapolated views
+    bound_p96 = 1.0 if mode == "interpolate" else 5.0
+    assert np.median(e) < 0.3 and np.percentile(e, 96) < bound_p96, (np.median(e), np.percentile(e, 96))
+    assert all("cam0" in fs.capture_times for fs, _ in got)
