@@ -54,8 +54,8 @@ def ws_client(port: int, stop, out) -> None:
 
 
 def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, rerun: bool = False,
-        warmup_s: float = 3.0, camera_workers: str = "process") -> dict:
-    cfg = ArmtrackConfig(sim=sim, live={"camera_workers": camera_workers})
+        warmup_s: float = 3.0, camera_workers: str = "process", sync_mode: str = "interpolate") -> dict:
+    cfg = ArmtrackConfig(sim=sim, live={"camera_workers": camera_workers}, sync={"mode": sync_mode})
     pipeline, world = build_pipeline(cfg, fps=fps, lockstep=lockstep, sim_images=frames, progress=False)
     logger = None
     tmp = None
