@@ -46,6 +46,7 @@ class _Camera:
         self.tags: deque[dict] = deque(maxlen=HISTORY)
         self.recent_times: deque[float] = deque(maxlen=JITTER_WINDOW)
         self.jitter_s = 0.0
+        self.period_s = 0.0
         self._n = 0
 
     def add(self, f: CameraFrame) -> float | None:
@@ -57,15 +58,17 @@ class _Camera:
         self.tags.append(tags_by_id(f.detections))
         self.recent_times.append(t)
         self._n += 1
-        if self._n % 30 == 0 and len(self.recent_times) >= 10:
-            self.jitter_s = timestamp_jitter_s(np.array(self.recent_times))
+        # the clock's figures move slowly: refreshed every 30 frames (every frame at first)
+        if self._n < 30 or self._n % 30 == 0:
+            rt = np.array(self.recent_times)
+            self.period_s = float(np.median(np.diff(rt))) if rt.size >= 2 else 0.0
+            if rt.size >= 10:
+                self.jitter_s = timestamp_jitter_s(rt)
         return t
 
     def timeline(self) -> CameraTimeline:
-        rt = self.recent_times
-        period = float(np.median(np.diff(np.array(rt)))) if len(rt) >= 2 else 0.0
         return CameraTimeline(self.name, np.array(self.times), list(self.tags), jitter_s=self.jitter_s,
-                              period_s=period)
+                              period_s=self.period_s)
 
     def has_frame_at_or_after(self, t: float) -> bool:
         return bool(self.times) and self.times[-1] >= t - EXACT_S

@@ -41,15 +41,15 @@ class CameraTimeline:
     times_s: np.ndarray
     tags: list[dict[int, TagDetection]]
     source_index: list[int | None] = field(default_factory=list)
-    jitter_s: float = 0.0  # timestamp noise (std, s), estimated by timestamp_jitter_s
-    period_s: float = 0.0  # median frame interval (s)
+    jitter_s: float | None = None  # timestamp noise (std, s); None: estimated from times_s
+    period_s: float | None = None  # median frame interval (s); None: from times_s
 
     def __post_init__(self) -> None:
         self.times_s = np.asarray(self.times_s, dtype=np.float64)
-        if self.times_s.size >= 2:
-            self.period_s = float(np.median(np.diff(self.times_s)))
-        if self.times_s.size >= 5 and self.jitter_s == 0.0:
-            self.jitter_s = timestamp_jitter_s(self.times_s)
+        if self.period_s is None:
+            self.period_s = float(np.median(np.diff(self.times_s))) if self.times_s.size >= 2 else 0.0
+        if self.jitter_s is None:
+            self.jitter_s = timestamp_jitter_s(self.times_s) if self.times_s.size >= 5 else 0.0
 
 
 def tags_by_id(dets: list[TagDetection]) -> dict[int, TagDetection]:
