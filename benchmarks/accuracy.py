@@ -20,15 +20,15 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
-from tracker.accuracy import error_stats_mm  # noqa: E402
-from tracker.camera import Camera  # noqa: E402
-from tracker.config import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.datatypes import FrameSet  # noqa: E402
-from tracker.detection import DetectorSettings, TagDetector  # noqa: E402
-from tracker.fusion import FusionSettings  # noqa: E402
-from tracker.geometry import rotvec_to_matrix  # noqa: E402
-from tracker.pipeline import fuse_frameset  # noqa: E402
-from tracker.rig import CameraRig  # noqa: E402
+from tracker.detect.detector import DetectorSettings, TagDetector  # noqa: E402
+from tracker.fuse.fusion import FusionSettings  # noqa: E402
+from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
+from tracker.geometry.camera import Camera  # noqa: E402
+from tracker.geometry.transforms import rotvec_to_matrix  # noqa: E402
+from tracker.io.config import SimCameraSpec, default_sim_settings  # noqa: E402
+from tracker.io.rig import CameraRig  # noqa: E402
+from tracker.offline.accuracy import error_stats_mm  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
 
@@ -216,11 +216,11 @@ def main() -> None:
 
     # --- 7. end to end: calibrate from the simulated boards and world tags, then track
     from calibration.dataset import calibrate_dataset
-    from tracker.accuracy import position_errors, read_gt
-    from tracker.poses import read_poses
-    from tracker.rig import write_rig
+    from tracker.io.poses import read_poses
+    from tracker.io.rig import write_rig
+    from tracker.offline.accuracy import position_errors, read_gt
+    from tracker.offline.track import track_dataset
     from tracker.sim.dataset import write_dataset
-    from tracker.track import track_dataset
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

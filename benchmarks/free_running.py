@@ -25,17 +25,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
-from tracker.accuracy import error_stats_mm  # noqa: E402
-from tracker.config import SyncConfig, default_sim_settings  # noqa: E402
-from tracker.pipeline import Tracker  # noqa: E402
-from tracker.poses import read_poses  # noqa: E402
-from tracker.rig import read_rig  # noqa: E402
-from tracker.scene import read_scene  # noqa: E402
+from tracker.align.offsets import estimate_time_offsets  # noqa: E402
+from tracker.align.timeline import EXACT_S, CameraTimeline, align_frame_set  # noqa: E402
+from tracker.fuse.pipeline import Tracker  # noqa: E402
+from tracker.io.config import default_sim_settings  # noqa: E402
+from tracker.io.poses import read_poses  # noqa: E402
+from tracker.io.rig import read_rig  # noqa: E402
+from tracker.io.scene import read_scene  # noqa: E402
+from tracker.offline.accuracy import error_stats_mm  # noqa: E402
+from tracker.offline.track import (  # noqa: E402
+    dataset_sources,
+    dataset_timestamps,
+    detect_timelines,
+    track_dataset,
+)
 from tracker.sim.dataset import write_dataset  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
-from tracker.timealign import EXACT_S, CameraTimeline, align_frame_set  # noqa: E402
-from tracker.timeoffset import estimate_time_offsets  # noqa: E402
-from tracker.track import dataset_sources, dataset_timestamps, detect_timelines, track_dataset  # noqa: E402
 
 
 def sim_for(free: bool, frames: int, offset_cam1: float = 0.0, fps: float = 30.0, **kw):

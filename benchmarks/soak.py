@@ -11,10 +11,10 @@ lost between the tracker and the recording.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import re
 import sys
 import tempfile
-import multiprocessing as mp
 import time
 from pathlib import Path
 
@@ -26,9 +26,9 @@ from _common import machine_info, write_section  # noqa: E402
 from live_helpers import ServerThread, free_port  # noqa: E402
 
 from server.app import create_app  # noqa: E402
-from tracker.config import ArmtrackConfig, ServerConfig, default_sim_settings  # noqa: E402
-from tracker.recorder import Recorder  # noqa: E402
-from tracker.service import build_pipeline  # noqa: E402
+from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings  # noqa: E402
+from tracker.io.recorder import Recorder  # noqa: E402
+from tracker.live.service import build_pipeline  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
 

@@ -30,8 +30,14 @@ from accuracy import cameras_at  # noqa: E402
 from live_helpers import ServerThread, free_port  # noqa: E402
 
 from server.app import create_app  # noqa: E402
-from tracker.config import ArmtrackConfig, JointSpec, ServerConfig, SimArmSpec, default_sim_settings  # noqa: E402
-from tracker.service import build_pipeline  # noqa: E402
+from tracker.io.config import (  # noqa: E402
+    ArmtrackConfig,
+    JointSpec,
+    ServerConfig,
+    SimArmSpec,
+    default_sim_settings,
+)
+from tracker.live.service import build_pipeline  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
 
@@ -60,7 +66,7 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
     logger = None
     tmp = None
     if rerun:
-        from tracker.rerun_log import LiveRerun
+        from tracker.io.rerun_log import LiveRerun
 
         tmp = tempfile.TemporaryDirectory()
         logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.scene import BoardSpec
+from tracker.io.scene import BoardSpec
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from tracker.errors import ConfigError, DataError
 
 def _board_spec(a: argparse.Namespace):
     from calibration.boards import parse_squares
-    from tracker.scene import BoardSpec
+    from tracker.io.scene import BoardSpec
 
     if a.squares is None or a.square_m is None:
         raise ConfigError("--squares and --square-m are required (squares as printed, e.g. --squares 12x9 --square-m 0.03)")
@@ -54,8 +54,8 @@ def cmd_intrinsics(a: argparse.Namespace) -> int:
     from calibration.dataset import intrinsics_from_folder
     from calibration.intrinsics import calibrate_views
     from calibration.live import collect_views, terminal_status
-    from tracker.rig import write_intrinsics
-    from tracker.sources import OpenCVCamera, VideoSource
+    from tracker.io.rig import write_intrinsics
+    from tracker.live.sources import OpenCVCamera, VideoSource
 
     board = Board(_board_spec(a))
     given = [x for x in (a.images, a.video, a.camera) if x]
@@ -99,12 +99,12 @@ def cmd_intrinsics(a: argparse.Namespace) -> int:
 
 def cmd_extrinsics(a: argparse.Namespace) -> int:
     from calibration.extrinsics import calibrate_extrinsics
-    from tracker.config import DetectorConfig
-    from tracker.detection import TagDetector
-    from tracker.pipeline import detector_settings
-    from tracker.rig import CameraRig, read_intrinsics, write_rig
-    from tracker.scene import read_scene
-    from tracker.sources import FolderSource
+    from tracker.detect.detector import TagDetector
+    from tracker.fuse.pipeline import detector_settings
+    from tracker.io.config import DetectorConfig
+    from tracker.io.rig import CameraRig, read_intrinsics, write_rig
+    from tracker.io.scene import read_scene
+    from tracker.live.sources import FolderSource
 
     scene = read_scene(a.scene)
     frames = _pairs(a.frames, "frames")
@@ -140,7 +140,7 @@ def cmd_stereo(a: argparse.Namespace) -> int:
     from calibration.dataset import image_files
     from calibration.intrinsics import calibrate_intrinsics
     from calibration.stereo import calibrate_stereo
-    from tracker.sources import read_gray
+    from tracker.live.sources import read_gray
 
     board = Board(_board_spec(a))
     res = {}
@@ -161,8 +161,12 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     if not a.dataset or not a.out:
         raise ConfigError("armtrack calibrate: give --dataset DIR --out rig.yaml, or a subcommand "
                           "(intrinsics, extrinsics, stereo)")
-    from calibration.dataset import calibrate_dataset, load_intrinsics_dir, write_calibration
-    from tracker.scene import read_scene
+    from calibration.dataset import (
+        calibrate_dataset,
+        load_intrinsics_dir,
+        write_calibration,
+    )
+    from tracker.io.scene import read_scene
 
     given = None
     if a.intrinsics_dir:

@@ -15,17 +15,17 @@ from calibration.boards import Board
 from calibration.extrinsics import ExtrinsicsResult, calibrate_extrinsics
 from calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from calibration.refine import RefineResult, refine_rig
-from tracker.camera import Intrinsics
-from tracker.config import DetectorConfig
+from tracker.align.offsets import OffsetEstimate, estimate_time_offsets
 from tracker.datatypes import TagDetection
-from tracker.detection import TagDetector
+from tracker.detect.detector import TagDetector
 from tracker.errors import DataError
-from tracker.pipeline import detector_settings
-from tracker.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
-from tracker.scene import SceneSpec, read_scene
-from tracker.sources import IMAGE_SUFFIXES, FolderSource, VideoSource, read_gray
-from tracker.timeoffset import OffsetEstimate, estimate_time_offsets
-from tracker.track import dataset_sources, dataset_timestamps, detect_timelines
+from tracker.fuse.pipeline import detector_settings
+from tracker.geometry.camera import Intrinsics
+from tracker.io.config import DetectorConfig
+from tracker.io.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
+from tracker.io.scene import SceneSpec, read_scene
+from tracker.live.sources import IMAGE_SUFFIXES, FolderSource, VideoSource, read_gray
+from tracker.offline.track import dataset_sources, dataset_timestamps, detect_timelines
 
 log = logging.getLogger("armtrack.calibration")
 

@@ -19,12 +19,17 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from tracker.camera import Camera, Intrinsics
 from tracker.datatypes import TagDetection
 from tracker.errors import DataError
-from tracker.geometry import matrix_to_rotvec, rotvec_to_matrix, tag_corners_local, transform_points
-from tracker.mono import tag_pose_pnp
-from tracker.scene import SceneSpec
+from tracker.geometry.camera import Camera, Intrinsics
+from tracker.geometry.mono import tag_pose_pnp
+from tracker.geometry.transforms import (
+    matrix_to_rotvec,
+    rotvec_to_matrix,
+    tag_corners_local,
+    transform_points,
+)
+from tracker.io.scene import SceneSpec
 
 log = logging.getLogger("armtrack.calibration")
 
@@ -59,7 +64,7 @@ def world_corners(scene: SceneSpec) -> dict[int, np.ndarray]:
 
 
 def _ideal(intr: Intrinsics, px: np.ndarray) -> np.ndarray:
-    from tracker.camera import undistort_pixels
+    from tracker.geometry.camera import undistort_pixels
 
     return undistort_pixels(px.reshape(-1, 2), intr)
 

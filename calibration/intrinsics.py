@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 
 from calibration.boards import Board, BoardView
-from tracker.camera import Intrinsics
 from tracker.errors import DataError
+from tracker.geometry.camera import Intrinsics
 
 log = logging.getLogger("armtrack.calibration")
 

@@ -15,11 +15,15 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from tracker.camera import Camera, undistort_pixels
 from tracker.datatypes import TagDetection
-from tracker.geometry import matrix_to_rotvec, rotvec_to_matrix, tag_corners_local
-from tracker.rig import CameraRig
-from tracker.triangulation import fit_tag_square
+from tracker.geometry.camera import Camera, undistort_pixels
+from tracker.geometry.transforms import (
+    matrix_to_rotvec,
+    rotvec_to_matrix,
+    tag_corners_local,
+)
+from tracker.geometry.triangulation import fit_tag_square
+from tracker.io.rig import CameraRig
 
 
 @dataclass

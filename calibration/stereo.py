@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 
 from calibration.boards import BoardView
-from tracker.camera import Intrinsics
 from tracker.errors import DataError
+from tracker.geometry.camera import Intrinsics
 
 
 @dataclass(frozen=True)

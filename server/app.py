@@ -11,16 +11,25 @@ import time
 from contextlib import asynccontextmanager
 from typing import Annotated
 
-from fastapi import Depends, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect, status
+from fastapi import (
+    Depends,
+    FastAPI,
+    HTTPException,
+    Query,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+    status,
+)
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, Field
 
 from server.metrics import Metrics
 from server.state import PoseHistory, StreamHub
-from tracker.config import ServerConfig
-from tracker.live import LivePipeline
-from tracker.poses import JointPose, PosesFrame, to_json_line
+from tracker.io.config import ServerConfig
+from tracker.io.poses import JointPose, PosesFrame, to_json_line
+from tracker.live.pipeline import LivePipeline
 
 log = logging.getLogger("armtrack.server")
 

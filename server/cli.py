@@ -110,22 +110,22 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
     import uvicorn
 
     from server.app import create_app
-    from tracker.service import build_pipeline
+    from tracker.live.service import build_pipeline
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
     rr_logger = None
     if rerun_mode != "off":
-        from tracker.rerun_log import check_target
+        from tracker.io.rerun_log import check_target
 
         check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
     pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
     if record:
-        from tracker.recorder import Recorder
+        from tracker.io.recorder import Recorder
 
         rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
         pipeline.add_sink(rec)
     if rerun_mode != "off":
-        from tracker.rerun_log import LiveRerun
+        from tracker.io.rerun_log import LiveRerun
 
         # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
         rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
@@ -172,7 +172,7 @@ def _settings_from(a, cfg):
 
 
 def cmd_serve(a: argparse.Namespace) -> int:
-    from tracker.config import load_config
+    from tracker.io.config import load_config
 
     cfg = load_config(a.config)
     settings = _settings_from(a, cfg)
@@ -186,7 +186,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    from tracker.config import ArmtrackConfig, default_sim_settings, load_config
+    from tracker.io.config import ArmtrackConfig, default_sim_settings, load_config
 
     cfg_path = Path(a.config) if a.config else Path("configs/sim.yaml")
     cfg = load_config(cfg_path) if cfg_path.is_file() else ArmtrackConfig(sim=default_sim_settings())

@@ -3,10 +3,15 @@ observed per frame set. One registry per app (no global state)."""
 
 from __future__ import annotations
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Histogram,
+    generate_latest,
+)
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-from tracker.live import LivePipeline
+from tracker.live.pipeline import LivePipeline
 
 
 class _PipelineCollector:

@@ -11,7 +11,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from tracker.poses import PosesFrame
+from tracker.io.poses import PosesFrame
 
 log = logging.getLogger("armtrack.server")
 

@@ -96,9 +96,9 @@ class FaultySource:
 
 def sim_pipeline(sim, frames, fps: float = 30.0, wrap=None):
     """A LivePipeline over simulated cameras, each source optionally wrapped."""
-    from tracker.config import DetectorConfig
-    from tracker.live import LivePipeline
-    from tracker.pipeline import Tracker, detector_settings
+    from tracker.fuse.pipeline import Tracker, detector_settings
+    from tracker.io.config import DetectorConfig
+    from tracker.live.pipeline import LivePipeline
     from tracker.sim.live import sim_sources
     from tracker.sim.scene import SimWorld
 

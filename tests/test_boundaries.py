@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_tracker_imports_nothing_from_calibration_or_server():
     modules = [m.name for m in pkgutil.walk_packages(tracker.__path__, "tracker.")]
-    assert "tracker.fusion" in modules and "tracker.sim.dataset" in modules
+    assert "tracker.fuse.fusion" in modules and "tracker.sim.dataset" in modules
     code = (
         "import sys, importlib\n"
         "for blocked in ('calibration', 'server', 'fastapi', 'uvicorn'):\n"

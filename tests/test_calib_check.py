@@ -4,12 +4,12 @@
 import numpy as np
 import pytest
 
-from tracker.calib_check import CalibrationCheck
-from tracker.camera import Camera
 from tracker.datatypes import JointEstimate
-from tracker.geometry import rotvec_to_matrix
-from tracker.rig import CameraRig, write_rig
-from tracker.track import track_dataset
+from tracker.fuse.calib_check import CalibrationCheck
+from tracker.geometry.camera import Camera
+from tracker.geometry.transforms import rotvec_to_matrix
+from tracker.io.rig import CameraRig, write_rig
+from tracker.offline.track import track_dataset
 
 
 def bumped(rig: CameraRig, name: str, deg: float) -> CameraRig:
@@ -20,7 +20,7 @@ def bumped(rig: CameraRig, name: str, deg: float) -> CameraRig:
 
 @pytest.mark.parametrize("deg, flagged", [(0.0, []), (0.5, ["cam2"])])
 def test_a_bumped_camera_is_named_while_tracking(nominal_dataset, tmp_path, deg, flagged):
-    from tracker.rig import read_rig
+    from tracker.io.rig import read_rig
 
     rig_path = tmp_path / "rig.yaml"
     write_rig(rig_path, bumped(read_rig(nominal_dataset / "rig_true.yaml"), "cam2", deg))

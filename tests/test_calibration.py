@@ -7,21 +7,25 @@ import numpy as np
 import pytest
 
 from calibration.boards import Board
-from calibration.dataset import calibrate_dataset, intrinsics_from_folder, write_calibration
+from calibration.dataset import (
+    calibrate_dataset,
+    intrinsics_from_folder,
+    write_calibration,
+)
 from calibration.extrinsics import calibrate_extrinsics
 from calibration.intrinsics import calibrate_views
 from calibration.live import collect_views
 from calibration.stereo import calibrate_stereo
-from tracker.accuracy import error_stats_mm, position_errors, read_gt
-from tracker.camera import Camera, Intrinsics
-from tracker.config import default_sim_settings
 from tracker.errors import DataError
-from tracker.geometry import rotation_angle_deg, rotvec_to_matrix
-from tracker.poses import read_poses
-from tracker.rig import read_rig
-from tracker.scene import BoardSpec, read_scene
+from tracker.geometry.camera import Camera, Intrinsics
+from tracker.geometry.transforms import rotation_angle_deg, rotvec_to_matrix
+from tracker.io.config import default_sim_settings
+from tracker.io.poses import read_poses
+from tracker.io.rig import read_rig
+from tracker.io.scene import BoardSpec, read_scene
+from tracker.offline.accuracy import error_stats_mm, position_errors, read_gt
+from tracker.offline.track import track_dataset
 from tracker.sim.dataset import render_board_images
-from tracker.track import track_dataset
 
 REF = {"left": (0.408, 536.07, 536.01), "right": (0.458, 542.34, 541.60)}
 OPENCV_BOARD = BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0)
@@ -61,8 +65,8 @@ def test_sim_extrinsics_within_bounds(calibrated, nominal_dataset):
 def test_extrinsics_from_world_tag_alone_with_true_intrinsics(nominal_dataset):
     """Without anchors, the single 0.2 m world tag still places every camera within bounds."""
     from calibration.dataset import detect_world_tags
-    from tracker.detection import TagDetector
-    from tracker.sources import FolderSource
+    from tracker.detect.detector import TagDetector
+    from tracker.live.sources import FolderSource
 
     true = read_rig(nominal_dataset / "rig_true.yaml")
     scene = read_scene(nominal_dataset / "scene.json")
@@ -138,7 +142,7 @@ def test_no_board_and_unreadable_images(tmp_path):
 def test_outlier_view_is_dropped_and_reported(shared_data, tmp_path):
     from calibration.boards import BoardView
     from calibration.intrinsics import find_board_views
-    from tracker.sources import read_gray
+    from tracker.live.sources import read_gray
 
     d = _opencv_folder(shared_data, "left", tmp_path)
     board = Board(OPENCV_BOARD)
@@ -168,7 +172,7 @@ def test_video_views_collected_automatically_then_calibrated(tmp_path):
         for _ in range(3):  # the board is held still for a moment: only one view of it is kept
             wr.write(img)
     wr.release()
-    from tracker.sources import VideoSource
+    from tracker.live.sources import VideoSource
 
     src = VideoSource(path)
     frames = (src.read(i) for i in range(42))
@@ -212,7 +216,7 @@ def test_joint_tag_bundle_adjustment_improves_camera_poses(nominal_dataset):
 
 def test_charuco_board_tolerates_partial_views():
     """A ChArUco board rendered by the simulator, partly out of view in some images."""
-    from tracker.geometry import make_transform
+    from tracker.geometry.transforms import make_transform
     from tracker.sim.render import TexturedQuad, finish_image, render_ideal
 
     spec = BoardSpec(type="charuco", squares_x=9, squares_y=6, square_m=0.04, marker_m=0.03, dictionary="DICT_5X5_100")
@@ -242,7 +246,7 @@ def test_dataset_extrinsics_from_videos(nominal_dataset, tmp_path):
     import shutil
 
     from calibration.dataset import calibrate_dataset
-    from tracker.sources import FolderSource
+    from tracker.live.sources import FolderSource
 
     ds = tmp_path / "vds"
     (ds / "video").mkdir(parents=True)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tracker.camera import Camera, Intrinsics, look_at
+from tracker.geometry.camera import Camera, Intrinsics, look_at
 
 
 def make_cam(model="pinhole"):
@@ -61,7 +61,7 @@ def test_bad_intrinsics_are_refused_with_the_field_named():
 def test_quaternion_matches_scipy_on_every_branch():
     from scipy.spatial.transform import Rotation
 
-    from tracker.geometry import matrix_to_quat_xyzw
+    from tracker.geometry.transforms import matrix_to_quat_xyzw
 
     mats = list(Rotation.random(200, random_state=1).as_matrix())
     mats += [np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]), np.eye(3)]

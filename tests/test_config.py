@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from tracker.config import default_sim_settings, load_config
 from tracker.errors import ConfigError
+from tracker.io.config import default_sim_settings, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 

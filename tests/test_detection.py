@@ -7,9 +7,13 @@ import cv2
 import numpy as np
 import pytest
 
-from tracker.config import default_sim_settings
-from tracker.detection import APRILTAG_TO_OPENCV_PX, DetectorSettings, TagDetector
-from tracker.geometry import make_transform, tag_corners_local, transform_points
+from tracker.detect.detector import APRILTAG_TO_OPENCV_PX, DetectorSettings, TagDetector
+from tracker.geometry.transforms import (
+    make_transform,
+    tag_corners_local,
+    transform_points,
+)
+from tracker.io.config import default_sim_settings
 from tracker.sim.render import finish_image, render_ideal
 from tracker.sim.scene import SimWorld, tag_quad
 
@@ -55,7 +59,7 @@ def test_pixel_convention_offset_is_pinned():
 
 def test_corner_order_of_an_upright_tag():
     # an upright tag seen head-on: corners come back bottom-left, bottom-right, top-right, top-left
-    from tracker.camera import Intrinsics
+    from tracker.geometry.camera import Intrinsics
 
     K = np.array([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
     T = make_transform(np.diag([1.0, -1.0, -1.0]), [0, 0, 1.0])  # tag facing the camera, y up

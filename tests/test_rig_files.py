@@ -2,8 +2,15 @@ import numpy as np
 import pytest
 import yaml
 
-from tracker.camera import Camera, Intrinsics, look_at
-from tracker.rig import CalibrationFileError, CameraRig, read_intrinsics, read_rig, write_intrinsics, write_rig
+from tracker.geometry.camera import Camera, Intrinsics, look_at
+from tracker.io.rig import (
+    CalibrationFileError,
+    CameraRig,
+    read_intrinsics,
+    read_rig,
+    write_intrinsics,
+    write_rig,
+)
 
 
 def intr():

@@ -16,10 +16,17 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from live_helpers import (
+    BusyCores,
+    FaultySource,
+    ServerThread,
+    free_port,
+    sim_pipeline,
+    wait_until,
+)
 
-from live_helpers import BusyCores, FaultySource, ServerThread, free_port, sim_pipeline, wait_until
 from server.app import create_app
-from tracker.config import ServerConfig, default_sim_settings
+from tracker.io.config import ServerConfig, default_sim_settings
 from tracker.sim.live import prerender
 from tracker.sim.scene import SimWorld
 
@@ -74,10 +81,10 @@ def test_truncated_video_and_mismatched_rig(tmp_path, nominal_dataset):
     import cv2
 
     from tracker.errors import DataError
-    from tracker.rig import read_rig, write_rig
-    from tracker.scene import read_scene
-    from tracker.sources import VideoSource
-    from tracker.track import run_tracking
+    from tracker.io.rig import read_rig, write_rig
+    from tracker.io.scene import read_scene
+    from tracker.live.sources import VideoSource
+    from tracker.offline.track import run_tracking
 
     for name, fourcc in (("cam0.mp4", "mp4v"), ("cam0.avi", "MJPG")):
         vid = tmp_path / name
@@ -98,14 +105,14 @@ def test_truncated_video_and_mismatched_rig(tmp_path, nominal_dataset):
     assert 0 < n < 20 and src.ended
     # a rig calibrated at another resolution: a clear error, not a wrong answer
     rig = read_rig(nominal_dataset / "rig_true.yaml")
-    from tracker.camera import Camera, Intrinsics
+    from tracker.geometry.camera import Camera, Intrinsics
 
     c = rig["cam0"]
     half = Intrinsics(c.K * np.array([[0.5], [0.5], [1]]), c.intrinsics.dist, (640, 360))
     rig2 = rig.subset(rig.names)
     rig2.cameras["cam0"] = Camera("cam0", half, c.R, c.t)
     write_rig(tmp_path / "rig.yaml", rig2)
-    from tracker.sources import FolderSource
+    from tracker.live.sources import FolderSource
 
     with pytest.raises(DataError, match=r"camera 'cam0' frames are 1280x720 px but the rig calibration is for 640x360 px"):
         run_tracking(read_rig(tmp_path / "rig.yaml"), read_scene(nominal_dataset / "scene.json"),
@@ -220,8 +227,8 @@ def test_recording_survives_sigkill(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    from tracker.poses import read_poses
-    from tracker.recorder import read_detections
+    from tracker.io.poses import read_poses
+    from tracker.io.recorder import read_detections
 
     poses = list(read_poses(rec / "poses.jsonl"))
     dets = list(read_detections(rec / "detections.jsonl"))
@@ -237,10 +244,15 @@ def test_recording_survives_sigkill(tmp_path):
 
 
 # ---------------------------------------------------------------------------- geometry properties
-from tracker.camera import Camera, Intrinsics, look_at  # noqa: E402
 from tracker.datatypes import TagDetection  # noqa: E402
-from tracker.fusion import fuse_joint  # noqa: E402
-from tracker.geometry import make_transform, rotvec_to_matrix, tag_corners_local, transform_points  # noqa: E402
+from tracker.fuse.fusion import fuse_joint  # noqa: E402
+from tracker.geometry.camera import Camera, Intrinsics, look_at  # noqa: E402
+from tracker.geometry.transforms import (  # noqa: E402
+    make_transform,
+    rotvec_to_matrix,
+    tag_corners_local,
+    transform_points,
+)
 
 K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
 
@@ -297,9 +309,9 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
     loops keep both cores busy (load may delay a measurement, never mix instants)."""
     import yaml
 
-    from tracker.accuracy import read_gt
-    from tracker.config import load_config
-    from tracker.service import build_pipeline
+    from tracker.io.config import load_config
+    from tracker.live.service import build_pipeline
+    from tracker.offline.accuracy import read_gt
 
     ds = nominal_dataset
     cfg_path = tmp_path / "replay.yaml"
@@ -335,9 +347,9 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
     camera is "failed" with an error that says what to do; the other cameras measure on."""
     import threading
 
-    from tracker.config import DetectorConfig
-    from tracker.live import LivePipeline
-    from tracker.pipeline import Tracker, detector_settings
+    from tracker.fuse.pipeline import Tracker, detector_settings
+    from tracker.io.config import DetectorConfig
+    from tracker.live.pipeline import LivePipeline
     from tracker.sim.live import SimCameras
     from tracker.sim.scene import SimWorld
 
@@ -364,7 +376,7 @@ def test_recorded_cameras_share_an_epoch_and_videos_loop(tmp_path):
     whenever each camera started, and a video loops (rewound) without a camera fault."""
     import cv2
 
-    from tracker.service import FileLiveSource
+    from tracker.live.service import FileLiveSource
 
     path = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48), isColor=False)

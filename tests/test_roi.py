@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from tracker.config import default_sim_settings
-from tracker.detection import DetectorSettings, TagDetector
-from tracker.geometry import tag_corners_local, transform_points
-from tracker.roi import RoiDetector
+from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.roi import RoiDetector
+from tracker.geometry.transforms import tag_corners_local, transform_points
+from tracker.io.config import default_sim_settings
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
 

@@ -10,11 +10,11 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import settings
+from live_helpers import ServerThread, free_port, sim_pipeline, wait_until
 from schemathesis.checks import not_a_server_error
 
-from live_helpers import ServerThread, free_port, sim_pipeline, wait_until
 from server.app import create_app
-from tracker.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
 from tracker.sim.live import prerender
 from tracker.sim.scene import SimWorld
 

@@ -11,12 +11,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from live_helpers import ServerThread, free_port, wait_until
 from websockets.sync.client import connect
 
-from live_helpers import ServerThread, free_port, wait_until
 from server.app import create_app
-from tracker.config import ArmtrackConfig, ServerConfig, default_sim_settings
-from tracker.service import build_pipeline
+from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.live.service import build_pipeline
 from tracker.sim.live import prerender
 from tracker.sim.scene import SimWorld
 
@@ -220,9 +220,9 @@ def test_watch_reports_an_unreachable_server():
 def test_a_bumped_camera_is_reported_by_the_api(sim_frames, tmp_path):
     """The service measuring with a rig file in which cam2 is 0.5 degrees off (as if it had
     been knocked after calibration): /v1/cameras names it, /v1/health is degraded and says why."""
-    from tracker.camera import Camera
-    from tracker.geometry import rotvec_to_matrix
-    from tracker.rig import CameraRig, write_rig
+    from tracker.geometry.camera import Camera
+    from tracker.geometry.transforms import rotvec_to_matrix
+    from tracker.io.rig import CameraRig, write_rig
 
     rig = SimWorld(SIM).rig
     c2 = rig["cam2"]

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from tracker.accuracy import error_stats_mm, position_errors, read_gt
-from tracker.config import default_sim_settings
-from tracker.poses import read_poses
+from tracker.io.config import default_sim_settings
+from tracker.io.poses import read_poses
+from tracker.offline.accuracy import error_stats_mm, position_errors, read_gt
+from tracker.offline.track import track_dataset
 from tracker.sim.dataset import write_dataset
-from tracker.track import track_dataset
 
 
 @pytest.fixture(scope="module")

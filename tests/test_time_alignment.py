@@ -7,16 +7,22 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tracker.config import FusionConfig, SyncConfig, default_sim_settings
+from tracker.align.timeline import (
+    CameraTimeline,
+    align_frame_set,
+    align_tag,
+    lagrange_weights,
+    timestamp_jitter_s,
+)
 from tracker.datatypes import TagDetection
 from tracker.errors import DataError
-from tracker.poses import read_poses
-from tracker.rig import read_rig, write_rig
+from tracker.io.config import FusionConfig, SyncConfig, default_sim_settings
+from tracker.io.poses import read_poses
+from tracker.io.rig import read_rig, write_rig
+from tracker.io.timestamps import read_timestamps
+from tracker.offline.track import track_dataset
 from tracker.sim.dataset import write_dataset
 from tracker.sim.scene import SimWorld
-from tracker.timealign import CameraTimeline, align_frame_set, align_tag, lagrange_weights, timestamp_jitter_s
-from tracker.timestamps import read_timestamps
-from tracker.track import track_dataset
 
 PERIOD = 1 / 30
 OFFSET_S = 0.007  # cam1's capture times are this late, unknown to the tracker
@@ -185,7 +191,7 @@ def test_covariance_grows_with_the_time_gap_honestly(tmp_path):
     e^T C^-1 e of a 3-D position is chi-square with 3 degrees of freedom (median 2.37) when
     the covariance is right; its median must be within a factor of 2 of that. Without the
     alignment's pixel noise the same estimates are confidently wrong (median far above)."""
-    import tracker.timealign as ta
+    import tracker.align.timeline as ta
 
     sim = free_running(hold_frames=4, move_frames=8)
     ds = write_dataset(sim, tmp_path / "fast", with_calib=False, progress=False)
@@ -243,8 +249,9 @@ def _live_run(mode: str, n_sets: int = 90):
     camera processes, on a periodic trajectory of 40 frames; (frame sets, poses) and the
     world."""
     from live_helpers import wait_until
-    from tracker.config import ArmtrackConfig
-    from tracker.service import build_pipeline
+
+    from tracker.io.config import ArmtrackConfig
+    from tracker.live.service import build_pipeline
 
     sim = default_sim_settings(free_running=True, frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
     pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False)

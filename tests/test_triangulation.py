@@ -5,12 +5,22 @@ from itertools import combinations
 import numpy as np
 import pytest
 
-from tracker.config import default_sim_settings
 from tracker.datatypes import TagDetection
-from tracker.fusion import FusionSettings, fuse_joint
-from tracker.geometry import make_transform, matrix_to_quat_xyzw, rotvec_to_matrix, tag_corners_local, transform_points
+from tracker.fuse.fusion import FusionSettings, fuse_joint
+from tracker.geometry.transforms import (
+    make_transform,
+    matrix_to_quat_xyzw,
+    rotvec_to_matrix,
+    tag_corners_local,
+    transform_points,
+)
+from tracker.geometry.triangulation import (
+    pairwise_centroid,
+    triangulate_dlt,
+    triangulate_lsq,
+)
+from tracker.io.config import default_sim_settings
 from tracker.sim.scene import true_rig
-from tracker.triangulation import pairwise_centroid, triangulate_dlt, triangulate_lsq
 
 RIG = true_rig(default_sim_settings())
 SIZE = 0.06
@@ -117,7 +127,7 @@ def test_fewer_views_change_the_method_flag():
 
 
 def test_near_parallel_rays_are_never_a_confident_number():
-    from tracker.camera import Camera
+    from tracker.geometry.camera import Camera
 
     base = RIG["cam1"]
     twin = Camera("twin", base.intrinsics, base.R, base.t + np.array([0.0005, 0, 0]))
@@ -155,8 +165,8 @@ def test_square_fit_reaches_the_scipy_minimum(loss):
     cost (noisy corners, one view with a 3 px offset so that the Huber loss is active)."""
     from scipy.optimize import least_squares
 
-    from tracker.geometry import matrix_to_rotvec
-    from tracker.triangulation import _square_residuals, fit_tag_square
+    from tracker.geometry.transforms import matrix_to_rotvec
+    from tracker.geometry.triangulation import _square_residuals, fit_tag_square
 
     rng = np.random.default_rng(5)
     local = tag_corners_local(SIZE)
@@ -180,7 +190,7 @@ def test_square_fit_reaches_the_scipy_minimum(loss):
 def test_pair_residuals_match_two_view_triangulation():
     """The batched pairwise agreement equals triangulating each pair on its own; exact
     projections agree to ~0 px, a 2 px shift in one camera shows in its pairs only."""
-    from tracker.triangulation import pair_residuals, reprojection_residuals
+    from tracker.geometry.triangulation import pair_residuals, reprojection_residuals
 
     rng = np.random.default_rng(3)
     T = tag_pose(rng)

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from tracker.errors import ConfigError, DataError
-from tracker.rig import CalibrationFileError
+from tracker.io.rig import CalibrationFileError
 
 log = logging.getLogger("armtrack")
 
@@ -17,7 +17,7 @@ DEFAULT_SIM_CONFIG = "configs/sim.yaml"
 
 
 def _methods(s: str) -> list[str]:
-    from tracker.fusion import METHODS
+    from tracker.fuse.fusion import METHODS
 
     ms = [m.strip() for m in s.split(",") if m.strip()]
     bad = [m for m in ms if m not in METHODS]
@@ -27,7 +27,7 @@ def _methods(s: str) -> list[str]:
 
 
 def cmd_sim(a: argparse.Namespace) -> int:
-    from tracker.config import default_sim_settings, load_config
+    from tracker.io.config import default_sim_settings, load_config
     from tracker.sim.dataset import write_dataset
 
     if a.config:
@@ -50,11 +50,11 @@ def cmd_sim(a: argparse.Namespace) -> int:
 
 
 def cmd_track(a: argparse.Namespace) -> int:
-    from tracker.config import load_config
-    from tracker.track import track_config, track_dataset
+    from tracker.io.config import load_config
+    from tracker.offline.track import track_config, track_dataset
 
     if a.replay:
-        from tracker.track import replay_recording
+        from tracker.offline.track import replay_recording
 
         summary, scene = replay_recording(a.replay, a.out, a.method, rig_path=a.rig, progress=not a.quiet)
     elif a.dataset:
@@ -69,7 +69,7 @@ def cmd_track(a: argparse.Namespace) -> int:
         if a.camera_pairs:
             from itertools import combinations
 
-            from tracker.scene import read_scene
+            from tracker.io.scene import read_scene
 
             cams = read_scene(Path(a.dataset) / "scene.json").cameras
             subsets = [list(c) for c in combinations(cams, 2)]
@@ -81,7 +81,7 @@ def cmd_track(a: argparse.Namespace) -> int:
         cfg = load_config(a.config)
         rig = None
         if a.rig:
-            from tracker.rig import read_rig
+            from tracker.io.rig import read_rig
 
             rig = read_rig(a.rig)
         methods = a.method if a.method_given else [cfg.fusion.method]
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_report(a: argparse.Namespace) -> int:
-    from tracker.report import build_report
+    from tracker.offline.report import build_report
 
     files = {}
     for item in a.poses:

@@ -39,7 +39,7 @@ class FrameSet:
     """The detections of every camera at one instant.
 
     timestamp: seconds, common clock: the instant the detections refer to (each camera's
-    observations brought to it by tracker/timealign.py; for triggered cameras their shared
+    observations brought to it by tracker/align/timeline.py; for triggered cameras their shared
     capture time).
     detections: camera name -> list of that camera's detections (empty list: seen, no tags).
     missing: cameras expected but absent from this set (late, failed or dropped frames, or

@@ -11,14 +11,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from tracker.camera import Camera
-from tracker.config import SimSettings
-from tracker.geometry import make_transform, rotvec_to_matrix
-from tracker.rig import write_rig
-from tracker.scene import write_scene
+from tracker.geometry.camera import Camera
+from tracker.geometry.transforms import make_transform, rotvec_to_matrix
+from tracker.io.config import SimSettings
+from tracker.io.rig import write_rig
+from tracker.io.scene import write_scene
+from tracker.io.timestamps import write_timestamps
 from tracker.sim.render import TexturedQuad, distortion_maps, finish_image, render_ideal
 from tracker.sim.scene import SimWorld
-from tracker.timestamps import write_timestamps
 
 BOARD_TEXELS_PER_SQUARE = 16
 

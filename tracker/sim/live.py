@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tracker.errors import DataError
-from tracker.live import MP_CONTEXT
+from tracker.live.worker import MP_CONTEXT
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tracker.camera import Intrinsics, normalize_pixels
+from tracker.geometry.camera import Intrinsics, normalize_pixels
 
 
 @dataclass(frozen=True)

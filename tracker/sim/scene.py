@@ -10,13 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracker.camera import Camera, Intrinsics, look_at
-from tracker.config import SimCameraSpec, SimSettings
-from tracker.geometry import make_transform
-from tracker.rig import CameraRig
-from tracker.scene import SceneSpec
+from tracker.detect.tags import black_cells, tag_bitmap
+from tracker.geometry.camera import Camera, Intrinsics, look_at
+from tracker.geometry.transforms import make_transform
+from tracker.io.config import SimCameraSpec, SimSettings
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
 from tracker.sim.render import TexturedQuad
-from tracker.tags import black_cells, tag_bitmap
 
 TEXELS_PER_CELL = 8  # nearest-sampled texture: keeps texel rounding far below a pixel
 PLATE_BORDER_CELLS = 2  # white quiet zone around each printed tag
@@ -176,7 +176,7 @@ class SimWorld:
                                                    make_transform(np.eye(3), [0, 0.3, -0.002]), grey=150, layer=-1))
 
     def scene_spec(self) -> SceneSpec:
-        return SceneSpec.from_sim(self.sim)
+        return self.sim.scene_spec()
 
     # ------------------------------------------------------------------ time
     @property

@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detection import DetectorSettings, TagDetector
+from tracker.detect.detector import DetectorSettings, TagDetector
 
 
 def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pad_px: int) -> list[tuple[int, int, int, int]]:

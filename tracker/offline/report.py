@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.accuracy import error_stats_mm, read_gt
 from tracker.errors import DataError, load_yaml_file
-from tracker.poses import PosesFrame, read_poses
-from tracker.rig import CameraRig
+from tracker.io.poses import PosesFrame, read_poses
+from tracker.io.rig import CameraRig
+from tracker.offline.accuracy import error_stats_mm, read_gt
 
 
 # ---------------------------------------------------------------------------- truth
@@ -386,7 +386,7 @@ def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Pat
     runs = [analyse(label, ps, gt, truth) for label, ps in runs_poses.items()]
     rig = None
     if rig_path is not None:
-        from tracker.rig import read_rig
+        from tracker.io.rig import read_rig
 
         rig = read_rig(rig_path)
     meta = {"truth": str(truth_points_path or gt_path), "throughput": {}}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from tracker.geometry import rotvec_to_matrix
+from tracker.geometry.transforms import rotvec_to_matrix
 
 
 def tag_pose_pnp(corners_uv: np.ndarray, K: np.ndarray, local: np.ndarray, return_alternative: bool = False):

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import yaml
 
-from tracker.camera import Camera, Intrinsics
 from tracker.errors import load_yaml_file
+from tracker.geometry.camera import Camera, Intrinsics
 
 
 class CalibrationFileError(ValueError):

@@ -8,13 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.config import ArmtrackConfig
 from tracker.errors import ConfigError, DataError
-from tracker.live import LivePipeline, LiveSource
-from tracker.pipeline import Tracker
-from tracker.rig import CameraRig, read_rig
-from tracker.sources import OpenCVCamera, VideoSource, open_file_source
-from tracker.timestamps import read_timestamps
+from tracker.fuse.pipeline import Tracker
+from tracker.io.config import ArmtrackConfig
+from tracker.io.rig import CameraRig, read_rig
+from tracker.io.timestamps import read_timestamps
+from tracker.live.pipeline import LivePipeline
+from tracker.live.sources import OpenCVCamera, VideoSource, open_file_source
+from tracker.live.worker import LiveSource
 
 log = logging.getLogger("armtrack.service")
 

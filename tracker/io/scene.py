@@ -4,16 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from tracker.errors import ConfigError, format_validation_error
-from tracker.geometry import validate_transform
-
-if TYPE_CHECKING:
-    from tracker.config import SimSettings
+from tracker.geometry.transforms import validate_transform
 
 
 class WorldTagSpec(BaseModel):
@@ -76,17 +72,6 @@ class SceneSpec(BaseModel):
         if len(set(names)) != len(names) or len(set(ids)) != len(ids):
             raise ValueError("joint names and tag ids must be unique")
         return v
-
-    @classmethod
-    def from_sim(cls, sim: SimSettings) -> SceneSpec:
-        return cls(
-            tag_family=sim.tag_family,
-            fps=sim.fps,
-            cameras=[c.name for c in sim.cameras],
-            world_tags=[WorldTagSpec(id=t.id, size_m=t.size_m, T_world_tag=t.T_world_tag) for t in sim.world_tags],
-            joints=[JointSpec(name=j.name, tag_id=j.tag_id, size_m=j.size_m) for j in sim.joints],
-            board=BoardSpec(**sim.board.model_dump()) if sim.board else None,
-        )
 
 
 def read_scene(path: str | Path) -> SceneSpec:

@@ -29,10 +29,10 @@ import rerun.blueprint as rrb
 
 from tracker.datatypes import FrameSet
 from tracker.errors import ConfigError
-from tracker.geometry import tag_corners_local, transform_points
-from tracker.poses import PosesFrame
-from tracker.rig import CameraRig
-from tracker.scene import SceneSpec
+from tracker.geometry.transforms import tag_corners_local, transform_points
+from tracker.io.poses import PosesFrame
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
 
 log = logging.getLogger("armtrack.rerun")
 
@@ -269,7 +269,7 @@ class LiveRerun:
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
                  sim_settings=None, **kwargs):
-        from tracker.live import MP_CONTEXT
+        from tracker.live.worker import MP_CONTEXT
 
         check_target(mode, target)
         self._conn, child = MP_CONTEXT.Pipe()  # two-way: the hand-shake back, frame sets forth
@@ -295,7 +295,7 @@ class LiveRerun:
             raise ConfigError(f"--rerun {mode}{' ' + target if target else ''}: {why}")
 
     def attach(self, pipeline) -> None:
-        from tracker.live import DropOldestQueue
+        from tracker.live.worker import DropOldestQueue
 
         q = DropOldestQueue(256)
         pipeline.add_sink(lambda fs, poses, images: q.put((fs, poses, images)))

@@ -3,7 +3,7 @@
 A camera whose capture times are late by a constant (driver and transport latency) puts
 its view of a moving tag where the tag was earlier; the views then disagree across the
 epipolar lines, by the tag's image velocity times the offset. The camera's tag centres are
-interpolated to the other cameras' frame instants (tracker/timealign.py) and the signed
+interpolated to the other cameras' frame instants (tracker/align/timeline.py) and the signed
 epipolar distances regressed on those velocities (see estimate_time_offset): one linear
 fit, repeated on the corrected times, and insensitive to the calibration's own static
 disagreement (a rig calibrated here, ~0.7 mm off in its camera centres, biased a search
@@ -17,9 +17,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from tracker.camera import Camera
-from tracker.timealign import CameraTimeline, align_tag, max_gap_for
-from tracker.triangulation import two_view_residuals
+from tracker.align.timeline import CameraTimeline, align_tag, max_gap_for
+from tracker.geometry.camera import Camera
+from tracker.geometry.triangulation import two_view_residuals
 
 
 @dataclass(frozen=True)

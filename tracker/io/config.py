@@ -6,10 +6,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    model_validator,
+)
 
 from tracker.errors import ConfigError, format_validation_error, load_yaml_file
-from tracker.scene import BoardSpec, JointSpec, SceneSpec, WorldTagSpec
+from tracker.io.scene import BoardSpec, JointSpec, SceneSpec, WorldTagSpec, read_scene
 
 
 class _Strict(BaseModel):
@@ -97,6 +104,17 @@ class SimSettings(_Strict):
             raise ValueError(f"arm.link_lengths_m: need {len(self.joints) - 1} links for {len(self.joints)} joints")
         return self
 
+    def scene_spec(self) -> SceneSpec:
+        """The scene a tracker is given for this simulated rig (what `armtrack sim` writes)."""
+        return SceneSpec(
+            tag_family=self.tag_family,
+            fps=self.fps,
+            cameras=[c.name for c in self.cameras],
+            world_tags=[WorldTagSpec(id=t.id, size_m=t.size_m, T_world_tag=t.T_world_tag) for t in self.world_tags],
+            joints=[JointSpec(name=j.name, tag_id=j.tag_id, size_m=j.size_m) for j in self.joints],
+            board=BoardSpec(**self.board.model_dump()) if self.board else None,
+        )
+
 
 # ---------------------------------------------------------------------------- tracking
 class DetectorConfig(_Strict):
@@ -140,7 +158,7 @@ class ServerConfig(_Strict):
 
 
 class SyncConfig(_Strict):
-    """How the cameras' frames are brought to common instants (tracker/timealign.py)."""
+    """How the cameras' frames are brought to common instants (tracker/align/timeline.py)."""
 
     mode: Literal["interpolate", "predict"] = Field(
         default="interpolate", description="interpolate: each camera's tag corners interpolated between its frames "
@@ -198,13 +216,11 @@ class ArmtrackConfig(_Strict):
         return q if q.is_absolute() else self.base_dir / q
 
     def scene_spec(self) -> SceneSpec:
-        from tracker.scene import read_scene
-
         if self.scene is not None:
             return self.scene
         if self.scene_file is not None:
             return read_scene(self.resolve(self.scene_file))
-        return SceneSpec.from_sim(self.sim)
+        return self.sim.scene_spec()
 
 
 def load_config(path: str | Path) -> ArmtrackConfig:

@@ -12,7 +12,7 @@ from itertools import combinations
 import numpy as np
 from scipy.optimize import least_squares
 
-from tracker.geometry import rotvec_to_matrix
+from tracker.geometry.transforms import rotvec_to_matrix
 
 
 # ---------------------------------------------------------------------------- linear methods
@@ -354,7 +354,7 @@ def fit_tag_squares(
     the joints of a frame set are fitted in one pass.
 
     view_sigma_px: (B, V) pixel noise of each view beyond the detector's (time alignment,
-    tracker/timealign.py), or None: each view's residuals are weighted by
+    tracker/align/timeline.py), or None: each view's residuals are weighted by
     sigma_floor / sqrt(sigma_floor^2 + view_sigma^2), so a view brought from another
     instant counts less and the covariance says so; rms_px stays unweighted.
     """

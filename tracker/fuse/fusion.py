@@ -17,11 +17,11 @@ from itertools import combinations
 
 import numpy as np
 
-from tracker.camera import Camera
 from tracker.datatypes import JointEstimate, TagDetection
-from tracker.geometry import matrix_to_quat_xyzw, tag_corners_local
-from tracker.mono import mono_position
-from tracker.triangulation import (
+from tracker.geometry.camera import Camera
+from tracker.geometry.mono import mono_position
+from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
+from tracker.geometry.triangulation import (
     depths,
     fit_tag_squares,
     kabsch,
@@ -256,7 +256,7 @@ def _with_pair_residuals(e: JointEstimate, v: _Views) -> JointEstimate:
     """e, with the epipolar consistency of every pair of cameras that saw the tag: the RMS
     reprojection residual (px) of the centre triangulated from that pair alone. A pair of
     well-calibrated cameras agrees to noise level (tenths of a pixel) whatever the fused
-    estimate did; tracker/calib_check.py finds the camera common to the pairs that do not."""
+    estimate did; tracker/fuse/calib_check.py finds the camera common to the pairs that do not."""
     if len(v.names) < 2:
         return e
     pairs = list(combinations(range(len(v.names)), 2))

@@ -14,17 +14,33 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tracker.accuracy import error_stats_mm, position_errors, position_errors_at_times, read_gt, read_gt_series
-from tracker.config import ArmtrackConfig, DetectorConfig, FusionConfig, SyncConfig
-from tracker.errors import DataError
+from tracker.align.timeline import (
+    CameraTimeline,
+    align_sequence,
+    corrected_times,
+    tags_by_id,
+)
 from tracker.datatypes import FrameSet
-from tracker.pipeline import Tracker, fuse_frameset
-from tracker.poses import PosesFrame, PosesWriter, poses_frame
-from tracker.rig import CameraRig, read_rig
-from tracker.scene import SceneSpec, read_scene
-from tracker.sources import VIDEO_SUFFIXES, FolderSource, VideoSource, open_file_source
-from tracker.timealign import CameraTimeline, align_sequence, corrected_times, tags_by_id
-from tracker.timestamps import read_timestamps, timestamps_path
+from tracker.errors import DataError
+from tracker.fuse.pipeline import Tracker, fuse_frameset
+from tracker.io.config import ArmtrackConfig, DetectorConfig, FusionConfig, SyncConfig
+from tracker.io.poses import PosesFrame, PosesWriter, poses_frame
+from tracker.io.rig import CameraRig, read_rig
+from tracker.io.scene import SceneSpec, read_scene
+from tracker.io.timestamps import read_timestamps, timestamps_path
+from tracker.live.sources import (
+    VIDEO_SUFFIXES,
+    FolderSource,
+    VideoSource,
+    open_file_source,
+)
+from tracker.offline.accuracy import (
+    error_stats_mm,
+    position_errors,
+    position_errors_at_times,
+    read_gt,
+    read_gt_series,
+)
 
 log = logging.getLogger("armtrack.track")
 
@@ -39,7 +55,7 @@ class TrackSummary:
     fuse_ms_per_set: float = 0.0
     outputs: dict[str, Path] = field(default_factory=dict)
     errors: dict[str, dict[str, float]] = field(default_factory=dict)  # method -> stats (mm)
-    calibration_warnings: list[str] = field(default_factory=list)  # tracker/calib_check.py, last 10 s
+    calibration_warnings: list[str] = field(default_factory=list)  # tracker/fuse/calib_check.py, last 10 s
 
     @property
     def fps(self) -> float:
@@ -130,7 +146,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
     timestamps: camera -> {frame: capture time s} (timestamps.csv); cameras without are at
     frame / fps. With timestamps, clock offsets in the rig or a fixed output rate, every
     frame is detected first and the frame sets are then built by time alignment
-    (tracker/timealign.py) at the reference camera's frames (or sync.output_rate_hz);
+    (tracker/align/timeline.py) at the reference camera's frames (or sync.output_rate_hz);
     otherwise frame k of every camera is one frame set, fused as it is read."""
     missing = [c for c in sources if c not in rig.cameras]
     if missing:
@@ -306,7 +322,7 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
     timestamps = dataset_timestamps(dataset, sources)
     logger = None
     if rerun_save is not None:
-        from tracker.rerun_log import RerunLogger
+        from tracker.io.rerun_log import RerunLogger
 
         logger = RerunLogger(rig.subset(cams), scene, "save", str(rerun_save))
     try:
@@ -341,7 +357,7 @@ def track_config(cfg: ArmtrackConfig, out: str | Path, methods: list[str], progr
 def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fusion: FusionConfig = FusionConfig(),
                      rig_path: str | Path | None = None, progress: bool = True) -> tuple[TrackSummary, SceneSpec]:
     """Fuse a recording's detections again (e.g. with another method or rig)."""
-    from tracker.recorder import read_detections
+    from tracker.io.recorder import read_detections
 
     folder = Path(folder)
     scene = read_scene(folder / "scene.json")

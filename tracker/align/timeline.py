@@ -12,7 +12,7 @@ extrapolation is not allowed) leaves the instant: never a silent extrapolation o
 Honest uncertainty: each aligned view carries `alignment_sigma_px`, the pixel noise the
 alignment added: the tag's image speed times the camera's timestamp noise, the change
 between the interpolant and the next lower order (its truncation error), and the detector
-noise amplified by extrapolation weights. Fusion weights views by it (tracker/fusion.py).
+noise amplified by extrapolation weights. Fusion weights views by it (tracker/fuse/fusion.py).
 
 Times here are on the common clock: a camera's reported capture time minus its
 `time_offset_s` (rig file), see `corrected_times`.

@@ -1,5 +1,5 @@
 """Live time alignment: the cameras' frames, as they arrive, -> one FrameSet per output
-instant, every camera's tags brought to that instant (tracker/timealign.py).
+instant, every camera's tags brought to that instant (tracker/align/timeline.py).
 
 The instants are the reference camera's frames (the first live camera in rig order unless
 one is named), or a fixed rate. An instant is fused when every live camera can be brought
@@ -17,11 +17,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from tracker.align.timeline import (
+    EXACT_S,
+    MODES,
+    CameraTimeline,
+    align_frame_set,
+    tags_by_id,
+    timestamp_jitter_s,
+)
 from tracker.datatypes import FrameSet
-from tracker.timealign import EXACT_S, MODES, CameraTimeline, align_frame_set, tags_by_id, timestamp_jitter_s
 
 if TYPE_CHECKING:
-    from tracker.live import CameraFrame
+    from tracker.live.worker import CameraFrame
 
 HISTORY = 16  # frames kept per camera: enough for timeout_s at up to ~100 fps
 JITTER_WINDOW = 120  # capture times per camera behind the running timestamp-noise estimate

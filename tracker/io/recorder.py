@@ -14,10 +14,10 @@ import numpy as np
 
 from tracker.datatypes import FrameSet, TagDetection
 from tracker.errors import DataError
-from tracker.poses import PosesFrame, PosesWriter
-from tracker.rig import CameraRig, write_rig
-from tracker.scene import SceneSpec, write_scene
-from tracker.timestamps import TimestampsAppender
+from tracker.io.poses import PosesFrame, PosesWriter
+from tracker.io.rig import CameraRig, write_rig
+from tracker.io.scene import SceneSpec, write_scene
+from tracker.io.timestamps import TimestampsAppender
 
 log = logging.getLogger("armtrack.recorder")
 

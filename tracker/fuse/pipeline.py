@@ -10,15 +10,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracker.calib_check import CalibrationCheck
-from tracker.config import DetectorConfig, FusionConfig
 from tracker.datatypes import FrameSet, JointEstimate, TagDetection
-from tracker.detection import DetectorSettings, TagDetector
-from tracker.fusion import FusionSettings, fuse_joints
-from tracker.poses import PosesFrame, poses_frame
-from tracker.roi import RoiDetector
-from tracker.rig import CameraRig
-from tracker.scene import SceneSpec
+from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.roi import RoiDetector
+from tracker.fuse.calib_check import CalibrationCheck
+from tracker.fuse.fusion import FusionSettings, fuse_joints
+from tracker.io.config import DetectorConfig, FusionConfig
+from tracker.io.poses import PosesFrame, poses_frame
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
 
 log = logging.getLogger("armtrack.pipeline")
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker.errors import DataError
-from tracker.poses import PosesFrame
+from tracker.io.poses import PosesFrame
 
 GT_HEADER = ["frame", "timestamp_s", "tag_id", "joint", "x_m", "y_m", "z_m"]
 

@@ -1,226 +1,43 @@
-"""The live pipeline: one worker per camera (source + detector), the time aligner that
-brings every camera's frames to common instants (tracker/aligner.py), and the tracking loop
-that fuses each set and hands it to the sinks.
+"""The live pipeline: one worker per camera (tracker/live/worker.py, or a camera process:
+tracker/live/process.py), the time aligner that brings every camera's frames to common
+instants (tracker/align/aligner.py), and the tracking loop that fuses each set and hands it
+to the sinks.
 
-A worker is a thread here (CameraWorker) or a process of its own (CameraProcess in
-tracker/camera_process.py, what the service uses): OpenCV and the AprilTag C library
-release the interpreter lock, but the Python around them does not, and on a small machine
-the workers' Python competing with fusion and the server showed in the latency tail
-(benchmarks/throughput.py measures both). Every hand-off is bounded: the workers' output
-queue drops its oldest frame when the loop is behind, and the sinks that may be slow
-(server, Rerun) get the newest frame set only (LatestValue).
+Every hand-off is bounded: the workers' output queue drops its oldest frame when the loop is
+behind, and the sinks that may be slow (server, Rerun) get the newest frame set only
+(LatestValue).
 """
 
 from __future__ import annotations
 
 import gc
 import logging
-import multiprocessing as mp
 import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from tracker.aligner import AlignedSet, TimeAligner
-from tracker.config import SyncConfig
-from tracker.datatypes import FrameSet, TagDetection
-from tracker.detection import DetectorSettings, TagDetector
-from tracker.pipeline import Tracker
-from tracker.poses import PosesFrame
-from tracker.roi import RoiDetector
-
-if TYPE_CHECKING:
-    from tracker.camera_process import CameraProcess
+from tracker.align.aligner import AlignedSet, TimeAligner
+from tracker.datatypes import FrameSet
+from tracker.detect.detector import DetectorSettings
+from tracker.fuse.pipeline import Tracker
+from tracker.io.config import SyncConfig
+from tracker.io.poses import PosesFrame
+from tracker.live.process import CameraProcess
+from tracker.live.worker import (
+    CameraStatus,
+    CameraWorker,
+    DropOldestQueue,
+    LatestValue,
+    LiveSource,
+    make_live_detector,
+)
 
 log = logging.getLogger("armtrack.live")
-
-# camera processes (and the simulator's shared trigger) are spawned, never forked: the
-# service has threads (uvicorn, sinks) by the time they start
-MP_CONTEXT = mp.get_context("spawn")
-
-
-class LiveSource(Protocol):
-    """A camera: open(), read() -> (image, capture time in monotonic seconds), close().
-    read() raises on failure (unplugged, stream ended, decode error)."""
-
-    name: str
-
-    def open(self) -> None: ...
-
-    def read(self) -> tuple[np.ndarray, float]: ...
-
-    def close(self) -> None: ...
-
-
-# ---------------------------------------------------------------------------- hand-offs
-class LatestValue:
-    """A one-slot, latest-wins hand-off between threads: put never blocks, get returns the
-    newest value put since the last get (or waits for one)."""
-
-    def __init__(self):
-        self._cond = threading.Condition()
-        self._value = None
-        self._version = 0
-
-    def put(self, value) -> None:
-        with self._cond:
-            self._value = value
-            self._version += 1
-            self._cond.notify_all()
-
-    def get(self, after_version: int = 0, timeout: float | None = None):
-        """(value, version) of the newest value with version > after_version, or (None, v)."""
-        with self._cond:
-            self._cond.wait_for(lambda: self._version > after_version, timeout)
-            return self._value, self._version
-
-
-class DropOldestQueue:
-    """Bounded queue whose put never blocks: when full, the oldest item is dropped."""
-
-    def __init__(self, maxsize: int):
-        self._q: queue.Queue = queue.Queue(maxsize)
-        self.dropped = 0
-
-    def put(self, item) -> None:
-        while True:
-            try:
-                self._q.put_nowait(item)
-                return
-            except queue.Full:
-                try:
-                    self._q.get_nowait()
-                    self.dropped += 1
-                except queue.Empty:
-                    pass
-
-    def get(self, timeout: float):
-        return self._q.get(timeout=timeout)
-
-
-# ---------------------------------------------------------------------------- camera workers
-def make_live_detector(settings: DetectorSettings, wanted: set[int], phase: int) -> TagDetector | RoiDetector:
-    """The detector of one live camera: ROI tracking of the wanted tags, when there are any
-    (phase spreads the cameras' background searches over time)."""
-    return RoiDetector(settings, wanted, phase=phase) if wanted else TagDetector(settings)
-
-
-@dataclass
-class CameraStatus:
-    name: str
-    state: str = "starting"  # starting | running | stalled | retrying | failed | stopped
-    frames: int = 0
-    detections: int = 0
-    failures: int = 0
-    last_frame_time: float | None = None  # monotonic seconds
-    last_error: str | None = None
-    fps: float = 0.0
-    detect_ms: float = 0.0
-
-
-@dataclass(frozen=True)
-class CameraFrame:
-    camera: str
-    capture_time: float
-    seq: int
-    detections: list[TagDetection]
-    image: np.ndarray | None = None  # kept only when a sink wants images
-    source_index: int | None = None  # the source's own frame number, where it has one
-    ready_time: float | None = None  # monotonic seconds when the detections were done
-
-
-class CameraWorker(threading.Thread):
-    """Owns one source and one detector. A failing source is retried with exponential
-    back-off (0.2 s doubling to 5 s) while the other cameras keep measuring."""
-
-    def __init__(self, source: LiveSource, detector: TagDetector | RoiDetector, out: DropOldestQueue,
-                 expected_size: tuple[int, int] | None = None, keep_images: bool = False,
-                 backoff_s: tuple[float, float] = (0.2, 5.0),
-                 on_status: Callable[[CameraStatus], None] | None = None):
-        super().__init__(name=f"camera-{source.name}", daemon=True)
-        self.source = source
-        self.detector = detector
-        self.out = out
-        self.expected_size = expected_size
-        self.keep_images = keep_images
-        self.status = CameraStatus(source.name)
-        self._stop_evt = threading.Event()
-        self._backoff = backoff_s
-        self._times: deque[float] = deque(maxlen=30)
-        self._last_capture = -np.inf
-        self._on_status = on_status  # told of state changes that come without a frame
-
-    def stop(self) -> None:
-        self._stop_evt.set()
-
-    def _status_changed(self) -> None:
-        if self._on_status is not None:
-            self._on_status(self.status)
-
-    def _fail(self, exc: Exception, delay: float) -> float:
-        self.status.failures += 1
-        self.status.last_error = f"{type(exc).__name__}: {exc}"
-        self.status.state = "retrying"
-        log.warning("camera %s: %s; retrying in %.1f s", self.source.name, self.status.last_error, delay)
-        self._status_changed()
-        try:
-            self.source.close()
-        except Exception:  # noqa: BLE001 - closing a broken source may fail too
-            pass
-        self._stop_evt.wait(delay)
-        return min(delay * 2, self._backoff[1])
-
-    def run(self) -> None:
-        delay = self._backoff[0]
-        opened = False
-        seq = 0
-        while not self._stop_evt.is_set():
-            try:
-                if not opened:
-                    self.source.open()
-                    opened = True
-                img, t_cap = self.source.read()
-                if img is None or img.size == 0:
-                    raise ValueError("empty frame")
-                if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
-                    raise ValueError(f"frame is {img.shape[1]}x{img.shape[0]} px, the rig expects "
-                                     f"{self.expected_size[0]}x{self.expected_size[1]} px")
-                if t_cap <= self._last_capture:
-                    # out-of-order or repeated timestamps would corrupt the assembly: drop the frame
-                    self.status.last_error = f"timestamp {t_cap:.6f} s not after {self._last_capture:.6f} s; frame dropped"
-                    self._status_changed()
-                    continue
-                self._last_capture = t_cap
-                t0 = time.perf_counter()
-                dets = self.detector.detect(img, self.source.name, seq)
-                dt = time.perf_counter() - t0
-                st = self.status
-                st.frames += 1
-                st.detections += len(dets)
-                st.state = "running"
-                st.last_frame_time = t_cap
-                st.detect_ms = 0.9 * st.detect_ms + 0.1 * dt * 1e3 if st.frames > 1 else dt * 1e3
-                self._times.append(time.monotonic())
-                if len(self._times) >= 2:
-                    st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
-                self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
-                                         getattr(self.source, "last_index", None), time.monotonic()))
-                seq += 1
-                delay = self._backoff[0]
-            except Exception as exc:  # noqa: BLE001 - any camera fault: report, back off, retry
-                opened = False
-                delay = self._fail(exc, delay)
-        try:
-            self.source.close()
-        finally:
-            self.detector.close()
-            self.status.state = "stopped"
-            self._status_changed()
 
 
 # ---------------------------------------------------------------------------- the tracking loop
@@ -300,8 +117,6 @@ class LivePipeline:
         for i, s in enumerate(sources):
             size = tracker.rig[s.name].image_size
             if camera_workers == "process":
-                from tracker.camera_process import CameraProcess
-
                 self.workers[s.name] = CameraProcess(s, detector, wanted, i * 3, self.queue, size, keep_images)
             else:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,

@@ -22,9 +22,16 @@ import signal
 import threading
 import time
 
-from tracker.detection import DetectorSettings
-from tracker.live import (MP_CONTEXT, CameraFrame, CameraStatus, CameraWorker, DropOldestQueue, LiveSource,
-                          make_live_detector)
+from tracker.detect.detector import DetectorSettings
+from tracker.live.worker import (
+    MP_CONTEXT,
+    CameraFrame,
+    CameraStatus,
+    CameraWorker,
+    DropOldestQueue,
+    LiveSource,
+    make_live_detector,
+)
 
 log = logging.getLogger("armtrack.camera_process")
 

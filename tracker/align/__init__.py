@@ -1,0 +1,1 @@
+"""Time alignment: camera timelines, bringing free-running cameras to common instants, clock offsets."""

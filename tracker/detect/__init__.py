@@ -1,0 +1,1 @@
+"""AprilTag detection (full frame and ROI tracking) and the tag bitmaps."""

@@ -1,0 +1,1 @@
+"""Fusion of one frame set: view gating, triangulation methods, the calibration check, the Tracker."""

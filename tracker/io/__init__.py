@@ -1,0 +1,1 @@
+"""Files and sinks at the edges: config, scene, rig, poses schema, timestamps, recorder, Rerun."""

@@ -1,0 +1,1 @@
+"""Offline runs: tracking a data set, accuracy against ground truth, the report."""
