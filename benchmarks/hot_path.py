@@ -1,7 +1,8 @@
 """The tracking loop's own cost per frame set: assembly (time alignment), fusion and the
 server's share (what the tracking thread does to hand a set to the server), measured on
 real detections of simulated free-running cameras, one set at a time as the live loop
-runs them, without cameras, sockets or other threads competing.
+runs them, without cameras or sockets. Costs are the tracking thread's CPU time
+(time.thread_time), so that other load on the machine does not count in them.
 
     python benchmarks/hot_path.py [--sets 600] [--profile] [--json OUT]
     python benchmarks/hot_path.py --compare REV      # REV's own hot_path.py, same data, interleaved
@@ -134,9 +135,9 @@ def measure(path: Path, n_sets: int, profile: bool) -> dict:
     timings: dict[str, float] = {}
 
     def timed_fuse(g):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         fuse(g)
-        timings["fuse"] = timings.get("fuse", 0.0) + time.perf_counter() - t0
+        timings["fuse"] = timings.get("fuse", 0.0) + time.thread_time() - t0
 
     prof = cProfile.Profile() if profile else None
     seq = {n: 0 for n in names}
@@ -150,12 +151,12 @@ def measure(path: Path, n_sets: int, profile: bool) -> dict:
             timings.clear()
             if prof:
                 prof.enable()
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             pipeline.aligner.add(f, t + DETECT_LATENCY_S, live)
             n_before = pipeline.stats.frame_sets
             for g in pipeline.aligner.ready(live, t + DETECT_LATENCY_S):
                 timed_fuse(g)
-            dt = time.perf_counter() - t0
+            dt = time.thread_time() - t0
             if prof:
                 prof.disable()
             if pipeline.stats.frame_sets > n_before:
@@ -228,7 +229,7 @@ def main() -> None:
             f"Machine: {machine_info()}", "",
             "Real detections of simulated free-running cameras (phases spread over a period, 0.5 ms timestamp noise) "
             f"fed one camera frame at a time to the live loop's own code (TimeAligner, Tracker.fuse, the server's sink), "
-            f"{a.sets} frame sets per row, no other thread competing. Medians of the runs.", "",
+            f"{a.sets} frame sets per row; the tracking thread's CPU time per set. Medians of the runs.", "",
             md_table(head, rows), ""]
     if "profile" in results["3x3"]:
         body += ["cProfile of the 3x3 loop (top functions by own time):", "", "```",
