@@ -81,29 +81,52 @@ def detections_file(n_cams: int, n_joints: int, frames: int) -> Path:
 
 
 # ---------------------------------------------------------------------------- the loop
-def server_sink(pipeline):
-    """What the server asks of the tracking thread per frame set (server/app.py's sink):
-    encode, keep the history, observe metrics, offer to the WebSocket hub (one client)."""
-    import asyncio
-    import threading
+def _drain(conn) -> None:
+    """The far end of a hand-off pipe: reads and discards (in a process of its own)."""
+    try:
+        while True:
+            conn.recv_bytes()
+    except (EOFError, OSError):
+        pass
 
-    from server.metrics import Metrics
-    from server.state import PoseHistory, StreamHub, _Client
-    from tracker.io.poses import to_json_line
 
-    history, hub, metrics = PoseHistory(10.0), StreamHub(), Metrics(pipeline)
-    loop = asyncio.new_event_loop()
-    threading.Thread(target=loop.run_forever, daemon=True).start()
-    hub.bind(loop)
-    hub.clients.add(_Client(None, None, 0.0))
+def server_sink(pipeline, rerun: bool = False):
+    """What the server asks of the tracking thread per frame set: the server runs in a
+    process of its own (server/process.py), so this is encoding the poses and writing them
+    down its pipe (to a real reading process here); with rerun, also packing the frame set
+    for the Rerun process and writing it down a second pipe (tracker/io/rerun_log.py)."""
+    from server.process import ServerProcess
+    from tracker.io.config import ServerConfig
+    from tracker.io.rerun_log import pack_frame_set
+    from tracker.live.handoff import PipeWriter
+    from tracker.live.worker import MP_CONTEXT
+
+    srv = ServerProcess(ServerConfig(), pipeline)  # its process is not started: a drain reads its pipe
+    MP_CONTEXT.Process(target=_drain, args=(srv._data_r,), daemon=True).start()
+    sinks = [srv.send_poses]
+    if rerun:
+        r, w = MP_CONTEXT.Pipe(duplex=False)
+        MP_CONTEXT.Process(target=_drain, args=(r,), daemon=True).start()
+        writer = PipeWriter(w)
+        sinks.append(lambda fs, poses, images: writer.send(pack_frame_set(fs, poses, None)))
 
     def sink(fs, poses, images):
-        text = to_json_line(poses)
-        history.add(poses, text)
-        metrics.observe(fs, poses)
-        hub.publish(poses, text)
+        for s in sinks:
+            s(fs, poses, images)
 
     return sink
+
+
+def snapshot_cost_us(pipeline, n: int = 200) -> float:
+    """The server's status snapshot (5 Hz, a thread of the tracking process): CPU per call."""
+    import orjson
+
+    from server.process import pipeline_snapshot
+
+    t0 = time.thread_time()
+    for _ in range(n):
+        orjson.dumps(pipeline_snapshot(pipeline))
+    return (time.thread_time() - t0) / n * 1e6
 
 
 class _Idle:
@@ -113,7 +136,7 @@ class _Idle:
         self.name = name
 
 
-def measure(path: Path, n_sets: int, profile: bool) -> dict:
+def measure(path: Path, n_sets: int, profile: bool, rerun: bool = False) -> dict:
     from tracker.datatypes import TagDetection
     from tracker.fuse.pipeline import Tracker
     from tracker.io.config import SimSettings, SyncConfig
@@ -127,7 +150,7 @@ def measure(path: Path, n_sets: int, profile: bool) -> dict:
     names = world.rig.names
     pipeline = LivePipeline(tracker, [_Idle(n) for n in names], tracker.detector_settings, SyncConfig(),
                             camera_workers="thread")
-    pipeline.add_sink(server_sink(pipeline))
+    pipeline.add_sink(server_sink(pipeline, rerun))
     live = set(names)
     span = rows[-1][1] - rows[0][1] + 1.0 / world.sim.fps
     per_set: list[tuple[float, float, float]] = []  # (assembly, fusion + sinks, total) seconds
@@ -165,9 +188,10 @@ def measure(path: Path, n_sets: int, profile: bool) -> dict:
                 a, b, c = per_set[-1]
                 per_set[-1] = (a + dt, b, c + dt)
         lap += 1
+    snapshot_us = snapshot_cost_us(pipeline)
     tracker.close()
     a = np.array(per_set[20:]) * 1e6  # the first sets warm caches up
-    out = {"sets": len(a), "cameras": len(names), "joints": len(world.sim.joints),
+    out = {"snapshot_us": snapshot_us, "sets": len(a), "cameras": len(names), "joints": len(world.sim.joints),
            "assembly_us": float(np.median(a[:, 0])), "fusion_serving_us": float(np.median(a[:, 1])),
            "total_us": float(np.median(a[:, 2])), "total_p99_us": float(np.percentile(a[:, 2], 99))}
     if prof:
@@ -203,16 +227,23 @@ def main() -> None:
     a = ap.parse_args()
     files = {k: detections_file(c, j, a.frames) for k, (c, j) in CONFIGS.items()}
     results = {}
-    for k, p in files.items():
-        results[k] = measure(p, a.sets, profile=a.profile and k == "3x3")
-        print(k, {x: round(v, 1) if isinstance(v, float) else v for x, v in results[k].items() if x != "profile"},
-              flush=True)
+    runs = [(k, p, False) for k, p in files.items()] + [("3x3 + Rerun hand-off", files["3x3"], True)]
+
+    def measure_all(profile: bool) -> dict:
+        out = {}
+        for k, p, rerun in runs:
+            out[k] = measure(p, a.sets, profile=profile and k == "3x3", rerun=rerun)
+            print(k, {x: round(v, 1) if isinstance(v, float) else v for x, v in out[k].items() if x != "profile"},
+                  flush=True)
+        return out
+
+    results = measure_all(a.profile)
     if a.json:
         Path(a.json).write_text(json.dumps(results))
         return
     before = run_revision(a.compare, ["--sets", str(a.sets), "--frames", str(a.frames)]) if a.compare else None
     if a.compare:  # interleaved: this revision again after the other one
-        again = {k: measure(p, a.sets, profile=False) for k, p in files.items()}
+        again = measure_all(False)
         for k in results:
             for x in ("assembly_us", "fusion_serving_us", "total_us", "total_p99_us"):
                 results[k][x] = float(np.median([results[k][x], again[k][x]]))
@@ -220,8 +251,8 @@ def main() -> None:
     for k, r in results.items():
         row = [k, r["assembly_us"] / 1e3, r["fusion_serving_us"] / 1e3, r["total_us"] / 1e3, r["total_p99_us"] / 1e3]
         if before:
-            b = before[k]
-            row += [b["total_us"] / 1e3, b["total_us"] / r["total_us"]]
+            b = before.get(k)
+            row += [b["total_us"] / 1e3, b["total_us"] / r["total_us"]] if b else ["-", "-"]
         rows.append(row)
     head = ["cameras x joints", "assembly ms/set", "fusion + serving ms/set", "total ms/set (median)",
             "total p99 ms"] + ([f"total before ({a.compare}) ms", "speed-up"] if before else [])
@@ -230,7 +261,9 @@ def main() -> None:
             "Real detections of simulated free-running cameras (phases spread over a period, 0.5 ms timestamp noise) "
             f"fed one camera frame at a time to the live loop's own code (TimeAligner, Tracker.fuse, the server's sink), "
             f"{a.sets} frame sets per row; the tracking thread's CPU time per set. Medians of the runs.", "",
-            md_table(head, rows), ""]
+            md_table(head, rows), "",
+            f"The server's status snapshot (a thread of the tracking process, 5 times a second): "
+            f"{results['3x3']['snapshot_us']:.0f} us per snapshot.", ""]
     if "profile" in results["3x3"]:
         body += ["cProfile of the 3x3 loop (top functions by own time):", "", "```",
                  results["3x3"]["profile"].strip(), "```", ""]

@@ -14,6 +14,7 @@ machine). Camera workers in processes (the default) and in threads are compared.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import sys
@@ -60,7 +61,10 @@ def ws_client(port: int, stop, out) -> None:
 
 
 def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, rerun: bool = False,
-        warmup_s: float = 3.0, camera_workers: str = "process", sync_mode: str = "interpolate") -> dict:
+        warmup_s: float = 3.0, camera_workers: str = "process", sync_mode: str = "interpolate",
+        server: str = "process") -> dict:
+    """server: "process" (the REST/WebSocket server in a process of its own, what `serve`
+    runs) or "thread" (uvicorn in the tracking process)."""
     cfg = ArmtrackConfig(sim=sim, live={"camera_workers": camera_workers}, sync={"mode": sync_mode})
     pipeline, world = build_pipeline(cfg, fps=fps, lockstep=lockstep, sim_images=frames, progress=False)
     logger = None
@@ -72,11 +76,19 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
         logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),
                            camera_every=4)  # as `serve --rerun` does
         logger.attach(pipeline)
-    app = create_app(ServerConfig(), pipeline)
     port = free_port()
     stop = mp.Event()
     out = mp.Queue()
-    with ServerThread(app, port):
+    if server == "process":
+        from server.process import ServerProcess
+
+        srv = ServerProcess(ServerConfig(port=port), pipeline)
+        srv.start()
+        pipeline.start()
+        ctx = contextlib.nullcontext()
+    else:
+        ctx = ServerThread(create_app(ServerConfig(), pipeline), port)
+    with ctx:
         proc = mp.Process(target=ws_client, args=(port, stop, out), daemon=True)
         proc.start()
         time.sleep(warmup_s)
@@ -91,6 +103,9 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
         stop.set()
         samples = out.get(timeout=10)
         proc.join(5)
+    if server == "process":
+        srv.stop()
+        pipeline.stop()
     if logger is not None:
         logger.close()
         tmp.cleanup()

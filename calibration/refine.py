@@ -22,7 +22,7 @@ from tracker.geometry.transforms import (
     rotvec_to_matrix,
     tag_corners_local,
 )
-from tracker.geometry.triangulation import fit_tag_square
+from tracker.geometry.square_fit import fit_tag_square
 from tracker.io.rig import CameraRig
 
 

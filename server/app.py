@@ -135,14 +135,17 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
     async def lifespan(app: FastAPI):
         hub.bind(asyncio.get_running_loop())
         pipeline.add_sink(on_frame_set)
+        remote = getattr(pipeline, "remote", False)  # tracking in another process (server/process.py)
         if not pipeline.running:
             pipeline.start()
-        log.info("tracking started: %d cameras", len(pipeline.workers))
+        if not remote:
+            log.info("tracking started: %d cameras", len(pipeline.workers))
         try:
             yield
         finally:
             await asyncio.get_running_loop().run_in_executor(None, pipeline.stop)
-            log.info("tracking stopped")
+            if not remote:
+                log.info("tracking stopped")
 
     app = FastAPI(title="ArmTrack", version="1", lifespan=lifespan,
                   description="Joint positions of a robot arm from multi-camera AprilTag tracking. "

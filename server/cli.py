@@ -107,9 +107,6 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
                 banner=None, rerun_images: bool = False) -> int:
     """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration."""
-    import uvicorn
-
-    from server.app import create_app
     from tracker.live.service import build_pipeline
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
@@ -132,18 +129,12 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                               sim_settings=world.sim if world is not None else None, camera_every=4,
                               images=rerun_images)
         rr_logger.attach(pipeline)
-    app = create_app(settings, pipeline)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
-                            timeout_graceful_shutdown=3)
-    server = _Server(config)
     stop = threading.Event()
-    if banner:
-        banner(settings)
-    _status_thread(pipeline, stop)
-    if duration_s is not None:
-        threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
     try:
-        server.run()
+        if settings.process:
+            _serve_from_process(settings, pipeline, stop, banner, duration_s)
+        else:
+            _serve_in_process(settings, pipeline, stop, banner, duration_s)
     finally:
         stop.set()
         if rr_logger is not None:
@@ -153,6 +144,60 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
             print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} --out poses.jsonl)")
     print("\nstopped cleanly")
     return 0
+
+
+def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None) -> None:
+    """uvicorn in this process: the app's lifespan starts and stops the pipeline."""
+    import uvicorn
+
+    from server.app import create_app
+
+    app = create_app(settings, pipeline)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
+                            timeout_graceful_shutdown=3)
+    server = _Server(config)
+    if banner:
+        banner(settings)
+    _status_thread(pipeline, stop)
+    if duration_s is not None:
+        threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
+    server.run()
+
+
+def _serve_from_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None) -> None:
+    """The server in a process of its own (server/process.py); this process tracks until
+    SIGINT/SIGTERM, the duration, or the server's end."""
+    import signal
+
+    from server.process import ServerProcess
+
+    srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel())
+    try:
+        srv.start()
+    except RuntimeError as exc:
+        raise ConfigError(str(exc)) from None
+    done = threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: done.set())
+    try:
+        pipeline.start()
+        log.info("tracking started: %d cameras", len(pipeline.workers))
+        if banner:
+            banner(settings)
+        _status_thread(pipeline, stop)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        while not done.is_set() and srv.alive and (t_end is None or time.monotonic() < t_end):
+            done.wait(0.2)
+        if not srv.alive and not done.is_set() and (t_end is None or time.monotonic() < t_end):
+            log.error("the server process ended (exit code %s); stopping", srv.proc.exitcode)
+    finally:
+        srv.stop()
+        pipeline.stop()
+        log.info("tracking stopped")
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _settings_from(a, cfg):

@@ -41,6 +41,34 @@ class ServerThread:
         self.thread.join(15)
 
 
+class ServerProcess:
+    """The server as `serve` runs it: in a process of its own (server/process.py), fed by a
+    pipeline of this process; started and stopped with it."""
+
+    def __init__(self, settings, pipeline):
+        from server.process import ServerProcess as _ServerProcess
+
+        self.port = settings.port
+        self.pipeline = pipeline
+        self.headers = {"Authorization": f"Bearer {settings.token}"} if settings.token else {}
+        self.proc = _ServerProcess(settings, pipeline)
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self):
+        self.proc.start()
+        self.pipeline.start()
+        wait_until(lambda: httpx.get(self.base + "/v1/health", timeout=1, headers=self.headers).json()["status"]
+                   in ("ok", "degraded"), 60)
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.stop()
+        self.pipeline.stop()
+
+
 def wait_until(pred, timeout_s: float, interval_s: float = 0.1):
     t0 = time.monotonic()
     last = None

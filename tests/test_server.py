@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from live_helpers import ServerThread, free_port, wait_until
+from live_helpers import ServerProcess, ServerThread, free_port, wait_until
 from websockets.sync.client import connect
 
 from server.app import create_app
@@ -29,15 +29,25 @@ def sim_frames():
 
 
 @pytest.fixture()
-def live(sim_frames):
+def live(sim_frames, request):
+    """The service on loopback: uvicorn in a thread of this process, or (param "process")
+    in a process of its own as `serve` runs it."""
     cfg = ArmtrackConfig(sim=SIM)
     pipeline, world = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
-    app = create_app(ServerConfig(history_s=30.0), pipeline)
-    with ServerThread(app, free_port()) as srv:
+    settings = ServerConfig(history_s=30.0, port=free_port())
+    if getattr(request, "param", "thread") == "process":
+        server = ServerProcess(settings, pipeline)
+    else:
+        server = ServerThread(create_app(settings, pipeline), settings.port)
+    with server as srv:
         srv.pipeline, srv.world = pipeline, world
         yield srv
 
 
+both_servers = pytest.mark.parametrize("live", ["thread", "process"], indirect=True)
+
+
+@both_servers
 def test_rest_matches_truth(live):
     wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 20, 20)
     n_views = []
@@ -77,6 +87,7 @@ def test_rest_matches_truth(live):
     assert "armtrack_latency_seconds_bucket" in m
 
 
+@both_servers
 def test_websocket_consecutive_frame_sets_and_filter(live):
     with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
         frames = [json.loads(ws.recv(timeout=5)) for _ in range(20)]
@@ -106,6 +117,7 @@ def test_stalled_client_does_not_slow_another(live):
         assert httpx.get(live.base + "/v1/health").json()["status"] == "ok"
 
 
+@both_servers
 def test_camera_stopped_mid_run_degrades_to_two_views(live):
     assert live.pipeline.camera_workers == "process"  # the service's default: cameras in processes
     trigger = live.pipeline.sim.trigger

@@ -214,17 +214,16 @@ def test_covariance_grows_with_the_time_gap_honestly(tmp_path):
     assert nees.size >= 50
     assert 2.37 / 2 <= np.median(nees) <= 2.37 * 2, np.median(nees)
 
-    original = ta.align_tag
+    original = ta.align_camera
 
     def without_alignment_noise(*a, **k):
-        d = original(*a, **k)
-        return None if d is None else dataclasses.replace(d, alignment_sigma_px=0.0)
+        return [dataclasses.replace(d, alignment_sigma_px=0.0) for d in original(*a, **k)]
 
-    ta.align_tag = without_alignment_noise
+    ta.align_camera = without_alignment_noise
     try:
         track_dataset(ds, ds / "rig_true.yaml", tmp_path / "q.jsonl", ["nview"], fusion=fusion, progress=False)
     finally:
-        ta.align_tag = original
+        ta.align_camera = original
     assert np.median(moving_nees(tmp_path / "q.jsonl")) > 2.37 * 2
 
 

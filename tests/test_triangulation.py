@@ -166,7 +166,7 @@ def test_square_fit_reaches_the_scipy_minimum(loss):
     from scipy.optimize import least_squares
 
     from tracker.geometry.transforms import matrix_to_rotvec
-    from tracker.geometry.triangulation import _square_residuals, fit_tag_square
+    from tracker.geometry.square_fit import _square_residuals, fit_tag_square
 
     rng = np.random.default_rng(5)
     local = tag_corners_local(SIZE)

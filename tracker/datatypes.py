@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -32,6 +33,12 @@ class TagDetection:
         m = np.asarray(self.center_px, dtype=np.float64).reshape(2)
         object.__setattr__(self, "corners_px", c)
         object.__setattr__(self, "center_px", m)
+
+    @cached_property
+    def points_px(self) -> np.ndarray:
+        """(5, 2) distorted pixels: the centre, then the four corners (computed once; time
+        alignment reads it for every instant the detection helps bring a tag to)."""
+        return np.vstack([self.center_px[None], self.corners_px])
 
 
 @dataclass(frozen=True)

@@ -103,60 +103,94 @@ def _run(tl: CameraTimeline, tag_id: int, start: int, step: int, count: int, max
 
 
 def _points(tl: CameraTimeline, k: int, tag_id: int) -> np.ndarray:
-    d = tl.tags[k][tag_id]
-    return np.vstack([d.center_px[None], d.corners_px])  # (5, 2)
+    return tl.tags[k][tag_id].points_px  # (5, 2): centre, then corners
 
 
-def _speed_px_s(tl: CameraTimeline, nodes: list[int], tag_id: int) -> float:
-    if len(nodes) < 2:
-        return 0.0
-    a, b = nodes[0], nodes[-1]
-    dp = _points(tl, b, tag_id) - _points(tl, a, tag_id)
-    return float(np.linalg.norm(dp, axis=1).max() / (tl.times_s[b] - tl.times_s[a]))
+def _speeds_px_s(tl: CameraTimeline, first: list[int], last: list[int], tag_ids: list[int]) -> np.ndarray:
+    """(G,) each tag's fastest image point speed (px/s) between its frames first and last."""
+    dp = np.array([_points(tl, b, tid) - _points(tl, a, tid) for a, b, tid in zip(first, last, tag_ids)])
+    dt = tl.times_s[last] - tl.times_s[first]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.linalg.norm(dp, axis=2).max(axis=1) / dt
+    return np.where(np.asarray(last) != np.asarray(first), v, 0.0)
 
 
-def align_tag(tl: CameraTimeline, tag_id: int, t: float, max_gap_s: float, extrapolate: bool = False,
-              detector_sigma_px: float = 0.3, max_after: int = 2) -> TagDetection | None:
-    """The camera's detection of tag_id brought to instant t (s), or None when its frames
-    cannot say where the tag was then. max_after: frames after t to use (live interpolation
-    uses one, so as not to wait for a second)."""
+def _nodes(tl: CameraTimeline, tag_id: int, t: float, i: int, max_gap_s: float, extrapolate: bool,
+           max_after: int) -> tuple[list[int], bool] | None:
+    """The frames through which tag_id is brought to t (times[i-1] <= t < times[i]) and
+    whether the frame i-1 is at t itself; None when the frames cannot say where it was."""
     times = tl.times_s
-    i = int(np.searchsorted(times, t, side="right"))  # times[i-1] <= t < times[i]
     a = i - 1
     if a >= 0 and t - times[a] <= EXACT_S:
         if tag_id not in tl.tags[a]:
             return None
-        d = tl.tags[a][tag_id]
-        nodes = _run(tl, tag_id, a, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, a + 1, 1, 1, max_gap_s)
-        sigma = _speed_px_s(tl, nodes, tag_id) * tl.jitter_s
-        return d if sigma == 0.0 else TagDetection(d.camera, d.frame, d.tag_id, d.corners_px, d.center_px,
-                                                   d.decision_margin, d.hamming, sigma)
+        return _run(tl, tag_id, a, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, a + 1, 1, 1, max_gap_s), True
     before = _run(tl, tag_id, a, -1, 2, max_gap_s) if a >= 0 else []
     after = _run(tl, tag_id, i, 1, max_after, max_gap_s) if max_after > 0 else []
     if before and after and times[after[0]] - times[before[0]] <= max_gap_s:
-        nodes = before[::-1] + after
-    elif extrapolate and len(before) == 2 and t - times[before[0]] <= max_gap_s:
-        nodes = before[::-1]
-    else:
-        return None
-    t_nodes = times[nodes]
-    pts = np.array([_points(tl, k, tag_id) for k in nodes])  # (n, 5, 2)
-    w = lagrange_weights(t_nodes, t)
-    p = np.tensordot(w, pts, axes=1)
-    # truncation error: the change from the interpolant of one node fewer (the farthest one)
-    model_px = 0.0
-    if len(nodes) >= 3:
-        far = int(np.argmax(np.abs(t_nodes - t)))
-        keep = [k for k in range(len(nodes)) if k != far]
-        p_lower = np.tensordot(lagrange_weights(t_nodes[keep], t), pts[keep], axes=1)
-        model_px = float(np.linalg.norm(p - p_lower, axis=1).max())
-    noise_gain2 = max(float(w @ w) - 1.0, 0.0)  # > 0 only when extrapolating
-    timing_px = _speed_px_s(tl, [nodes[0], nodes[-1]], tag_id) * tl.jitter_s
-    sigma = float(np.sqrt(timing_px**2 + model_px**2 + noise_gain2 * detector_sigma_px**2))
-    nearest = nodes[int(np.argmin(np.abs(t_nodes - t)))]
-    d0 = tl.tags[nearest][tag_id]
-    margin = min(tl.tags[k][tag_id].decision_margin for k in nodes)
-    return TagDetection(tl.name, d0.frame, tag_id, p[1:], p[0], margin, d0.hamming, sigma)
+        return before[::-1] + after, False
+    if extrapolate and len(before) == 2 and t - times[before[0]] <= max_gap_s:
+        return before[::-1], False
+    return None
+
+
+def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: float, extrapolate: bool = False,
+                 detector_sigma_px: float = 0.3, max_after: int = 2) -> list[TagDetection]:
+    """The camera's detections of the tags brought to instant t (s); a tag whose frames
+    cannot say where it was then is left out. max_after: frames after t to use (live
+    interpolation uses one, so as not to wait for a second). Tags brought through the same
+    frames (the usual case) share one set of interpolation weights and one batched pass."""
+    i = int(np.searchsorted(tl.times_s, t, side="right"))  # times[i-1] <= t < times[i]
+    out: list[TagDetection] = []
+    groups: dict[tuple[int, ...], list[int]] = {}
+    exact: list[tuple[int, list[int]]] = []
+    for tid in tag_ids:
+        found = _nodes(tl, tid, t, i, max_gap_s, extrapolate, max_after)
+        if found is None:
+            continue
+        nodes, at_t = found
+        if at_t:
+            exact.append((tid, nodes))
+        else:
+            groups.setdefault(tuple(nodes), []).append(tid)
+    if exact:
+        sig = _speeds_px_s(tl, [n[0] for _, n in exact], [n[-1] for _, n in exact], [tid for tid, _ in exact])
+        for (tid, _), sigma in zip(exact, (sig * tl.jitter_s).tolist()):
+            d = tl.tags[i - 1][tid]
+            out.append(d if sigma == 0.0 else TagDetection(d.camera, d.frame, d.tag_id, d.corners_px, d.center_px,
+                                                           d.decision_margin, d.hamming, sigma))
+    for nodes_t, tids in groups.items():
+        nodes = list(nodes_t)
+        t_nodes = tl.times_s[nodes]
+        pts = np.array([[_points(tl, k, tid) for tid in tids] for k in nodes])  # (n, G, 5, 2)
+        w = lagrange_weights(t_nodes, t)
+        p = np.tensordot(w, pts, axes=1)  # (G, 5, 2)
+        # truncation error: the change from the interpolant of one node fewer (the farthest one)
+        model_px = np.zeros(len(tids))
+        if len(nodes) >= 3:
+            far = int(np.argmax(np.abs(t_nodes - t)))
+            keep = [k for k in range(len(nodes)) if k != far]
+            p_lower = np.tensordot(lagrange_weights(t_nodes[keep], t), pts[keep], axes=1)
+            model_px = np.linalg.norm(p - p_lower, axis=2).max(axis=1)
+        noise_gain2 = max(float(w @ w) - 1.0, 0.0)  # > 0 only when extrapolating
+        timing_px = _speeds_px_s(tl, [nodes[0]] * len(tids), [nodes[-1]] * len(tids), tids) * tl.jitter_s
+        sigma = np.sqrt(timing_px**2 + model_px**2 + noise_gain2 * detector_sigma_px**2).tolist()
+        nearest = nodes[int(np.argmin(np.abs(t_nodes - t)))]
+        for g, tid in enumerate(tids):
+            d0 = tl.tags[nearest][tid]
+            margin = min(tl.tags[k][tid].decision_margin for k in nodes)
+            out.append(TagDetection(tl.name, d0.frame, tid, p[g, 1:], p[g, 0], margin, d0.hamming, sigma[g]))
+    order = {tid: k for k, tid in enumerate(tag_ids)}
+    out.sort(key=lambda d: order[d.tag_id])
+    return out
+
+
+def align_tag(tl: CameraTimeline, tag_id: int, t: float, max_gap_s: float, extrapolate: bool = False,
+              detector_sigma_px: float = 0.3, max_after: int = 2) -> TagDetection | None:
+    """One tag: the camera's detection of tag_id brought to instant t (s), or None. See
+    align_camera."""
+    out = align_camera(tl, [tag_id], t, max_gap_s, extrapolate, detector_sigma_px, max_after)
+    return out[0] if out else None
 
 
 def covering_frame(tl: CameraTimeline, t: float, max_gap_s: float, extrapolate: bool = False) -> int | None:
@@ -199,8 +233,7 @@ def align_frame_set(timelines: dict[str, CameraTimeline], tag_ids: list[int], fr
             missing.append(cam)
             continue
         capture_times[cam] = float(tl.times_s[k])
-        dets = [align_tag(tl, tid, t, gap, mode == "predict", detector_sigma_px, max_after) for tid in tag_ids]
-        detections[cam] = [d for d in dets if d is not None]
+        detections[cam] = align_camera(tl, tag_ids, t, gap, mode == "predict", detector_sigma_px, max_after)
     return FrameSet(frame, t, detections, tuple(missing), capture_times)
 
 

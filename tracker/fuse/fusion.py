@@ -21,19 +21,18 @@ from tracker.datatypes import JointEstimate, TagDetection
 from tracker.geometry.camera import Camera
 from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
+from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.geometry.triangulation import (
     depths,
-    fit_tag_squares,
-    kabsch,
     max_ray_angle_deg,
-    pair_residuals,
+    max_ray_angles_deg,
     pairwise_centroid,
     point_covariance,
-    ray_directions,
     refine_point,
     reprojection_residuals,
-    select_views,
+    select_views_batch,
     triangulate_points_dlt,
+    two_view_residuals,
 )
 
 METHODS = ("nview", "pairwise_centroid")
@@ -59,36 +58,65 @@ class FusionSettings:
 
 @dataclass(frozen=True)
 class _Views:
+    """One tag in the cameras that saw it (sorted by name), distortion removed."""
+
     names: tuple[str, ...]
     Ms: np.ndarray  # (V, 3, 4)
     centers_uv: np.ndarray  # (V, 2) ideal pixels
     corners_uv: np.ndarray  # (V, 4, 2) ideal pixels
     sigma_px: np.ndarray  # (V,) pixel noise the time alignment added to each view
+    ray_mats: np.ndarray  # (V, 3, 3) ideal pixel -> world ray direction (Camera.pixel_to_ray)
 
     def take(self, idx) -> _Views:
         idx = list(idx)
         return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx],
-                      self.sigma_px[idx])
+                      self.sigma_px[idx], self.ray_mats[idx])
 
     def gates_px(self, gate_px: float) -> np.ndarray:
         """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
         return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
 
+    def rays(self) -> np.ndarray:
+        """(V, 3) unit viewing rays of the tag centre."""
+        return _unit_rays(self.ray_mats, self.centers_uv)
+
+
+def _unit_rays(ray_mats: np.ndarray, centers_uv: np.ndarray) -> np.ndarray:
+    """ray_mats (..., 3, 3), centers_uv (..., 2) ideal pixels -> (..., 3) unit rays."""
+    h = np.concatenate([centers_uv, np.ones(centers_uv.shape[:-1] + (1,))], axis=-1)
+    d = np.einsum("...ij,...j->...i", ray_mats, h)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def undistorted_joint_views(dets_per_joint: list[dict[str, TagDetection]], cameras: dict[str, Camera]) -> list[_Views]:
+    """Every joint's tag in every camera that saw it, distortion removed: one undistortion
+    call per camera for all the tags it saw (centre and corners: 5 points a tag)."""
+    by_cam: dict[str, list[tuple[int, TagDetection]]] = {}
+    for j, dets in enumerate(dets_per_joint):
+        for n, d in dets.items():
+            by_cam.setdefault(n, []).append((j, d))
+    ideal: dict[tuple[int, str], np.ndarray] = {}
+    for n, items in by_cam.items():
+        raw = np.empty((len(items), 5, 2))
+        for k, (_, d) in enumerate(items):
+            raw[k, 0] = d.center_px
+            raw[k, 1:] = d.corners_px
+        pts = cameras[n].undistort_pixels(raw.reshape(-1, 2)).reshape(-1, 5, 2)
+        for k, (j, _) in enumerate(items):
+            ideal[(j, n)] = pts[k]
+    out = []
+    for j, dets in enumerate(dets_per_joint):
+        names = tuple(sorted(dets))
+        pts = np.array([ideal[(j, n)] for n in names]).reshape(-1, 5, 2)
+        out.append(_Views(names, np.array([cameras[n].projection_matrix for n in names]).reshape(-1, 3, 4),
+                          pts[:, 0], pts[:, 1:], np.array([dets[n].alignment_sigma_px for n in names], dtype=np.float64),
+                          np.array([cameras[n].pixel_to_ray for n in names]).reshape(-1, 3, 3)))
+    return out
+
 
 def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera]) -> _Views:
-    """Undistort one tag's centre and corners in every camera that saw it (sorted by name)."""
-    names = tuple(sorted(dets))
-    Ms, cen, cor = [], [], []
-    for n in names:
-        cam = cameras[n]
-        d = dets[n]
-        pts = cam.undistort_pixels(np.vstack([d.center_px[None], d.corners_px]))
-        Ms.append(cam.projection_matrix)
-        cen.append(pts[0])
-        cor.append(pts[1:])
-    Ms_a = np.array(Ms).reshape(-1, 3, 4)
-    sig = np.array([dets[n].alignment_sigma_px for n in names], dtype=np.float64)
-    return _Views(names, Ms_a, np.array(cen).reshape(-1, 2), np.array(cor).reshape(-1, 4, 2), sig)
+    """One tag's centre and corners in every camera that saw it (sorted by name)."""
+    return undistorted_joint_views([dets], cameras)[0]
 
 
 def _orientation_from_corners(v: _Views, local: np.ndarray) -> np.ndarray | None:
@@ -125,7 +153,7 @@ def _mono(name: str, tag_id: int, v: _Views, cameras: dict[str, Camera], local: 
 
 
 def _usable_pairs(v: _Views, settings: FusionSettings) -> list[tuple[int, int]]:
-    rays = ray_directions(v.Ms, v.centers_uv)
+    rays = v.rays()
     return [(i, j) for i, j in combinations(range(len(v.names)), 2)
             if max_ray_angle_deg(rays[[i, j]]) >= settings.min_ray_angle_deg]
 
@@ -161,20 +189,37 @@ class _Gated:
     X0: np.ndarray  # (3,) metres, the DLT point of the centres
 
 
-def _nview_gate(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
-                cameras: dict[str, Camera]) -> JointEstimate | _Gated | None:
-    """Gate views on the centre's DLT residuals; too few views or rays too parallel end in
-    the mono fallback (a JointEstimate or None), else the views go on to the fit."""
-    if len(v.names) < 2:
-        return _mono(name, tag_id, v, cameras, local, settings, ())
-    idx, X0 = select_views(v.Ms, v.centers_uv, v.gates_px(settings.gate_px))
-    if idx.size < 2:
-        return _mono(name, tag_id, v, cameras, local, settings, ())
-    u = v.take(idx)
-    rejected = tuple(n for n in v.names if n not in u.names)
-    if max_ray_angle_deg(ray_directions(u.Ms, u.centers_uv)) < settings.min_ray_angle_deg:
-        return _mono(name, tag_id, u, cameras, local, settings, rejected)
-    return _Gated(u, rejected, X0)
+def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
+                cameras: dict[str, Camera]) -> list[JointEstimate | _Gated | None]:
+    """Gate every joint's views on its centre's DLT residuals (joints with the same number of
+    views in one batch); too few views or rays too parallel end in the mono fallback (a
+    JointEstimate or None), else the views go on to the fit."""
+    out: list[JointEstimate | _Gated | None] = [None] * len(joints)
+    by_views: dict[int, list[int]] = {}
+    for i, (name, tag_id, v, local) in enumerate(joints):
+        if len(v.names) < 2:
+            out[i] = _mono(name, tag_id, v, cameras, local, settings, ())
+        else:
+            by_views.setdefault(len(v.names), []).append(i)
+    for idx in by_views.values():
+        vs = [joints[i][2] for i in idx]
+        inliers, X0 = select_views_batch(np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs]),
+                                         np.array([v.gates_px(settings.gate_px) for v in vs]))
+        angles = max_ray_angles_deg(_unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
+                                    inliers)
+        for k, i in enumerate(idx):
+            name, tag_id, v, local = joints[i]
+            keep = np.flatnonzero(inliers[k])
+            if keep.size < 2:
+                out[i] = _mono(name, tag_id, v, cameras, local, settings, ())
+                continue
+            u = v.take(keep) if keep.size < len(v.names) else v
+            rejected = tuple(n for n in v.names if n not in u.names)
+            if angles[k] < settings.min_ray_angle_deg:
+                out[i] = _mono(name, tag_id, u, cameras, local, settings, rejected)
+            else:
+                out[i] = _Gated(u, rejected, X0[k])
+    return out
 
 
 def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings: FusionSettings,
@@ -216,19 +261,16 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
 def fuse_nview_joints(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
                       cameras: dict[str, Camera]) -> list[JointEstimate | None]:
     """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
-    set, with their square fits batched; one result (or None) per joint, in order."""
-    out: list[JointEstimate | None] = []
-    pending = []  # (position in out, name, tag_id, gated, local)
-    for name, tag_id, v, local in joints:
-        g = _nview_gate(name, tag_id, v, local, settings, cameras)
-        out.append(None if isinstance(g, _Gated) else g)
-        if isinstance(g, _Gated):
-            pending.append((len(out) - 1, name, tag_id, g, local))
+    set, gated and fitted in batches; one result (or None) per joint, in order."""
+    gated = _nview_gate(joints, settings, cameras)
+    out: list[JointEstimate | None] = [None if isinstance(g, _Gated) else g for g in gated]
+    pending = [i for i, g in enumerate(gated) if isinstance(g, _Gated)]
     if pending:
-        squares = (_fit_squares([p[3] for p in pending], [p[4] for p in pending], settings)
+        squares = (_fit_squares([gated[i] for i in pending], [joints[i][3] for i in pending], settings)
                    if settings.use_corners else [None] * len(pending))
-        for (i, name, tag_id, g, local), sq in zip(pending, squares):
-            out[i] = _nview_finish(name, tag_id, g, local, settings, sq)
+        for i, sq in zip(pending, squares):
+            name, tag_id = joints[i][0], joints[i][1]
+            out[i] = _nview_finish(name, tag_id, gated[i], joints[i][3], settings, sq)
     return out
 
 
@@ -241,28 +283,41 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
                 method: str = "nview", settings: FusionSettings = FusionSettings()) -> list[JointEstimate | None]:
     """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
     every joint seen by at least one camera; one JointEstimate or None per joint, in order
-    (nview fits them in one batch)."""
+    (nview gates and fits them in batches)."""
     _check_method(method)
-    prepared = [(name, tag_id, undistorted_views(dets, cameras), tag_corners_local(size))
-                for name, tag_id, size, dets in joints]
+    views = undistorted_joint_views([dets for _, _, _, dets in joints], cameras)
+    prepared = [(name, tag_id, v, tag_corners_local(size)) for (name, tag_id, size, _), v in zip(joints, views)]
     if method == "pairwise_centroid":
         out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
     else:
         out = fuse_nview_joints(prepared, settings, cameras)
-    return [None if e is None else _with_pair_residuals(e, p[2]) for e, p in zip(out, prepared)]
+    return _with_pair_residuals(out, views)
 
 
-def _with_pair_residuals(e: JointEstimate, v: _Views) -> JointEstimate:
-    """e, with the epipolar consistency of every pair of cameras that saw the tag: the RMS
-    reprojection residual (px) of the centre triangulated from that pair alone. A pair of
-    well-calibrated cameras agrees to noise level (tenths of a pixel) whatever the fused
-    estimate did; tracker/fuse/calib_check.py finds the camera common to the pairs that do not."""
-    if len(v.names) < 2:
-        return e
-    pairs = list(combinations(range(len(v.names)), 2))
-    r = pair_residuals(v.Ms, v.centers_uv, pairs)
-    return replace(e, pair_residuals_px={(v.names[i], v.names[j]): float(x)
-                                         for (i, j), x in zip(pairs, r) if np.isfinite(x)})
+def _with_pair_residuals(estimates: list[JointEstimate | None], views: list[_Views]) -> list[JointEstimate | None]:
+    """The estimates, each with the epipolar consistency of every pair of cameras that saw
+    its tag: the RMS reprojection residual (px) of the centre triangulated from that pair
+    alone (all pairs of all joints in one call). A pair of well-calibrated cameras agrees to
+    noise level (tenths of a pixel) whatever the fused estimate did;
+    tracker/fuse/calib_check.py finds the camera common to the pairs that do not."""
+    rows = []  # (estimate index, name a, name b)
+    Ms, uvs = [], []
+    for i, (e, v) in enumerate(zip(estimates, views)):
+        if e is None or len(v.names) < 2:
+            continue
+        for a, b in combinations(range(len(v.names)), 2):
+            rows.append((i, v.names[a], v.names[b]))
+            Ms.append(v.Ms[[a, b]])
+            uvs.append(v.centers_uv[[a, b]])
+    if not rows:
+        return estimates
+    r = two_view_residuals(np.array(Ms), np.array(uvs))
+    pairs: dict[int, dict[tuple[str, str], float]] = {}
+    for (i, a, b), x in zip(rows, r.tolist()):
+        if np.isfinite(x):
+            pairs.setdefault(i, {})[(a, b)] = x
+    return [e if e is None or len(v.names) < 2 else replace(e, pair_residuals_px=pairs.get(i, {}))
+            for i, (e, v) in enumerate(zip(estimates, views))]
 
 
 def fuse_joint(name: str, tag_id: int, size_m: float, dets: dict[str, TagDetection],

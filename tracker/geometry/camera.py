@@ -7,6 +7,7 @@ pixel coordinates put the centre of the top-left pixel at (0, 0) (OpenCV's conve
 
 from __future__ import annotations
 
+from functools import cached_property
 from dataclasses import dataclass, field
 
 import cv2
@@ -113,10 +114,21 @@ class Camera:
         """(3,) metres: the optical centre in the world frame, -R^T t."""
         return -self.R.T @ self.t
 
-    @property
+    @cached_property
     def projection_matrix(self) -> np.ndarray:
-        """(3, 4): M = K [R | t], mapping homogeneous world points to undistorted pixels."""
-        return self.K @ np.hstack([self.R, self.t[:, None]])
+        """(3, 4): M = K [R | t], mapping homogeneous world points to undistorted pixels
+        (computed once: fusion asks for it for every view of every frame set)."""
+        M = self.K @ np.hstack([self.R, self.t[:, None]])
+        M.setflags(write=False)
+        return M
+
+    @cached_property
+    def pixel_to_ray(self) -> np.ndarray:
+        """(3, 3): (K R)^-1, mapping an ideal pixel (u, v, 1) to its viewing ray's direction
+        in the world (not normalised)."""
+        A = np.linalg.inv(self.K @ self.R)
+        A.setflags(write=False)
+        return A
 
     def with_pose(self, R: np.ndarray, t: np.ndarray, reprojection_error_px: float | None = None) -> Camera:
         return Camera(self.name, self.intrinsics, R, t, reprojection_error_px, self.time_offset_s)

@@ -12,7 +12,6 @@ from itertools import combinations
 import numpy as np
 from scipy.optimize import least_squares
 
-from tracker.geometry.transforms import rotvec_to_matrix
 
 
 # ---------------------------------------------------------------------------- linear methods
@@ -55,7 +54,7 @@ def pairwise_centroid(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, in
     return P.mean(axis=0), P
 
 
-def _dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """N linear triangulations at once (smallest singular vector of the stacked rows).
 
     Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels -> (N, 4) homogeneous points. Rows are
@@ -68,7 +67,7 @@ def _dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     return np.linalg.svd(A)[2][:, -1]
 
 
-def _dehomogenise(X: np.ndarray) -> np.ndarray:
+def dehomogenise(X: np.ndarray) -> np.ndarray:
     """(N, 4) -> (N, 3) metres, NaN for points at infinity."""
     with np.errstate(divide="ignore", invalid="ignore"):
         out = X[:, :3] / X[:, 3:]
@@ -81,14 +80,14 @@ def triangulate_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
 
     Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (3,) metres (NaN if the point is at infinity).
     """
-    return _dehomogenise(_dlt_homogeneous(Ms[None], uvs[None]))[0]
+    return dehomogenise(dlt_homogeneous(Ms[None], uvs[None]))[0]
 
 
 def triangulate_points_dlt(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """Ms: (V, 3, 4); uvs: (V, P, 2) ideal pixels -> (P, 3) metres, one DLT per point (as
     triangulate_dlt, batched: one SVD call for all points)."""
     P = uvs.shape[1]
-    return _dehomogenise(_dlt_homogeneous(np.broadcast_to(Ms, (P, *Ms.shape)), uvs.transpose(1, 0, 2)))
+    return dehomogenise(dlt_homogeneous(np.broadcast_to(Ms, (P, *Ms.shape)), uvs.transpose(1, 0, 2)))
 
 
 def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]) -> np.ndarray:
@@ -102,7 +101,7 @@ def pair_residuals(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]]
 def two_view_residuals(M: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """M: (P, 2, 3, 4), uv: (P, 2, 2) ideal pixels -> (P,) the RMS reprojection residual
     (px) of each two-view DLT point, NaN where it is at infinity."""
-    X = _dlt_homogeneous(M, uv)  # (P, 4)
+    X = dlt_homogeneous(M, uv)  # (P, 4)
     h = np.einsum("pvij,pj->pvi", M, X)  # (P, 2, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.linalg.norm(h[..., :2] / h[..., 2:3] - uv, axis=2)  # (P, 2)
@@ -205,230 +204,55 @@ def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor
 
 
 # ---------------------------------------------------------------------------- view gating
-def select_views(
-    Ms: np.ndarray, uvs: np.ndarray, gate_px: float, min_views: int = 2
-) -> tuple[np.ndarray, np.ndarray]:
-    """Choose the largest subset of views whose DLT point reprojects within gate_px in every
-    view of the subset; among equally large subsets the lowest RMS wins.
+def select_views_batch(Ms: np.ndarray, uvs: np.ndarray, gate_px: np.ndarray, min_views: int = 2
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """For each of B points, the largest subset of its V views whose DLT point reprojects
+    within the gate in every view of the subset; among equally large subsets the lowest RMS
+    wins (the first in combination order on a tie).
 
-    Ms: (V, 3, 4); uvs: (V, 2). Returns (inlier indices (k,), X (3,) metres); k == 0 if no
-    subset of at least min_views passes. Every subset is tried, so with up to 6 cameras a
-    single bad view can never pull the result the way it spoils pairs in the centroid.
-    gate_px: one gate for every view, or (V,) one per view.
+    Ms: (B, V, 3, 4); uvs: (B, V, 2) ideal pixels; gate_px: (B, V) pixels, one per view.
+    Returns (inliers (B, V) bool, X (B, 3) metres): no inliers and NaN where no subset of
+    at least min_views passes. Every subset is tried, so with up to 6 cameras a single bad
+    view can never pull the result the way it spoils pairs in the centroid; all points and
+    all subsets of one size are solved in one batched call.
     """
-    V = len(Ms)
-    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (V,))
+    B, V = uvs.shape[:2]
+    inliers = np.zeros((B, V), dtype=bool)
+    X = np.full((B, 3), np.nan)
+    todo = np.ones(B, dtype=bool)
     for k in range(V, min_views - 1, -1):
-        best: tuple[float, tuple[int, ...], np.ndarray] | None = None
-        for subset in combinations(range(V), k):
-            idx = list(subset)
-            X = triangulate_dlt(Ms[idx], uvs[idx])
-            if not np.all(np.isfinite(X)) or np.any(depths(Ms[idx], X) <= 0):
-                continue
-            r = reprojection_residuals(Ms[idx], uvs[idx], X)
-            if np.any(r > gate[idx]):
-                continue
-            rms = float(np.sqrt(np.mean(r**2)))
-            if best is None or rms < best[0]:
-                best = (rms, subset, X)
-        if best is not None:
-            return np.array(best[1]), best[2]
-    return np.array([], dtype=int), np.full(3, np.nan)
-
-
-# ---------------------------------------------------------------------------- tag square fit
-def kabsch(local: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R, t) minimising ||R local + t - world||: local, world (P, 3) -> R (3, 3), t (3,).
-    Batched too: local (P, 3) or (B, P, 3), world (B, P, 3) -> R (B, 3, 3), t (B, 3)."""
-    cl, cw = local.mean(axis=-2), world.mean(axis=-2)
-    H = np.swapaxes(local - cl[..., None, :], -1, -2) @ (world - cw[..., None, :])
-    U, _, Vt = np.linalg.svd(H)
-    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
-    d = np.sign(np.linalg.det(V @ Ut))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = V @ D @ Ut
-    return R, cw - (R @ cl[..., None])[..., 0]
-
-
-def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """The square fit's residuals for scipy (params: rotation vector, translation): the
-    reference the tests hold fit_tag_square to."""
-    R = rotvec_to_matrix(params[:3])
-    Xw = local @ R.T + params[3:]
-    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]
-    return (h[..., :2] / h[..., 2:3] - corners_uv).reshape(-1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """(B, 3) rotation vectors -> (B, 3, 3), without scipy's per-call overhead (hot path)."""
-    th = np.sqrt(np.sum(w * w, axis=1))
-    k = w / np.maximum(th, 1e-300)[:, None]
-    K = _skew(k)
-    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
-    return np.eye(3) + s * K + c * (K @ K)
-
-
-def _square_system(R: np.ndarray, t: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray):
-    """B fits at once: R (B, 3, 3), t (B, 3), Ms (B, V, 3, 4), corners_uv (B, V, 4, 2),
-    local (B, 4, 3) -> residuals (B, V*4, 2) px and Jacobian (B, V*4, 2, 6) for the
-    perturbation X = exp(d) R l + t + dt."""
-    RL = local @ np.swapaxes(R, 1, 2)  # (B, 4, 3)
-    A = Ms[..., :3]  # (B, V, 3, 3)
-    h = (RL + t[:, None])[:, None] @ np.swapaxes(A, 2, 3) + Ms[:, :, None, :, 3]  # (B, V, 4, 3)
-    w = h[..., 2:3]
-    uv = h[..., :2] / w
-    B = len(R)
-    r = (uv - corners_uv).reshape(B, -1, 2)
-    dproj = (A[:, :, None, :2] - uv[..., None] * A[:, :, None, 2:3]) / w[..., None]  # (B, V, 4, 2, 3)
-    J = np.concatenate([dproj @ -_skew(RL)[:, None], dproj], axis=4)  # d/d(rotation), d/d(translation)
-    return r, J.reshape(B, -1, 2, 6)
-
-
-def _robust_cost(r: np.ndarray, loss: str, f_scale_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """r (B, N, 2) px -> (cost (B,), weights (B, N)): Huber on each corner's 2-D distance
-    by iterative reweighting, or plain squares."""
-    d = np.sqrt(np.sum(r * r, axis=2))
-    if loss == "huber":
-        wts = np.where(d <= f_scale_px, 1.0, f_scale_px / np.maximum(d, 1e-12))
-        rho = np.where(d <= f_scale_px, d**2, 2 * f_scale_px * d - f_scale_px**2)
-    else:
-        wts = np.ones_like(d)
-        rho = d**2
-    return rho.sum(axis=1), wts
-
-
-def _normal_equations(r: np.ndarray, J: np.ndarray, wts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(J^T W J (B, 6, 6), J^T W r (B, 6)) of a batch of square fits."""
-    B = len(r)
-    Jf = J.reshape(B, -1, 6)
-    wf = np.repeat(wts, 2, axis=1)
-    return np.swapaxes(Jf, 1, 2) @ (Jf * wf[..., None]), np.einsum("bni,bn->bi", Jf, r.reshape(B, -1) * wf)
-
-
-def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched solve; a singular system gives NaN for that item only."""
-    try:
-        return np.linalg.solve(A, b[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        out = np.full(b.shape, np.nan)
-        for i in range(len(A)):
-            try:
-                out[i] = np.linalg.solve(A[i], b[i])
-            except np.linalg.LinAlgError:
-                pass
-        return out
-
-
-def fit_tag_squares(
-    Ms: np.ndarray,
-    corners_uv: np.ndarray,
-    local: np.ndarray,
-    loss: str = "huber",
-    f_scale_px: float = 1.0,
-    sigma_floor_px: float = 0.1,
-    max_iter: int = 20,
-    view_sigma_px: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """B squares of known size, each fitted to its corners seen in the same number V of
-    views (multi-view PnP), all at once.
-
-    Ms: (B, V, 3, 4); corners_uv: (B, V, 4, 2) ideal pixels; local: (B, 4, 3) metres, the
-    corners in each tag's frame. Returns (R_world_tag (B, 3, 3), t (B, 3) metres = the tag
-    centres, cov_t (B, 3, 3) m^2, rms_px (B,), ok (B,) bool: False where the corners could
-    not be triangulated or the fit broke down).
-
-    Gauss-Newton with Levenberg damping and a Huber loss by iterative reweighting, on an
-    analytic Jacobian: 6 unknowns and 8 V residuals per square, where scipy's least_squares
-    spends ~5 ms a call on finite differences and bookkeeping (a test holds this to scipy's
-    minimum). Batched because numpy's per-call overhead, not arithmetic, is the cost here:
-    the joints of a frame set are fitted in one pass.
-
-    view_sigma_px: (B, V) pixel noise of each view beyond the detector's (time alignment,
-    tracker/align/timeline.py), or None: each view's residuals are weighted by
-    sigma_floor / sqrt(sigma_floor^2 + view_sigma^2), so a view brought from another
-    instant counts less and the covariance says so; rms_px stays unweighted.
-    """
-    B, V = Ms.shape[:2]
-    scale = None
-    if view_sigma_px is not None and np.any(view_sigma_px > 0):
-        floor = max(sigma_floor_px, 1e-6)
-        scale = np.repeat(floor / np.sqrt(floor**2 + np.asarray(view_sigma_px, dtype=np.float64) ** 2), 4, axis=1)
-
-    def system(R_, t_):
-        r_, J_ = _square_system(R_, t_, Ms, corners_uv, local)
-        if scale is None:
-            return r_, J_
-        return r_ * scale[..., None], J_ * scale[..., None, None]
-
-    X0 = np.array([triangulate_points_dlt(Ms[b], corners_uv[b]) for b in range(B)]).reshape(B, 4, 3)
-    ok = np.all(np.isfinite(X0), axis=(1, 2))
-    X0[~ok] = local[~ok]  # placeholders, never reported
-    R, t = kabsch(local, X0)
-    lam = np.full(B, 1e-3)
-    active = ok.copy()
-    r, J = system(R, t)
-    cost, wts = _robust_cost(r, loss, f_scale_px)
-    for _ in range(max_iter):
-        if not active.any():
+        S = np.array(list(combinations(range(V), k)))  # (n_sub, k)
+        Msub, usub = Ms[:, S], uvs[:, S]  # (B, n_sub, k, 3, 4), (B, n_sub, k, 2)
+        Xs = dehomogenise(dlt_homogeneous(Msub.reshape(-1, k, 3, 4), usub.reshape(-1, k, 2))).reshape(B, len(S), 3)
+        h = np.einsum("bskij,bsj->bski", Msub[..., :3], Xs) + Msub[..., 3]  # (B, n_sub, k, 3)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.linalg.norm(h[..., :2] / h[..., 2:3] - usub, axis=3)  # (B, n_sub, k)
+            ok = np.all(h[..., 2] > 0, axis=2) & np.all(r <= gate_px[:, S], axis=2)
+        rms = np.where(ok, np.sqrt(np.mean(np.where(ok[..., None], r, 0.0) ** 2, axis=2)), np.inf)
+        best = np.argmin(rms, axis=1)
+        take = todo & ok.any(axis=1)
+        b = np.flatnonzero(take)
+        inliers[b[:, None], S[best[b]]] = True
+        X[b] = Xs[b, best[b]]
+        todo &= ~take
+        if not todo.any():
             break
-        A, g = _normal_equations(r, J, wts)
-        diag = np.einsum("bii->bi", A) + 1e-12
-        damped = A + lam[:, None, None] * (np.eye(6) * diag[:, None, :])
-        delta = -_solve_each(damped, g)
-        broken = active & ~np.all(np.isfinite(delta), axis=1)
-        active &= ~broken
-        delta[~active] = 0.0
-        R_new = _rodrigues(delta[:, :3]) @ R
-        t_new = t + delta[:, 3:]
-        r_new, J_new = system(R_new, t_new)
-        cost_new, w_new = _robust_cost(r_new, loss, f_scale_px)
-        accept = active & (cost_new <= cost)
-        # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
-        converged = accept & ((cost - cost_new <= 1e-12 * np.maximum(cost, 1e-30)) | (np.abs(delta).max(axis=1) < 1e-7))
-        R[accept], t[accept], r[accept], J[accept], wts[accept] = (R_new[accept], t_new[accept], r_new[accept],
-                                                                   J_new[accept], w_new[accept])
-        cost[accept] = cost_new[accept]
-        lam[accept] = np.maximum(lam[accept] / 10, 1e-9)
-        lam[active & ~accept] *= 10
-        active &= ~converged & (lam <= 1e6)
-    rf = r.reshape(B, -1)
-    dof = max(rf.shape[1] - 6, 1)
-    sigma2 = np.maximum(np.sum(rf * rf, axis=1) / dof, sigma_floor_px**2)
-    r_px = r if scale is None else r / scale[..., None]
-    rms = np.sqrt(np.mean(np.sum(r_px * r_px, axis=2), axis=1))
-    A, _ = _normal_equations(r, J, wts)
-    cov = np.full((B, 6, 6), np.inf)
-    for b in np.flatnonzero(ok):
-        try:
-            cov[b] = sigma2[b] * np.linalg.inv(A[b])
-        except np.linalg.LinAlgError:
-            pass
-    return R, t, cov[:, 3:, 3:], rms, ok
+    return inliers, X
 
 
-def fit_tag_square(
-    Ms: np.ndarray,
-    corners_uv: np.ndarray,
-    local: np.ndarray,
-    loss: str = "huber",
-    f_scale_px: float = 1.0,
-    sigma_floor_px: float = 0.1,
-    max_iter: int = 20,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """One square: Ms (V, 3, 4); corners_uv (V, 4, 2) ideal pixels; local (4, 3) metres ->
-    (R_world_tag (3, 3), t (3,) metres, cov_t (3, 3) m^2, rms_px). See fit_tag_squares."""
-    R, t, cov, rms, ok = fit_tag_squares(Ms[None], corners_uv[None], local[None], loss, f_scale_px, sigma_floor_px,
-                                         max_iter)
-    if not ok[0]:
-        raise ValueError("fit_tag_square: corners could not be triangulated")
-    return R[0], t[0], cov[0], float(rms[0])
+def select_views(Ms: np.ndarray, uvs: np.ndarray, gate_px, min_views: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """One point: Ms (V, 3, 4); uvs (V, 2); gate_px one for every view or (V,) ->
+    (inlier indices (k,), X (3,) metres), k == 0 if no subset passes. See select_views_batch."""
+    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (len(Ms),))[None]
+    inl, X = select_views_batch(Ms[None], uvs[None], gate, min_views)
+    return np.flatnonzero(inl[0]), X[0]
+
+
+def max_ray_angles_deg(rays: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """rays: (B, V, 3) unit viewing rays; used: (B, V) bool -> (B,) the largest angle
+    (degrees) between two used rays of each point (0 with fewer than two)."""
+    V = rays.shape[1]
+    dots = np.einsum("bvi,bwi->bvw", rays, rays)
+    pair = used[:, :, None] & used[:, None, :] & ~np.eye(V, dtype=bool)
+    lowest = np.min(np.where(pair, dots, 1.0), axis=(1, 2))
+    return np.degrees(np.arccos(np.clip(lowest, -1.0, 1.0)))

@@ -155,6 +155,8 @@ class ServerConfig(_Strict):
     token: str | None = Field(default=None, description="bearer token; env ARMTRACK_TOKEN overrides")
     history_s: float = Field(default=60.0, gt=0)
     cors_origins: list[str] = Field(default_factory=list)
+    process: bool = Field(default=True, description="run the REST/WebSocket server in a process of its own, off "
+                          "the tracking loop's interpreter lock (false: in the tracking process)")
 
 
 class SyncConfig(_Strict):

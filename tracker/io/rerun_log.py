@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
+import pickle
 from collections import deque
 from pathlib import Path
 
@@ -27,10 +27,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from tracker.datatypes import FrameSet
+from tracker.datatypes import FrameSet, TagDetection
 from tracker.errors import ConfigError
 from tracker.geometry.transforms import tag_corners_local, transform_points
-from tracker.io.poses import PosesFrame
+from tracker.io.poses import PosesFrame, to_json_bytes
 from tracker.io.rig import CameraRig
 from tracker.io.scene import SceneSpec
 
@@ -222,7 +222,7 @@ class RerunLogger:
 
 # ---------------------------------------------------------------------------- live, in a process
 def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str | None, sim_settings, kwargs: dict,
-                        conn) -> None:
+                        conn, data) -> None:
     """The child of LiveRerun: one RerunLogger fed from the pipe until None or EOF."""
     import signal
 
@@ -233,19 +233,20 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
             from tracker.sim.scene import SimWorld
 
             world = SimWorld(sim_settings)
-        logger = RerunLogger(rig, scene, mode, target, world_truth=world, **kwargs)
+        # images arrive downscaled by LiveRerun already
+        logger = RerunLogger(rig, scene, mode, target, world_truth=world, **{**kwargs, "image_scale": 1.0})
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", None))
     while True:
         try:
-            msg = conn.recv()
+            msg = data.recv_bytes()
         except (EOFError, OSError):
             break
-        if msg is None:
+        if msg == b"":
             break
-        fs, poses, images = msg
+        fs, poses, images = unpack_frame_set(msg)
         truth = None
         src = getattr(poses, "source_frame", None)
         if world is not None and src is not None:
@@ -258,27 +259,50 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
     logger.close()
 
 
+def pack_frame_set(fs: FrameSet, poses: PosesFrame, images: dict | None) -> bytes:
+    """A frame set as the Rerun process needs it, compactly: the poses' JSON, each camera's
+    tag ids and corners (float32), and the (already downscaled) images if any. ~20x cheaper
+    to pickle than the FrameSet and PosesFrame objects themselves."""
+    dets = {c: (np.array([d.tag_id for d in ds], dtype=np.int32),
+                np.array([d.corners_px for d in ds], dtype=np.float32).reshape(-1, 4, 2))
+            for c, ds in fs.detections.items()}
+    return pickle.dumps((to_json_bytes(poses), fs.frame, fs.timestamp, dets, images or None), protocol=5)
+
+
+def unpack_frame_set(msg: bytes) -> tuple[FrameSet, PosesFrame, dict]:
+    poses_json, frame, timestamp, dets, images = pickle.loads(msg)
+    detections = {c: [TagDetection(c, frame, int(i), k, k.mean(axis=0)) for i, k in zip(ids, corners.astype(np.float64))]
+                  for c, (ids, corners) in dets.items()}
+    return FrameSet(frame, timestamp, detections), PosesFrame.model_validate_json(poses_json), images or {}
+
+
 class LiveRerun:
     """Rerun logging of a live pipeline from a process of its own.
 
     Logging a frame set costs ~1.6 ms of Python; in the tracking process, whose interpreter
     fusion and the server share, that took >10% of the maximum rate once the cameras ran
-    in processes of their own. Here the tracking loop hands each frame set to a sender
-    thread over a bounded queue (never waiting; the oldest are skipped if Rerun falls
-    behind), which pickles it down a pipe to the logging process."""
+    in processes of their own. The tracking loop packs each frame set (pack_frame_set: the
+    poses' JSON and the tag corners, ~50 us) and writes it down a pipe to the logging
+    process without ever waiting (PipeWriter: when Rerun falls behind by the pipe's buffer,
+    frame sets are skipped and counted). Images, when asked for, go on every camera_every-th
+    set only, downscaled here by image_scale."""
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
                  sim_settings=None, **kwargs):
         from tracker.live.worker import MP_CONTEXT
 
         check_target(mode, target)
-        self._conn, child = MP_CONTEXT.Pipe()  # two-way: the hand-shake back, frame sets forth
+        self._images = bool(kwargs.get("images", False))
+        self._image_scale = float(kwargs.get("image_scale", 0.5))
+        self._camera_every = max(int(kwargs.get("camera_every", 1)), 1)
+        self._conn, child = MP_CONTEXT.Pipe()  # the hand-shake
+        data_r, self._data = MP_CONTEXT.Pipe(duplex=False)  # frame sets: a one-way pipe (PipeWriter)
         self._proc = MP_CONTEXT.Process(target=_rerun_process_main, name="armtrack-rerun", daemon=True,
-                                        args=(rig, scene, mode, target, sim_settings, kwargs, child))
+                                        args=(rig, scene, mode, target, sim_settings, kwargs, child, data_r))
         self._proc.start()
         child.close()
-        self._thread: threading.Thread | None = None
-        self._stop = False
+        data_r.close()
+        self._writer = None
         self.sent = 0
         self.skipped = 0
         # wait for the recording to exist: a bad target is the caller's error, raised here
@@ -295,41 +319,34 @@ class LiveRerun:
             raise ConfigError(f"--rerun {mode}{' ' + target if target else ''}: {why}")
 
     def attach(self, pipeline) -> None:
-        from tracker.live.worker import DropOldestQueue
+        from tracker.live.handoff import PipeWriter
 
-        q = DropOldestQueue(256)
-        pipeline.add_sink(lambda fs, poses, images: q.put((fs, poses, images)))
+        self._writer = PipeWriter(self._data)
+        n = 0
 
-        def send():
-            import queue as _q
+        def sink(fs, poses, images):
+            nonlocal n
+            small = None
+            if self._images and images and n % self._camera_every == 0:
+                import cv2
 
-            while True:
-                try:
-                    item = q.get(timeout=0.1)
-                except _q.Empty:
-                    if self._stop:
-                        break
-                    continue
-                try:
-                    self._conn.send(item)
-                    self.sent += 1
-                except (BrokenPipeError, OSError):
-                    log.error("Rerun logging process has gone; logging stopped")
-                    break
-            self.skipped = q.dropped
+                small = {c: cv2.resize(img, None, fx=self._image_scale, fy=self._image_scale,
+                                       interpolation=cv2.INTER_AREA) for c, img in images.items()}
+            n += 1
+            if self._writer.send(pack_frame_set(fs, poses, small)):
+                self.sent += 1
+            else:
+                self.skipped += 1
 
-        self._thread = threading.Thread(target=send, name="rerun-sender", daemon=True)
-        self._thread.start()
+        pipeline.add_sink(sink)
 
     def close(self, timeout_s: float = 20.0) -> None:
-        """Send what is queued, then let the logging process flush its recording and exit."""
-        self._stop = True
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        """Let the logging process log what it was sent, flush its recording and exit."""
         try:
-            self._conn.send(None)
+            self._data.send_bytes(b"")  # the end: after everything sent before it
         except (BrokenPipeError, OSError):
             pass
+        self._data.close()
         self._conn.close()
         self._proc.join(timeout_s)
         if self._proc.is_alive():

@@ -28,14 +28,8 @@ from tracker.fuse.pipeline import Tracker
 from tracker.io.config import SyncConfig
 from tracker.io.poses import PosesFrame
 from tracker.live.process import CameraProcess
-from tracker.live.worker import (
-    CameraStatus,
-    CameraWorker,
-    DropOldestQueue,
-    LatestValue,
-    LiveSource,
-    make_live_detector,
-)
+from tracker.live.handoff import DropOldestQueue, LatestValue
+from tracker.live.worker import CameraStatus, CameraWorker, LiveSource, make_live_detector
 
 log = logging.getLogger("armtrack.live")
 

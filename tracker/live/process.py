@@ -23,15 +23,8 @@ import threading
 import time
 
 from tracker.detect.detector import DetectorSettings
-from tracker.live.worker import (
-    MP_CONTEXT,
-    CameraFrame,
-    CameraStatus,
-    CameraWorker,
-    DropOldestQueue,
-    LiveSource,
-    make_live_detector,
-)
+from tracker.live.handoff import DropOldestQueue
+from tracker.live.worker import MP_CONTEXT, CameraFrame, CameraStatus, CameraWorker, LiveSource, make_live_detector
 
 log = logging.getLogger("armtrack.camera_process")
 

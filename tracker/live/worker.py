@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
-import queue
 import threading
 import time
 from collections import deque
@@ -24,6 +23,7 @@ import numpy as np
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.detect.roi import RoiDetector
+from tracker.live.handoff import DropOldestQueue
 
 log = logging.getLogger("armtrack.live")
 
@@ -43,52 +43,6 @@ class LiveSource(Protocol):
     def read(self) -> tuple[np.ndarray, float]: ...
 
     def close(self) -> None: ...
-
-
-# ---------------------------------------------------------------------------- hand-offs
-class LatestValue:
-    """A one-slot, latest-wins hand-off between threads: put never blocks, get returns the
-    newest value put since the last get (or waits for one)."""
-
-    def __init__(self):
-        self._cond = threading.Condition()
-        self._value = None
-        self._version = 0
-
-    def put(self, value) -> None:
-        with self._cond:
-            self._value = value
-            self._version += 1
-            self._cond.notify_all()
-
-    def get(self, after_version: int = 0, timeout: float | None = None):
-        """(value, version) of the newest value with version > after_version, or (None, v)."""
-        with self._cond:
-            self._cond.wait_for(lambda: self._version > after_version, timeout)
-            return self._value, self._version
-
-
-class DropOldestQueue:
-    """Bounded queue whose put never blocks: when full, the oldest item is dropped."""
-
-    def __init__(self, maxsize: int):
-        self._q: queue.Queue = queue.Queue(maxsize)
-        self.dropped = 0
-
-    def put(self, item) -> None:
-        while True:
-            try:
-                self._q.put_nowait(item)
-                return
-            except queue.Full:
-                try:
-                    self._q.get_nowait()
-                    self.dropped += 1
-                except queue.Empty:
-                    pass
-
-    def get(self, timeout: float):
-        return self._q.get(timeout=timeout)
 
 
 # ---------------------------------------------------------------------------- camera workers
