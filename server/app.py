@@ -9,7 +9,7 @@ import logging
 import os
 import time
 from contextlib import asynccontextmanager
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import (
     Depends,
@@ -29,7 +29,9 @@ from server.metrics import Metrics
 from server.state import PoseHistory, StreamHub
 from tracker.io.config import ServerConfig
 from tracker.io.poses import JointPose, PosesFrame, to_json_line
-from tracker.live.pipeline import LivePipeline
+
+if TYPE_CHECKING:  # a LivePipeline, or server/process.py's RemotePipeline
+    from tracker.live.pipeline import LivePipeline
 
 log = logging.getLogger("armtrack.server")
 

@@ -3,6 +3,8 @@ observed per frame set. One registry per app (no global state)."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
@@ -11,7 +13,8 @@ from prometheus_client import (
 )
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-from tracker.live.pipeline import LivePipeline
+if TYPE_CHECKING:  # a LivePipeline, or server/process.py's RemotePipeline
+    from tracker.live.pipeline import LivePipeline
 
 
 class _PipelineCollector:

@@ -17,6 +17,7 @@ rig_px, the rig as a whole is suspect and no camera can be singled out.
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -38,37 +39,52 @@ class CalibrationCheck:
     """Pairwise agreement of the cameras over the last window_s seconds of frame sets."""
 
     def __init__(self, floor_px: float = 0.15, ratio: float = 4.0, rig_px: float = 1.0, window_s: float = 10.0,
-                 min_samples: int = 30, max_samples: int = 5000):
+                 min_samples: int = 30, max_samples: int = 5000, refresh_s: float = 0.5):
         self.floor_px = floor_px
         self.ratio = ratio
         self.rig_px = rig_px
         self.window_s = window_s
         self.min_samples = min_samples
-        self._samples: dict[tuple[str, str], deque] = {}
+        # per pair: capture times and residuals (px) of the window, oldest first
+        self._times: dict[tuple[str, str], deque] = {}
+        self._values: dict[tuple[str, str], deque] = {}
         self._max = max_samples
         self._lock = threading.Lock()
+        # the medians are recomputed at most every refresh_s (wall clock): the server and
+        # the status line ask several times a second, over up to 15 pairs x 5000 samples
+        self.refresh_s = refresh_s
+        self._cached: dict[tuple[str, str], PairAgreement] | None = None
+        self._cached_at = -np.inf
 
     def add(self, timestamp: float, estimates: list[JointEstimate]) -> None:
         """The estimates of one frame set (timestamp in seconds)."""
         with self._lock:
             for e in estimates:
                 for pair, r in (e.pair_residuals_px or {}).items():
-                    dq = self._samples.setdefault(tuple(sorted(pair)), deque(maxlen=self._max))
-                    dq.append((timestamp, r))
-                    while dq and dq[0][0] < timestamp - self.window_s:
-                        dq.popleft()
+                    key = tuple(sorted(pair))
+                    ts = self._times.get(key)
+                    if ts is None:
+                        ts = self._times[key] = deque(maxlen=self._max)
+                        self._values[key] = deque(maxlen=self._max)
+                    vs = self._values[key]
+                    ts.append(timestamp)
+                    vs.append(r)
+                    while ts and ts[0] < timestamp - self.window_s:
+                        ts.popleft()
+                        vs.popleft()
 
     def pairs(self) -> dict[tuple[str, str], PairAgreement]:
         """Every pair with enough sightings in its window (relative to its newest one)."""
-        out = {}
+        now = time.monotonic()
         with self._lock:
-            for pair, dq in self._samples.items():
-                if not dq:
-                    continue
-                t_end = dq[-1][0]
-                r = np.array([x for t, x in dq if t >= t_end - self.window_s])
-                if r.size >= self.min_samples:
-                    out[pair] = PairAgreement(float(np.median(r)), int(r.size))
+            if self._cached is not None and now - self._cached_at < self.refresh_s:
+                return self._cached
+            out = {}
+            for pair, vs in self._values.items():
+                if len(vs) >= self.min_samples:
+                    out[pair] = PairAgreement(float(np.median(np.fromiter(vs, dtype=np.float64, count=len(vs)))),
+                                              len(vs))
+            self._cached, self._cached_at = out, now
         return out
 
     def camera_medians(self) -> dict[str, float]:

@@ -7,8 +7,8 @@ pixel coordinates put the centre of the top-left pixel at (0, 0) (OpenCV's conve
 
 from __future__ import annotations
 
-from functools import cached_property
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import cv2
 import numpy as np

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tracker.geometry.square_gn import gauss_newton_squares
 from tracker.geometry.transforms import rotvec_to_matrix
 from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous
 
@@ -33,74 +34,6 @@ def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray
     Xw = local @ R.T + params[3:]
     h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]
     return (h[..., :2] / h[..., 2:3] - corners_uv).reshape(-1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return S
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """(B, 3) rotation vectors -> (B, 3, 3), without scipy's per-call overhead (hot path)."""
-    th = np.sqrt(np.sum(w * w, axis=1))
-    k = w / np.maximum(th, 1e-300)[:, None]
-    K = _skew(k)
-    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
-    return np.eye(3) + s * K + c * (K @ K)
-
-
-def _square_system(R: np.ndarray, t: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray, local: np.ndarray):
-    """B fits at once: R (B, 3, 3), t (B, 3), Ms (B, V, 3, 4), corners_uv (B, V, 4, 2),
-    local (B, 4, 3) -> residuals (B, V*4, 2) px and Jacobian (B, V*4, 2, 6) for the
-    perturbation X = exp(d) R l + t + dt."""
-    RL = local @ np.swapaxes(R, 1, 2)  # (B, 4, 3)
-    A = Ms[..., :3]  # (B, V, 3, 3)
-    h = (RL + t[:, None])[:, None] @ np.swapaxes(A, 2, 3) + Ms[:, :, None, :, 3]  # (B, V, 4, 3)
-    w = h[..., 2:3]
-    uv = h[..., :2] / w
-    B = len(R)
-    r = (uv - corners_uv).reshape(B, -1, 2)
-    dproj = (A[:, :, None, :2] - uv[..., None] * A[:, :, None, 2:3]) / w[..., None]  # (B, V, 4, 2, 3)
-    J = np.concatenate([dproj @ -_skew(RL)[:, None], dproj], axis=4)  # d/d(rotation), d/d(translation)
-    return r, J.reshape(B, -1, 2, 6)
-
-
-def _robust_cost(r: np.ndarray, loss: str, f_scale_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """r (B, N, 2) px -> (cost (B,), weights (B, N)): Huber on each corner's 2-D distance
-    by iterative reweighting, or plain squares."""
-    d = np.sqrt(np.sum(r * r, axis=2))
-    if loss == "huber":
-        wts = np.where(d <= f_scale_px, 1.0, f_scale_px / np.maximum(d, 1e-12))
-        rho = np.where(d <= f_scale_px, d**2, 2 * f_scale_px * d - f_scale_px**2)
-    else:
-        wts = np.ones_like(d)
-        rho = d**2
-    return rho.sum(axis=1), wts
-
-
-def _normal_equations(r: np.ndarray, J: np.ndarray, wts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(J^T W J (B, 6, 6), J^T W r (B, 6)) of a batch of square fits."""
-    B = len(r)
-    Jf = J.reshape(B, -1, 6)
-    wf = np.repeat(wts, 2, axis=1)
-    return np.swapaxes(Jf, 1, 2) @ (Jf * wf[..., None]), np.einsum("bni,bn->bi", Jf, r.reshape(B, -1) * wf)
-
-
-def _solve_each(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched solve; a singular system gives NaN for that item only."""
-    try:
-        return np.linalg.solve(A, b[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        out = np.full(b.shape, np.nan)
-        for i in range(len(A)):
-            try:
-                out[i] = np.linalg.solve(A[i], b[i])
-            except np.linalg.LinAlgError:
-                pass
-        return out
 
 
 def corners_dlt(Ms: np.ndarray, corners_uv: np.ndarray) -> np.ndarray:
@@ -133,8 +66,8 @@ def fit_tag_squares(
     Gauss-Newton with Levenberg damping and a Huber loss by iterative reweighting, on an
     analytic Jacobian: 6 unknowns and 8 V residuals per square, where scipy's least_squares
     spends ~5 ms a call on finite differences and bookkeeping (a test holds this to scipy's
-    minimum). Batched because numpy's per-call overhead, not arithmetic, is the cost here:
-    the joints of a frame set are fitted in one pass.
+    minimum). The iterations are compiled (tracker/geometry/square_gn.py): in numpy their
+    per-call overhead, not arithmetic, was half of fusion's time per frame set.
 
     view_sigma_px: (B, V) pixel noise of each view beyond the detector's (time alignment,
     tracker/align/timeline.py), or None: each view's residuals are weighted by
@@ -142,56 +75,25 @@ def fit_tag_squares(
     instant counts less and the covariance says so; rms_px stays unweighted.
     """
     B, V = Ms.shape[:2]
-    scale = None
+    scale = np.ones((B, 4 * V))
     if view_sigma_px is not None and np.any(view_sigma_px > 0):
         floor = max(sigma_floor_px, 1e-6)
         scale = np.repeat(floor / np.sqrt(floor**2 + np.asarray(view_sigma_px, dtype=np.float64) ** 2), 4, axis=1)
-
-    def system(R_, t_):
-        r_, J_ = _square_system(R_, t_, Ms, corners_uv, local)
-        if scale is None:
-            return r_, J_
-        return r_ * scale[..., None], J_ * scale[..., None, None]
-
     X0 = corners_dlt(Ms, corners_uv)
     ok = np.all(np.isfinite(X0), axis=(1, 2))
     X0[~ok] = local[~ok]  # placeholders, never reported
     R, t = kabsch(local, X0)
-    lam = np.full(B, 1e-3)
-    active = ok.copy()
-    r, J = system(R, t)
-    cost, wts = _robust_cost(r, loss, f_scale_px)
-    for _ in range(max_iter):
-        if not active.any():
-            break
-        A, g = _normal_equations(r, J, wts)
-        diag = np.einsum("bii->bi", A) + 1e-12
-        damped = A + lam[:, None, None] * (np.eye(6) * diag[:, None, :])
-        delta = -_solve_each(damped, g)
-        broken = active & ~np.all(np.isfinite(delta), axis=1)
-        active &= ~broken
-        delta[~active] = 0.0
-        R_new = _rodrigues(delta[:, :3]) @ R
-        t_new = t + delta[:, 3:]
-        r_new, J_new = system(R_new, t_new)
-        cost_new, w_new = _robust_cost(r_new, loss, f_scale_px)
-        accept = active & (cost_new <= cost)
-        # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves
-        tiny = np.abs(delta).max(axis=1) < 1e-7
-        # a rejected tiny step is the minimum's rounding noise: stopping there changes nothing
-        converged = (accept & ((cost - cost_new <= 1e-12 * np.maximum(cost, 1e-30)) | tiny)) | (active & ~accept & tiny)
-        R[accept], t[accept], r[accept], J[accept], wts[accept] = (R_new[accept], t_new[accept], r_new[accept],
-                                                                   J_new[accept], w_new[accept])
-        cost[accept] = cost_new[accept]
-        lam[accept] = np.maximum(lam[accept] / 10, 1e-9)
-        lam[active & ~accept] *= 10
-        active &= ~converged & (lam <= 1e6)
+    R, t = np.ascontiguousarray(R), np.ascontiguousarray(t)  # iterated in place
+    A, r = gauss_newton_squares(np.ascontiguousarray(Ms, dtype=np.float64),
+                                np.ascontiguousarray(corners_uv, dtype=np.float64),
+                                np.ascontiguousarray(np.broadcast_to(local, (B, 4, 3)), dtype=np.float64),
+                                scale, R, t, ok, loss == "huber",
+                                float(f_scale_px), int(max_iter))
     rf = r.reshape(B, -1)
     dof = max(rf.shape[1] - 6, 1)
     sigma2 = np.maximum(np.sum(rf * rf, axis=1) / dof, sigma_floor_px**2)
-    r_px = r if scale is None else r / scale[..., None]
+    r_px = r / scale[..., None]
     rms = np.sqrt(np.mean(np.sum(r_px * r_px, axis=2), axis=1))
-    A, _ = _normal_equations(r, J, wts)
     cov = np.full((B, 6, 6), np.inf)
     b_ok = np.flatnonzero(ok)
     try:

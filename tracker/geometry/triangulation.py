@@ -13,7 +13,6 @@ import numpy as np
 from scipy.optimize import least_squares
 
 
-
 # ---------------------------------------------------------------------------- linear methods
 def _paper_rows(M: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two rows of the paper's eqs. 4-7 for one camera: C (2, 3), D (2,).
