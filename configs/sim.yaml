@@ -45,6 +45,7 @@ server:
   token: null            # bearer token for every endpoint; env ARMTRACK_TOKEN overrides
   history_s: 60.0        # per-joint history kept for /v1/joints/{name}/history
   cors_origins: []       # allowed browser origins; none by default
+  process: true          # the REST/WebSocket server in a process of its own, off the tracking loop
 
 sim:
   seed: 0
