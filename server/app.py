@@ -4,11 +4,14 @@ pipeline and stops it; nothing happens at import time."""
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import hmac
 import logging
 import os
 import time
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import (
@@ -22,7 +25,8 @@ from fastapi import (
     status,
 )
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from server.metrics import Metrics
@@ -35,6 +39,25 @@ log = logging.getLogger("armtrack.server")
 
 MAX_REQUEST_BYTES = 64 * 1024
 MAX_CLIENT_MESSAGES_PER_S = 20
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+# Browsers cannot set headers on a WebSocket: the page offers the subprotocols
+# "armtrack" (the one the server selects, so the token is never echoed) and
+# "bearer.<token, base64url without padding>" (a subprotocol must be an HTTP token).
+WS_SUBPROTOCOL = "armtrack"
+WS_BEARER_PREFIX = "bearer."
+
+
+def token_from_subprotocols(header: str) -> str:
+    """The token a browser offers in Sec-WebSocket-Protocol ("" when none or malformed)."""
+    for item in header.split(","):
+        item = item.strip()
+        if item.startswith(WS_BEARER_PREFIX):
+            b64 = item[len(WS_BEARER_PREFIX):]
+            try:
+                return base64.urlsafe_b64decode(b64 + "=" * (-len(b64) % 4)).decode()
+            except (binascii.Error, UnicodeDecodeError, ValueError):
+                return ""
+    return ""
 
 
 # ---------------------------------------------------------------------------- settings
@@ -117,8 +140,26 @@ class Stats(BaseModel):
     uptime_s: float
 
 
+class RerunInfo(BaseModel):
+    mode: str = Field(description="off | spawn | connect | save | web (the --rerun option)")
+    grpc_url: str | None = Field(default=None, description="web: Rerun's gRPC stream served by ArmTrack; connect: the "
+                                 "Rerun server the stream is sent to")
+    viewer_url: str | None = Field(default=None, description="web: the Rerun web viewer, connected to grpc_url")
+
+
+class Info(BaseModel):
+    service: str = "armtrack"
+    version: str
+    cameras: list[str]
+    joints: list[str]
+    history_s: float = Field(description="seconds of per-joint history kept")
+    token_required: bool
+    rerun: RerunInfo
+
+
 # ---------------------------------------------------------------------------- the app
-def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
+def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo | None = None) -> FastAPI:
+    """rerun: where the --rerun sink sends or serves its stream (shown by /v1/info and the page)."""
     history = PoseHistory(settings.history_s)
     hub = StreamHub()
     metrics = Metrics(pipeline)
@@ -162,12 +203,15 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
             return JSONResponse({"detail": f"request body larger than {MAX_REQUEST_BYTES} bytes"}, status_code=413)
         return await call_next(request)
 
+    def token_ok(given: str) -> bool:
+        return hmac.compare_digest(given.encode(), settings.token.encode())
+
     def check_token(request: Request) -> None:
         if settings.token is None:
             return
         auth = request.headers.get("authorization", "")
         given = auth[7:] if auth.lower().startswith("bearer ") else ""
-        if not hmac.compare_digest(given.encode(), settings.token.encode()):
+        if not token_ok(given):
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token",
                                 headers={"WWW-Authenticate": "Bearer"})
 
@@ -182,6 +226,20 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
         if name not in joint_names:
             raise HTTPException(404, f"unknown joint {name!r}; joints are {joint_names}")
         return name
+
+    # the page itself carries no data: served without a token; everything it shows needs one
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/v1/info", response_model=Info, dependencies=auth)
+    def get_info() -> Info:
+        """What this service tracks, and where its Rerun stream and viewer are."""
+        return Info(version=app.version, cameras=list(pipeline.tracker.rig.names), joints=joint_names,
+                    history_s=settings.history_s, token_required=settings.token is not None,
+                    rerun=rerun or RerunInfo(mode="off"))
 
     @app.get("/v1/joints", response_model=PosesFrame, dependencies=auth, response_model_exclude_none=True)
     def get_joints() -> PosesFrame:
@@ -262,11 +320,14 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
 
     @app.websocket("/v1/stream")
     async def stream(ws: WebSocket, joints: str | None = None, max_rate_hz: float | None = None):
-        """Every frame set as it is fused. ?joints=a,b filters joints; ?max_rate_hz caps the rate."""
+        """Every frame set as it is fused. ?joints=a,b filters joints; ?max_rate_hz caps the rate.
+        The token: an Authorization header, or (browsers) the subprotocols "armtrack" and
+        "bearer.<token as base64url>"."""
+        protocols = ws.headers.get("sec-websocket-protocol", "")
         if settings.token is not None:
             auth = ws.headers.get("authorization", "")
-            given = auth[7:] if auth.lower().startswith("bearer ") else ""
-            if not hmac.compare_digest(given.encode(), settings.token.encode()):
+            given = auth[7:] if auth.lower().startswith("bearer ") else token_from_subprotocols(protocols)
+            if not token_ok(given):
                 await ws.close(code=1008, reason="missing or wrong bearer token")
                 return
         sel = None
@@ -279,7 +340,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
         if max_rate_hz is not None and not (0 < max_rate_hz <= 1000):
             await ws.close(code=1008, reason="max_rate_hz: expected 0 < rate <= 1000")
             return
-        await ws.accept()
+        offered = {p.strip() for p in protocols.split(",")}
+        await ws.accept(subprotocol=WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None)
 
         async def reader():
             # clients have nothing to say; one that floods is closed

@@ -132,13 +132,18 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                               sim_settings=world.sim if world is not None else None, camera_every=4,
                               images=rerun_images)
         rr_logger.attach(pipeline)
-    app = create_app(settings, pipeline)
+    from server.app import RerunInfo
+
+    rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
+    app = create_app(settings, pipeline, rerun=rerun_info)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)
     server = _Server(config)
     stop = threading.Event()
     if banner:
         banner(settings)
+    if rerun_info.viewer_url:
+        print(f"  Rerun web viewer: {rerun_info.viewer_url}")
     _status_thread(pipeline, stop)
     if duration_s is not None:
         threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
@@ -178,7 +183,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     settings = _settings_from(a, cfg)
 
     def banner(s):
-        print(f"ArmTrack serving on http://{s.host}:{s.port}  (REST /v1/joints, WebSocket /v1/stream, "
+        print(f"ArmTrack serving on http://{s.host}:{s.port}  (live page /, REST /v1/joints, WebSocket /v1/stream, "
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
@@ -201,6 +206,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     def banner(s):
         base = f"http://{s.host}:{s.port}"
         print("ArmTrack demo: three simulated cameras, live.")
+        print(f"  live page:    {base}/")
         print(f"  joints now:   {base}/v1/joints        (curl {base}/v1/joints)")
         print(f"  live stream:  armtrack watch ws://{s.host}:{s.port}/v1/stream")
         print(f"  API docs:     {base}/docs     cameras: {base}/v1/cameras     stats: {base}/v1/stats")
@@ -265,7 +271,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--record", help="record detections and poses to this folder (replayable)")
         p.add_argument("--duration", type=float, help="stop after this many seconds")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
-                       help="off | spawn | connect URL | save FILE.rrd | web")
+                       help="off | spawn | connect URL | save FILE.rrd | web [GRPC_PORT:WEB_PORT] (default 9876:9090)")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
 

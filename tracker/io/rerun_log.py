@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
+import urllib.parse
 from collections import deque
 from pathlib import Path
 
@@ -45,6 +47,31 @@ CLASSES = {"nview": 1, "pairwise_centroid": 2, "mono": 3, "truth": 4, "arm": 5, 
 CLASS_COLOURS = {**METHOD_COLOURS, "truth": TRUTH_COLOUR, "arm": (180, 180, 180), "tag": (255, 220, 0),
                  "reprojection": (255, 0, 255), "x": (255, 0, 0), "y": (0, 255, 0), "z": (0, 0, 255)}
 MODES = ("spawn", "connect", "save", "web")
+WEB_DEFAULT_PORTS = (9876, 9090)  # Rerun's own defaults: gRPC, web viewer
+
+
+def web_ports(target: str | None) -> tuple[int, int]:
+    """--rerun web [GRPC_PORT:WEB_PORT] -> (gRPC port, web viewer port)."""
+    if not target:
+        return WEB_DEFAULT_PORTS
+    parts = target.split(":")
+    if len(parts) != 2 or not all(x.isdigit() and 0 < int(x) < 65536 for x in parts):
+        raise ConfigError(f"--rerun web {target}: expected GRPC_PORT:WEB_PORT, e.g. --rerun web 9876:9090")
+    return int(parts[0]), int(parts[1])
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))  # Rerun binds every interface
+            return True
+        except OSError:
+            return False
+
+
+def viewer_url(web_port: int, grpc_url: str) -> str:
+    """The address that opens Rerun's web viewer connected to grpc_url."""
+    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
 
 
 def blueprint(cameras: list[str]) -> rrb.Blueprint:
@@ -72,6 +99,11 @@ def check_target(mode: str, target: str | None) -> None:
             raise ConfigError(f"--rerun save {target}: folder {folder} does not exist")
         if not os.access(folder, os.W_OK):
             raise ConfigError(f"--rerun save {target}: folder {folder} is not writable")
+    if mode == "web":
+        for what, port in zip(("gRPC", "web viewer"), web_ports(target)):
+            if not _port_free(port):  # Rerun itself only logs an error and serves nothing
+                raise ConfigError(f"--rerun web: the {what} port {port} is in use; choose others with "
+                                  "--rerun web GRPC_PORT:WEB_PORT")
 
 
 class RerunLogger:
@@ -92,16 +124,20 @@ class RerunLogger:
         self.camera_every = max(int(camera_every), 1)
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
+        self.endpoints: dict = {"mode": mode}  # where the stream goes (RerunInfo's fields)
         if mode == "save":
             self.rec.save(target, default_blueprint=bp)
         elif mode == "spawn":
             self.rec.spawn(default_blueprint=bp)
         elif mode == "connect":
             self.rec.connect_grpc(target, default_blueprint=bp) if target else self.rec.connect_grpc(default_blueprint=bp)
+            self.endpoints["grpc_url"] = target or "rerun+http://127.0.0.1:9876/proxy"
         elif mode == "web":
-            url = self.rec.serve_grpc(default_blueprint=bp)
-            rr.serve_web_viewer(connect_to=url, open_browser=False)
-            log.info("Rerun web viewer on http://localhost:9090 (data %s)", url)
+            grpc_port, web_port = web_ports(target)
+            url = self.rec.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+            rr.serve_web_viewer(web_port=web_port, connect_to=url, open_browser=False)
+            self.endpoints.update(grpc_url=url, viewer_url=viewer_url(web_port, url))
+            log.info("Rerun web viewer on %s (data %s)", self.endpoints["viewer_url"], url)
         self._traj: dict[str, deque] = {j.name: deque() for j in scene.joints}
         self._plots: dict[str, list] = {}
         self.plot_batch = 10
@@ -237,7 +273,7 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", None))
+    conn.send(("ready", logger.endpoints))
     while True:
         try:
             msg = conn.recv()
@@ -281,6 +317,7 @@ class LiveRerun:
         self._stop = False
         self.sent = 0
         self.skipped = 0
+        self.endpoints: dict = {"mode": mode}
         # wait for the recording to exist: a bad target is the caller's error, raised here
         if not self._conn.poll(60.0):
             self._proc.kill()
@@ -293,6 +330,7 @@ class LiveRerun:
         if kind != "ready":
             self._proc.join(5)
             raise ConfigError(f"--rerun {mode}{' ' + target if target else ''}: {why}")
+        self.endpoints = why  # the hand-shake's payload: where the stream goes
 
     def attach(self, pipeline) -> None:
         from tracker.live.worker import DropOldestQueue
