@@ -6,6 +6,7 @@ protocol is spoken with the `websockets` package: one page target, commands by i
 from __future__ import annotations
 
 import base64
+import contextlib
 import itertools
 import json
 import re
@@ -90,7 +91,8 @@ class Page:
     """One tab: send(method, **params) -> result; events are kept in `events`."""
 
     def __init__(self, ws_url: str):
-        self.ws = connect(ws_url, max_size=None, open_timeout=30)
+        self._stack = contextlib.ExitStack()
+        self.ws = self._stack.enter_context(connect(ws_url, max_size=None, open_timeout=30))
         self.ids = itertools.count(1)
         self.events: list[dict] = []
         self.send("Page.enable")
@@ -112,6 +114,7 @@ class Page:
             self.events.append(msg)
 
     def navigate(self, url: str) -> None:
+        self.events.clear()  # console errors are those of this page load on
         self.send("Page.navigate", url=url)
 
     def eval(self, expression: str):
@@ -138,6 +141,6 @@ class Page:
 
     def close(self) -> None:
         try:
-            self.ws.close()
+            self._stack.close()
         except Exception:  # noqa: BLE001 - the browser may already be gone
             pass
