@@ -92,7 +92,7 @@ class Page:
 
     def __init__(self, ws_url: str):
         self._stack = contextlib.ExitStack()
-        self.ws = self._stack.enter_context(connect(ws_url, max_size=None, open_timeout=30))
+        self.ws = self._stack.enter_context(connect(ws_url, max_size=None, open_timeout=30, ping_interval=None))
         self.ids = itertools.count(1)
         self.events: list[dict] = []
         self.send("Page.enable")

@@ -1,6 +1,8 @@
 """Security: loopback by default, tokens, CORS, no file paths, and schemathesis against the
 app's own OpenAPI schema on a real uvicorn."""
 
+import base64
+import json
 import logging
 import subprocess
 import sys
@@ -87,12 +89,26 @@ def test_token_is_never_logged(tmp_path, frames):
         h = {"Authorization": f"Bearer {token}"}
         wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=1).status_code == 200, 40)
         httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"})
+        # the browser's way (the live page): the token in a WebSocket subprotocol, right and wrong
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        def b64url(text):
+            return base64.urlsafe_b64encode(text.encode()).decode().rstrip("=")
+
+        url = f"ws://127.0.0.1:{port}/v1/stream"
+        with connect(url, subprotocols=["armtrack", "bearer." + b64url(token)]) as ws:
+            assert "joints" in json.loads(ws.recv(timeout=10))
+        with pytest.raises(InvalidStatus):
+            with connect(url, subprotocols=["armtrack", "bearer." + b64url(token[::-1])]) as ws:
+                ws.recv(timeout=5)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, out
-    assert token not in out
+    assert token not in out and token[::-1] not in out
+    assert b64url(token) not in out and b64url(token[::-1]) not in out
 
 
 def test_api_fuzzed_against_its_own_schema(api):
@@ -101,7 +117,7 @@ def test_api_fuzzed_against_its_own_schema(api):
 
     schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
-    assert len(ops) == 7  # joints, joint, history, cameras, health, stats, metrics
+    assert len(ops) == 8  # info, joints, joint, history, cameras, health, stats, metrics (not the page: no data)
     for op in ops:
         @given(case=op.as_strategy())
         @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)

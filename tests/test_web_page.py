@@ -5,15 +5,14 @@ same frame set (a WebSocket client of the test's own), the REST history and the 
 The screenshots are kept in tests/artifacts/ (gitignored)."""
 
 import base64
-import contextlib
 import json
-import threading
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 from live_helpers import ServerThread, free_port, wait_until
+from stream_log import StreamLog
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -73,34 +72,6 @@ def serve(sim_frames, token=None):
     srv = ServerThread(create_app(ServerConfig(history_s=30.0, token=token), pipeline), free_port(), token=token)
     srv.world = world
     return srv
-
-
-class StreamLog:
-    """Every frame set the server streams (no rate cap), by frame number, from a thread."""
-
-    def __init__(self, port: int, headers: dict):
-        self.by_frame: dict[int, dict] = {}
-        self._stop = threading.Event()
-        self._stack = contextlib.ExitStack()
-        self._ws = self._stack.enter_context(connect(f"ws://127.0.0.1:{port}/v1/stream", additional_headers=headers,
-                                                     open_timeout=10))
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while not self._stop.is_set():
-            try:
-                p = json.loads(self._ws.recv(timeout=1))
-            except TimeoutError:
-                continue
-            except Exception:  # noqa: BLE001 - closed at the end
-                return
-            self.by_frame[p["frame"]] = p
-
-    def close(self):
-        self._stop.set()
-        self._stack.close()
-        self._thread.join(5)
 
 
 def read_page(page) -> dict:
