@@ -160,7 +160,10 @@ def test_page_shows_the_live_joints_cameras_and_stats(sim_frames, browser):
             lat = next(v[1] for k, v in shown["stats"].items() if k.startswith("latency capture → fused (ms"))
             assert lat.startswith("p50 ") and float(lat.split(",")[0].split()[1]) > 0
             assert shown["conn"] == "live"
-            assert all(n >= 10 for n in shown["points"].values()) and len(shown["points"]) == 3, shown["points"]
+            # the plots hold the last seconds: one canvas per joint, filling up (15 messages/s)
+            points = wait_until(lambda: (n := read_page(page)["points"]) and len(n) == 3 and all(
+                v >= 30 for v in n.values()) and n, 20)
+            assert sorted(points) == ["joint1", "joint2", "joint3"]
             assert "/docs" in shown["links"] and "/metrics" in shown["links"] and not shown["rerun_link_shown"]
             assert page.console_errors() == []
             shot = page.screenshot(ARTIFACTS / "web_page.png")

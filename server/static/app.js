@@ -6,6 +6,7 @@ const STREAM_RATE_HZ = 15;   // what the browser asks of /v1/stream (?max_rate_h
 const POLL_MS = 1000;        // cameras, health, stats
 const WINDOW_S = 10;         // plotted history, seconds of the poses' timestamps
 const TOKEN_KEY = "armtrack_token";
+const DRAW_MS = 200;         // plot refresh
 
 const state = {
   token: sessionStorage.getItem(TOKEN_KEY) || "",
@@ -17,7 +18,7 @@ const state = {
   rateT0: performance.now(),
   dirty: false,
   polling: null,
-  drawing: false,
+  drawing: null,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -76,8 +77,8 @@ async function boot() {
   connect();
   poll();
   state.polling = setInterval(poll, POLL_MS);
-  if (!state.drawing) requestAnimationFrame(frameLoop);
-  state.drawing = true;
+  // a timer, not requestAnimationFrame: that one stops in hidden tabs and headless browsers
+  if (!state.drawing) state.drawing = setInterval(redraw, DRAW_MS);
 }
 
 function askToken(msg) {
@@ -248,7 +249,7 @@ function renderStats(s) {
 }
 
 // ------------------------------------------------------------------ plots
-function frameLoop() {
+function redraw() {
   const now = performance.now();
   if (now - state.rateT0 > 2000) {
     $("msg-rate").textContent = (1000 * state.shown / (now - state.rateT0)).toFixed(1);
@@ -259,7 +260,6 @@ function frameLoop() {
     state.dirty = false;
     for (const name of Object.keys(state.series)) drawJoint(name, state.series[name]);
   }
-  requestAnimationFrame(frameLoop);
 }
 
 const AXES = [["x", "#d33"], ["y", "#2a2"], ["z", "#36c"]];
