@@ -217,6 +217,7 @@ def test_page_asks_for_the_token_and_streams_with_it(sim_frames, browser):
             # a reload keeps the token for the tab's session: straight to the data
             page.navigate(srv.base + "/")
             wait_until(lambda: shown_frame(page) >= 0 and not read_page(page)["auth_shown"], 30)
+            wait_until(lambda: (n := read_page(page)["points"]) and len(n) == 3 and min(n.values()) >= 10, 20)
             assert page.console_errors() == []
             print(f"screenshot: {page.screenshot(ARTIFACTS / 'web_page_token.png')}")
         finally:
