@@ -4,6 +4,7 @@ app's own OpenAPI schema on a real uvicorn."""
 import base64
 import json
 import logging
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -83,7 +84,8 @@ def test_token_is_never_logged(tmp_path, frames):
     cfg.write_text(yaml.safe_dump(d))
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
-    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port), "--duration", "6"],
+    # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine)
+    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         h = {"Authorization": f"Bearer {token}"}
@@ -102,6 +104,7 @@ def test_token_is_never_logged(tmp_path, frames):
         with pytest.raises(InvalidStatus):
             with connect(url, subprotocols=["armtrack", "bearer." + b64url(token[::-1])]) as ws:
                 ws.recv(timeout=5)
+        proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
