@@ -129,12 +129,22 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                               sim_settings=world.sim if world is not None else None, camera_every=4,
                               images=rerun_images)
         rr_logger.attach(pipeline)
+    from server.app import RerunInfo
+
+    rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
+
+    def full_banner(settings):
+        if banner:
+            banner(settings)
+        if rerun_info.viewer_url:
+            print(f"  Rerun web viewer: {rerun_info.viewer_url}")
+
     stop = threading.Event()
     try:
         if settings.process:
-            _serve_from_process(settings, pipeline, stop, banner, duration_s)
+            _serve_from_process(settings, pipeline, stop, full_banner, duration_s, rerun_info)
         else:
-            _serve_in_process(settings, pipeline, stop, banner, duration_s)
+            _serve_in_process(settings, pipeline, stop, full_banner, duration_s, rerun_info)
     finally:
         stop.set()
         if rr_logger is not None:
@@ -146,13 +156,14 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
     return 0
 
 
-def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None) -> None:
+def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
+                      rerun_info=None) -> None:
     """uvicorn in this process: the app's lifespan starts and stops the pipeline."""
     import uvicorn
 
     from server.app import create_app
 
-    app = create_app(settings, pipeline)
+    app = create_app(settings, pipeline, rerun=rerun_info)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)
     server = _Server(config)
@@ -164,14 +175,15 @@ def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duratio
     server.run()
 
 
-def _serve_from_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None) -> None:
+def _serve_from_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
+                        rerun_info=None) -> None:
     """The server in a process of its own (server/process.py); this process tracks until
     SIGINT/SIGTERM, the duration, or the server's end."""
     import signal
 
     from server.process import ServerProcess
 
-    srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel())
+    srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel(), rerun=rerun_info)
     try:
         srv.start()
     except RuntimeError as exc:
@@ -223,7 +235,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     settings = _settings_from(a, cfg)
 
     def banner(s):
-        print(f"ArmTrack serving on http://{s.host}:{s.port}  (REST /v1/joints, WebSocket /v1/stream, "
+        print(f"ArmTrack serving on http://{s.host}:{s.port}  (live page /, REST /v1/joints, WebSocket /v1/stream, "
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
@@ -246,6 +258,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     def banner(s):
         base = f"http://{s.host}:{s.port}"
         print("ArmTrack demo: three simulated cameras, live.")
+        print(f"  live page:    {base}/")
         print(f"  joints now:   {base}/v1/joints        (curl {base}/v1/joints)")
         print(f"  live stream:  armtrack watch ws://{s.host}:{s.port}/v1/stream")
         print(f"  API docs:     {base}/docs     cameras: {base}/v1/cameras     stats: {base}/v1/stats")
@@ -310,7 +323,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--record", help="record detections and poses to this folder (replayable)")
         p.add_argument("--duration", type=float, help="stop after this many seconds")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
-                       help="off | spawn | connect URL | save FILE.rrd | web")
+                       help="off | spawn | connect URL | save FILE.rrd | web [GRPC_PORT:WEB_PORT] (default 9876:9090)")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
 

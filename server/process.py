@@ -56,13 +56,13 @@ class ServerProcess:
     it the pipeline's frame sets and status. start() returns once the server is listening
     (or raises with the reason it could not); wait() until it has stopped."""
 
-    def __init__(self, settings, pipeline, log_level: int = logging.INFO):
+    def __init__(self, settings, pipeline, log_level: int = logging.INFO, rerun=None):
         self.pipeline = pipeline
         self.port = settings.port
         data_r, data_w = MP_CONTEXT.Pipe(duplex=False)
         self._ctrl, ctrl_child = MP_CONTEXT.Pipe()
         info = {"scene": pipeline.tracker.scene, "rig": pipeline.tracker.rig, "cameras": list(pipeline.workers),
-                "log_level": log_level}
+                "log_level": log_level, "rerun": rerun}
         self.proc = MP_CONTEXT.Process(target=_server_main, name="armtrack-server", daemon=True,
                                        args=(settings, info, data_r, ctrl_child))
         self._data_r, self._ctrl_child = data_r, ctrl_child
@@ -244,7 +244,7 @@ def _server_main(settings, info: dict, data_conn, ctrl_conn) -> None:
 
     logging.basicConfig(level=info["log_level"], format="%(levelname)s %(name)s: %(message)s")
     remote = RemotePipeline(info, data_conn)
-    app = create_app(settings, remote)
+    app = create_app(settings, remote, rerun=info["rerun"])
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)
     server = _Server(config)

@@ -2,7 +2,6 @@
 stopped reading, and a server process that dies."""
 
 import threading
-import time
 
 import httpx
 from live_helpers import free_port, sim_pipeline, wait_until
