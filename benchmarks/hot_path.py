@@ -108,7 +108,7 @@ def server_sink(pipeline, rerun: bool = False):
         r, w = MP_CONTEXT.Pipe(duplex=False)
         MP_CONTEXT.Process(target=_drain, args=(r,), daemon=True).start()
         writer = PipeWriter(w)
-        sinks.append(lambda fs, poses, images: writer.send(pack_frame_set(fs, poses, None)))
+        sinks.append(lambda fs, poses, images: writer.send(pack_frame_set(fs, poses)))
 
     def sink(fs, poses, images):
         for s in sinks:

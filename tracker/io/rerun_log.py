@@ -275,6 +275,7 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", logger.endpoints))
+    images, images_frame = {}, None
     while True:
         try:
             msg = data.recv_bytes()
@@ -282,7 +283,15 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
             break
         if msg == b"":
             break
-        fs, poses, images = unpack_frame_set(msg)
+        if msg[:1] == b"I":  # an image: it comes before its frame set
+            camera, frame, image = pickle.loads(msg[1:])
+            if images_frame != frame:
+                images, images_frame = {}, frame
+            images[camera] = image
+            continue
+        fs, poses = unpack_frame_set(msg)
+        if images_frame != fs.frame:
+            images = {}
         truth = None
         src = getattr(poses, "source_frame", None)
         if world is not None and src is not None:
@@ -295,21 +304,34 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
     logger.close()
 
 
-def pack_frame_set(fs: FrameSet, poses: PosesFrame, images: dict | None) -> bytes:
-    """A frame set as the Rerun process needs it, compactly: the poses' JSON, each camera's
-    tag ids and corners (float32), and the (already downscaled) images if any. ~20x cheaper
-    to pickle than the FrameSet and PosesFrame objects themselves."""
+IMAGE_BYTES = 200_000  # an image goes to the Rerun process in one pipe message of at most this
+
+
+def pack_frame_set(fs: FrameSet, poses: PosesFrame) -> bytes:
+    """A frame set as the Rerun process needs it, compactly: the poses' JSON and each
+    camera's tag ids and corners (float32). ~20x cheaper to pickle than the FrameSet and
+    PosesFrame objects themselves. Images go in messages of their own (pack_image)."""
     dets = {c: (np.array([d.tag_id for d in ds], dtype=np.int32),
                 np.array([d.corners_px for d in ds], dtype=np.float32).reshape(-1, 4, 2))
             for c, ds in fs.detections.items()}
-    return pickle.dumps((to_json_bytes(poses), fs.frame, fs.timestamp, dets, images or None), protocol=5)
+    return b"F" + pickle.dumps((to_json_bytes(poses), fs.frame, fs.timestamp, dets), protocol=5)
 
 
-def unpack_frame_set(msg: bytes) -> tuple[FrameSet, PosesFrame, dict]:
-    poses_json, frame, timestamp, dets, images = pickle.loads(msg)
+def pack_image(camera: str, frame: int, image: np.ndarray, scale: float) -> bytes:
+    """One camera's image of frame set `frame`, downscaled by `scale`, or further so that it
+    stays under IMAGE_BYTES (a larger message would not fit the pipe's free space)."""
+    import cv2
+
+    scale = min(scale, float(np.sqrt(IMAGE_BYTES / max(image.nbytes, 1))))
+    small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return b"I" + pickle.dumps((camera, frame, small), protocol=5)
+
+
+def unpack_frame_set(msg: bytes) -> tuple[FrameSet, PosesFrame]:
+    poses_json, frame, timestamp, dets = pickle.loads(msg[1:])
     detections = {c: [TagDetection(c, frame, int(i), k, k.mean(axis=0)) for i, k in zip(ids, corners.astype(np.float64))]
                   for c, (ids, corners) in dets.items()}
-    return FrameSet(frame, timestamp, detections), PosesFrame.model_validate_json(poses_json), images or {}
+    return FrameSet(frame, timestamp, detections), PosesFrame.model_validate_json(poses_json)
 
 
 class LiveRerun:
@@ -321,7 +343,7 @@ class LiveRerun:
     poses' JSON and the tag corners, ~50 us) and writes it down a pipe to the logging
     process without ever waiting (PipeWriter: when Rerun falls behind by the pipe's buffer,
     frame sets are skipped and counted). Images, when asked for, go on every camera_every-th
-    set only, downscaled here by image_scale."""
+    set only, downscaled here by image_scale, one message per camera (pack_image)."""
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
                  sim_settings=None, **kwargs):
@@ -364,14 +386,11 @@ class LiveRerun:
 
         def sink(fs, poses, images):
             nonlocal n
-            small = None
             if self._images and images and n % self._camera_every == 0:
-                import cv2
-
-                small = {c: cv2.resize(img, None, fx=self._image_scale, fy=self._image_scale,
-                                       interpolation=cv2.INTER_AREA) for c, img in images.items()}
+                for c, img in images.items():  # first: the frame set message completes them
+                    self._writer.send(pack_image(c, fs.frame, img, self._image_scale))
             n += 1
-            if self._writer.send(pack_frame_set(fs, poses, small)):
+            if self._writer.send(pack_frame_set(fs, poses)):
                 self.sent += 1
             else:
                 self.skipped += 1
