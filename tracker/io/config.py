@@ -53,6 +53,9 @@ class SimArmSpec(_Strict):
     joint_min_rad: tuple[float, float, float, float] = (-0.5, -0.3, -0.2, -0.3)
     joint_max_rad: tuple[float, float, float, float] = (0.5, 0.5, 0.9, 0.6)
     tag_tilt_rad: float = Field(default=0.45, description="tag faces tilted up from vertical")
+    rigid_tags: bool = Field(default=False, description="tags fixed on their links, as a URDF describes them "
+                             "(the data set then has arm/arm.urdf, the mounts in scene.json and gt_joints.csv); "
+                             "false: the older mount, in which each tag turns with only 0.35 of its link's pitch")
 
 
 class SimOcclusion(_Strict):
@@ -60,6 +63,8 @@ class SimOcclusion(_Strict):
     tag_id: int
     distance_m: float = Field(default=0.4, gt=0, description="card distance from the camera")
     size_m: float = Field(default=0.11, gt=0, description="width of the card's shadow at the tag, metres")
+    start_s: float = Field(default=0.0, description="the card is in place from this time (s, true clock)")
+    end_s: float | None = Field(default=None, description="until this time (s); default for ever")
 
 
 class SimWorldTag(WorldTagSpec):
@@ -217,7 +222,7 @@ class ArmtrackConfig(_Strict):
 
     def scene_spec(self) -> SceneSpec:
         if self.scene is not None:
-            return self.scene
+            return self.scene.with_arm_paths(self.base_dir)
         if self.scene_file is not None:
             return read_scene(self.resolve(self.scene_file))
         return self.sim.scene_spec()

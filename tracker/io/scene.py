@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tracker.errors import ConfigError, format_validation_error
 from tracker.geometry.transforms import validate_transform
@@ -45,6 +45,39 @@ class BoardSpec(BaseModel):
     dictionary: str | None = Field(default=None, description="ChArUco aruco dictionary name")
 
 
+class ArmTagMount(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    link: str = Field(min_length=1, description="the URDF link the tag is fixed to")
+    T_link_tag: list[list[float]] = Field(description="4x4 transform from the tag's own frame to the link's frame (metres)")
+
+    @field_validator("T_link_tag")
+    @classmethod
+    def _rigid(cls, v):
+        validate_transform(np.array(v, dtype=np.float64), "T_link_tag")
+        return v
+
+
+class ArmSpec(BaseModel):
+    """The optional `arm` block: the arm's kinematic model (URDF) and where its joint tags
+    sit on it (tracker/arm/). Paths are relative to the file that names them."""
+
+    model_config = ConfigDict(extra="forbid")
+    urdf: str = Field(min_length=1, description="URDF file of the arm")
+    base_link: str = Field(min_length=1, description="URDF link fixed in the world")
+    tip_link: str = Field(min_length=1, description="URDF link whose pose is the end effector's")
+    T_world_base: list[list[float]] = Field(default_factory=lambda: np.eye(4).tolist(),
+                                            description="4x4 transform from base_link's frame to the world frame")
+    tags: dict[str, ArmTagMount] = Field(min_length=1, description="joint name (of `joints`) -> its tag's mount")
+    prior_sigma_rad: float = Field(default=0.3, gt=0, description="weak prior: each angle near its previous value")
+    max_rms_px: float = Field(default=3.0, gt=0, description="a fit worse than this starts again from many guesses")
+
+    @field_validator("T_world_base")
+    @classmethod
+    def _rigid(cls, v):
+        validate_transform(np.array(v, dtype=np.float64), "T_world_base")
+        return v
+
+
 class SceneSpec(BaseModel):
     """The scene.json schema. Extra keys are kept (a data set may carry more)."""
 
@@ -55,6 +88,7 @@ class SceneSpec(BaseModel):
     world_tags: list[WorldTagSpec] = Field(min_length=1)
     joints: list[JointSpec] = Field(default_factory=list)
     board: BoardSpec | None = None
+    arm: ArmSpec | None = Field(default=None, description="the arm's URDF and tag mounts (joint angles)")
 
     @field_validator("world_tags")
     @classmethod
@@ -73,6 +107,23 @@ class SceneSpec(BaseModel):
             raise ValueError("joint names and tag ids must be unique")
         return v
 
+    @model_validator(mode="after")
+    def _arm_tags(self):
+        if self.arm is not None:
+            names = [j.name for j in self.joints]
+            bad = [k for k in self.arm.tags if k not in names]
+            if bad:
+                raise ValueError(f"arm.tags: {bad} are not joints of the scene (joints: {names})")
+        return self
+
+    def with_arm_paths(self, base_dir: str | Path) -> SceneSpec:
+        """This scene with arm.urdf made absolute against base_dir (the folder of the file
+        that named it)."""
+        if self.arm is None or Path(self.arm.urdf).is_absolute():
+            return self
+        arm = self.arm.model_copy(update={"urdf": str((Path(base_dir) / self.arm.urdf).resolve())})
+        return self.model_copy(update={"arm": arm})
+
 
 def read_scene(path: str | Path) -> SceneSpec:
     path = Path(path)
@@ -83,7 +134,7 @@ def read_scene(path: str | Path) -> SceneSpec:
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     try:
-        return SceneSpec.model_validate(data)
+        return SceneSpec.model_validate(data).with_arm_paths(path.parent)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(path, exc)) from None
 

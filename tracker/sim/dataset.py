@@ -133,7 +133,16 @@ def write_dataset(sim: SimSettings, out: str | Path, with_calib: bool = True, pr
         for cam in world.rig.names:
             write_timestamps(out / "frames" / cam / "timestamps.csv",
                              {f: world.reported_time(cam, f) for f in range(sim.frames)})
-    write_scene(out / "scene.json", world.scene_spec())
+    scene = world.scene_spec()
+    if sim.arm.rigid_tags:  # the arm as a URDF, its tag mounts and its true joint angles (tracker/sim/urdf.py)
+        from tracker.sim.urdf import URDF_NAME, sim_arm_spec, sim_joint_names, write_gt_joints, write_sim_urdf
+
+        write_sim_urdf(sim, out / URDF_NAME)
+        scene = scene.model_copy(update={"arm": sim_arm_spec(sim)})
+        write_gt_joints(out / "gt_joints.csv", [(f, t, world.truth_at(t).q_rad if world.free_running
+                                                 else world.truth(f).q_rad) for f, t in gt_instants(world)],
+                        sim_joint_names(sim), world.free_running)
+    write_scene(out / "scene.json", scene)
     write_gt(out / "gt.csv", world)
     write_rig(out / "rig_true.yaml", world.rig)
     write_truth_points(out / "truth_points.yaml", world)

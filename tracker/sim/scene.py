@@ -89,15 +89,35 @@ def arm_tag_transforms(sim: SimSettings, q: np.ndarray) -> list[np.ndarray]:
         positions.append(p.copy())
     out = []
     pitch = 0.0
+    follow, offsets = (1.0, tag_pitch_offsets(sim)) if arm.rigid_tags else (0.35, np.zeros(len(positions)))
     for k, pos in enumerate(positions):
         if k > 0:
             pitch += q[k]
         # tag frame: x = world x (turned by yaw), face normal toward -y and up
-        tilt = arm.tag_tilt_rad + 0.35 * pitch
+        tilt = arm.tag_tilt_rad + follow * pitch - offsets[k]
         R_face = np.array([[1, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]).T  # columns: x, y, z of the tag
         R = Rz @ _rot_x(-tilt) @ R_face
         out.append(make_transform(R, pos))
     return out
+
+
+def joint_limits(sim: SimSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(n_q,) lower and upper joint limits, rad: base yaw, then one pitch per link (longer
+    arms repeat the last limits)."""
+    arm = sim.arm
+    n_q = max(len(sim.joints), 4)
+    lo = np.resize(np.array(arm.joint_min_rad), n_q)
+    hi = np.resize(np.array(arm.joint_max_rad), n_q)
+    lo[4:], hi[4:] = arm.joint_min_rad[-1], arm.joint_max_rad[-1]
+    return lo, hi
+
+
+def tag_pitch_offsets(sim: SimSettings) -> np.ndarray:
+    """(n_joints,) rad: rigid tags are mounted on their links turned back by the link's
+    pitch at mid-range, so that each faces the cameras (tilted by arm.tag_tilt_rad) there."""
+    lo, hi = joint_limits(sim)
+    mid = (lo + hi) / 2
+    return np.array([0.0] + [float(np.sum(mid[1:k + 1])) for k in range(1, len(sim.joints))])
 
 
 class Trajectory:
@@ -112,11 +132,8 @@ class Trajectory:
 
     def __init__(self, sim: SimSettings):
         rng = np.random.default_rng(sim.seed)
-        arm = sim.arm
-        n_q = max(len(sim.joints), 4)  # base yaw + one pitch per link (longer arms repeat the last limits)
-        lo = np.resize(np.array(arm.joint_min_rad), n_q)
-        hi = np.resize(np.array(arm.joint_max_rad), n_q)
-        lo[4:], hi[4:] = arm.joint_min_rad[-1], arm.joint_max_rad[-1]
+        lo, hi = joint_limits(sim)
+        n_q = len(lo)
         self.lo, self.hi = lo, hi
         self.poses = lo + (hi - lo) * rng.uniform(0.15, 0.85, size=(max(sim.n_hold_poses, 1), n_q))
         self.hold, self.move = sim.hold_frames, sim.move_frames
@@ -156,6 +173,7 @@ class SimFrameTruth:
     frame: int
     timestamp_s: float
     T_world_tags: dict[int, np.ndarray]  # joint tag id -> (4, 4)
+    q_rad: np.ndarray | None = None  # (n_joints,) the arm's joint angles (base yaw, then the pitches)
 
 
 class SimWorld:
@@ -212,8 +230,10 @@ class SimWorld:
 
     # ------------------------------------------------------------------ truth
     def truth_at_nominal(self, u: float) -> SimFrameTruth:
-        Ts = arm_tag_transforms(self.sim, self.trajectory.q_at(u))
-        return SimFrameTruth(int(round(u)), u / self.sim.fps, {j.tag_id: T for j, T in zip(self.sim.joints, Ts)})
+        q = self.trajectory.q_at(u)
+        Ts = arm_tag_transforms(self.sim, q)
+        return SimFrameTruth(int(round(u)), u / self.sim.fps, {j.tag_id: T for j, T in zip(self.sim.joints, Ts)},
+                             q[: len(self.sim.joints)])
 
     def truth(self, frame: int) -> SimFrameTruth:
         """The truth at nominal frame `frame` (time frame / fps): what triggered cameras see."""
@@ -258,7 +278,7 @@ class SimWorld:
         cam = self.rig[camera]
         out = []
         for occ in self.sim.occlusions:
-            if occ.camera != camera:
+            if occ.camera != camera or tr.timestamp_s < occ.start_s or (occ.end_s is not None and tr.timestamp_s > occ.end_s):
                 continue
             target = tr.T_world_tags[occ.tag_id][:3, 3]
             c = cam.center_w

@@ -1,0 +1,1 @@
+"""The arm: kinematic model (URDF), joint-angle fit, mount calibration."""
