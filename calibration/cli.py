@@ -5,6 +5,7 @@
                                   --squares 12x9 --square-m 0.03 --out cam0.yaml
     armtrack calibrate extrinsics --scene scene.json --frames cam0=DIR --intrinsics cam0=cam0.yaml ... --out rig.yaml
     armtrack calibrate stereo --left DIR --right DIR --board chessboard --squares 10x7 --square-m 1
+    armtrack calibrate arm --dataset DIR [--rig rig.yaml] [--joints encoders.csv] [--out arm.json]
 """
 
 from __future__ import annotations
@@ -180,6 +181,24 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_arm(a: argparse.Namespace) -> int:
+    from calibration.arm import calibrate_arm_dataset, write_arm_calibration
+    from tracker.io.rig import read_rig
+    from tracker.io.scene import read_scene
+
+    dataset = Path(a.dataset)
+    scene = read_scene(dataset / "scene.json")
+    rig_path = Path(a.rig) if a.rig else dataset / "rig.yaml"
+    rig = read_rig(rig_path)
+    cal = calibrate_arm_dataset(dataset, rig, scene, a.joints, a.zero_offsets, a.max_frames, progress=not a.quiet)
+    for line in cal.report_lines():
+        print(line)
+    out = Path(a.out) if a.out else rig_path.parent / "arm.json"
+    for p in write_arm_calibration(out, scene.arm, cal):
+        print(f"written: {p}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("calibrate", help="calibrate cameras: intrinsics from boards, extrinsics from world tags")
     c.add_argument("--time-offsets", dest="time_offsets", action=argparse.BooleanOptionalAction, default=None,
@@ -215,6 +234,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--max-frames", type=int, default=60)
     e.add_argument("--out", required=True, help="rig YAML")
     e.set_defaults(calibrate_func=cmd_extrinsics)
+
+    r = cs.add_parser("arm", help="the arm's base pose and tag mounts (T_link_tag) from a recorded motion")
+    r.add_argument("--dataset", required=True, help="data-set folder whose scene.json has a nominal 'arm' block")
+    r.add_argument("--rig", help="rig YAML (default DIR/rig.yaml)")
+    r.add_argument("--joints", help="encoder readings CSV (frame,timestamp_s,joint,angle_rad); without them the "
+                                    "angles of every frame set are estimated too")
+    r.add_argument("--zero-offsets", action="store_true", help="with --joints: estimate each joint's zero offset")
+    r.add_argument("--max-frames", type=int, help="use the first N frames")
+    r.add_argument("--out", help="arm calibration JSON (default arm.json beside the rig)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(calibrate_func=cmd_arm)
 
     s = cs.add_parser("stereo", help="relative pose of two cameras from synchronised board images")
     s.add_argument("--left", required=True)

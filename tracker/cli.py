@@ -73,8 +73,13 @@ def cmd_track(a: argparse.Namespace) -> int:
 
             cams = read_scene(Path(a.dataset) / "scene.json").cameras
             subsets = [list(c) for c in combinations(cams, 2)]
+        arm = None
+        if a.arm:
+            from tracker.arm.model import read_arm_file
+
+            arm = read_arm_file(a.arm)
         summary, scene = track_dataset(a.dataset, a.rig, a.out, a.method, progress=not a.quiet, rerun_save=rrd,
-                                       subsets=subsets)
+                                       subsets=subsets, arm=arm)
         if rrd:
             print(f"Rerun recording: {rrd} (open it with: rerun {rrd})")
     elif a.config:
@@ -117,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rerun", nargs=2, metavar=("save", "FILE"), help="log to a Rerun recording: --rerun save FILE.rrd")
     t.add_argument("--camera-pairs", action="store_true",
                    help="also fuse every camera pair (binocular), one more file per method and pair")
+    t.add_argument("--arm", help="arm JSON (`armtrack calibrate arm`): replaces scene.json's arm block")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_track)
 

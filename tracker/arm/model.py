@@ -64,9 +64,9 @@ def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0.0]])
 
 
-def chain_from_urdf(urdf_path: str | Path, base_link: str, links: list[str], where: str = "arm") -> KinematicChain:
-    """The sub-tree of the URDF from base_link to every link in `links`. Errors name the
-    field (`where`.base_link, `where`.urdf ...) and what was expected."""
+def chain_from_urdf(urdf_path: str | Path, base_link: str, links: dict[str, str], where: str = "arm") -> KinematicChain:
+    """The sub-tree of the URDF from base_link to every link of `links` (field name ->
+    link name, e.g. "arm.tip_link": "tool"). Errors name the field and what was expected."""
     import yourdfpy
 
     path = Path(urdf_path)
@@ -83,15 +83,15 @@ def chain_from_urdf(urdf_path: str | Path, base_link: str, links: list[str], whe
     by_child = {j.child: j for j in joints}
     nodes: list = []  # yourdfpy joints, parents first
     index: dict[str, int] = {base_link: -1}
-    for link in links:
+    for field, link in links.items():
         if link not in link_names:
-            raise ConfigError(f"{where}: link {link!r} is not a link of {path.name} (links: {link_names})")
+            raise ConfigError(f"{field}: {link!r} is not a link of {path.name} (links: {link_names})")
         path_up = []
         cur = link
         while cur not in index:
             j = by_child.get(cur)
             if j is None:
-                raise ConfigError(f"{where}: link {link!r} is not below base_link {base_link!r} in {path.name}")
+                raise ConfigError(f"{field}: link {link!r} is not below base_link {base_link!r} in {path.name}")
             path_up.append(j)
             cur = j.parent
         for j in reversed(path_up):
@@ -253,7 +253,8 @@ def load_arm_model(scene: SceneSpec, arm: ArmSpec | None = None) -> ArmModel:
         raise ConfigError("arm: the scene has no 'arm' block (urdf, base_link, tip_link, tags)")
     joints = {j.name: j for j in scene.joints}
     names = [j.name for j in scene.joints if j.name in arm.tags]
-    links = [arm.tags[n].link for n in names] + [arm.tip_link]
+    links = {f"arm.tags.{n}.link": arm.tags[n].link for n in names}
+    links["arm.tip_link"] = arm.tip_link
     chain = chain_from_urdf(arm.urdf, arm.base_link, links)
     nodes = np.array([chain.node_of_link[arm.tags[n].link] for n in names], dtype=int)
     T_lt = np.array([np.array(arm.tags[n].T_link_tag, float) for n in names]).reshape(-1, 4, 4)
@@ -262,3 +263,30 @@ def load_arm_model(scene: SceneSpec, arm: ArmSpec | None = None) -> ArmModel:
     return ArmModel(chain, np.array(arm.T_world_base, float), arm.tip_link, chain.node_of_link[arm.tip_link],
                     tuple(names), tuple(joints[n].tag_id for n in names), nodes, T_lt, corners,
                     np.repeat(nodes, 4), local)
+
+
+def read_arm_file(path: str | Path) -> ArmSpec:
+    """The `arm` block of a JSON file: an arm.json of `armtrack calibrate arm` ({"arm": ...})
+    or a scene.json; its urdf resolved against the file's folder."""
+    import json
+
+    from pydantic import ValidationError
+
+    from tracker.errors import format_validation_error
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: arm file not found")
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("arm"), dict):
+        raise ConfigError(f"{path}: expected an object with an 'arm' block")
+    try:
+        arm = ArmSpec.model_validate(doc["arm"])
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(path, exc)) from None
+    if not Path(arm.urdf).is_absolute():
+        arm = arm.model_copy(update={"urdf": str((path.parent / arm.urdf).resolve())})
+    return arm

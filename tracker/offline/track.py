@@ -308,9 +308,12 @@ def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, me
                   detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
                   progress: bool = True, rerun_save: str | Path | None = None,
                   subsets: list[list[str]] | None = None, sync: SyncConfig = SyncConfig(),
-                  rig: CameraRig | None = None) -> tuple[TrackSummary, SceneSpec]:
+                  rig: CameraRig | None = None, arm=None) -> tuple[TrackSummary, SceneSpec]:
+    """arm: an ArmSpec that replaces scene.json's `arm` block (a calibrated arm.json)."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
+    if arm is not None:
+        scene = scene.model_copy(update={"arm": arm})
     rig = rig if rig is not None else read_rig(rig_path)
     cams = [c for c in scene.cameras if c in rig.cameras]
     absent = [c for c in scene.cameras if c not in rig.cameras]
