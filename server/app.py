@@ -125,9 +125,14 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
     joint_names = [j.name for j in pipeline.tracker.scene.joints]
     started = time.monotonic()
 
+    newest_arm: dict = {}  # the newest frame set's `arm` block, with its frame and timestamp
+
     def on_frame_set(fs, poses: PosesFrame, images) -> None:
         text = to_json_line(poses)
         history.add(poses, text)
+        arm = getattr(poses, "arm", None)
+        if arm is not None:
+            newest_arm["value"] = {"frame": poses.frame, "timestamp": poses.timestamp, **arm}
         metrics.observe(fs, poses)
         hub.publish(poses, text)
 
@@ -209,6 +214,17 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline) -> FastAPI:
         return JointHistory(joint=name, window_s=window_s, samples=[
             HistorySample(frame=f, timestamp=t, position_m=pos, method=method, views=list(views),
                           reprojection_error_px=err) for f, t, pos, method, views, err in rows])
+
+    @app.get("/v1/arm", dependencies=auth)
+    def get_arm() -> dict:
+        """The arm's newest fit: joint angles (rad) and their standard deviations, RMS (px),
+        end-effector pose (tracker/arm/fit.py: arm_block), with its frame and timestamp."""
+        if getattr(pipeline.tracker, "arm_fitter", None) is None:
+            raise HTTPException(404, "no arm configured: the scene has no 'arm' block (URDF, base_link, tip_link, "
+                                     "tag mounts)")
+        if "value" not in newest_arm:
+            raise HTTPException(503, "no arm fit yet: no camera has seen the arm's joint tags")
+        return newest_arm["value"]
 
     @app.get("/v1/cameras", response_model=list[CameraInfo], dependencies=auth)
     def get_cameras() -> list[CameraInfo]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
+    Gauge,
     Histogram,
     generate_latest,
 )
@@ -46,10 +47,22 @@ class Metrics:
                                  buckets=(0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.2, 0.5, 1.0),
                                  registry=self.registry)
         self._pipeline = pipeline
+        self.joint_angle = Gauge("armtrack_joint_angle_rad", "the arm's joint angle, newest fit (rad, or m for a "
+                                 "prismatic joint)", ["joint"], registry=self.registry)
+        self.joint_angle_std = Gauge("armtrack_joint_angle_std_rad", "standard deviation of that angle",
+                                     ["joint"], registry=self.registry)
+        self.arm_rms = Gauge("armtrack_arm_fit_rms_px", "RMS reprojection error of the newest arm fit, px",
+                             registry=self.registry)
 
     def observe(self, fs, poses) -> None:
         if self._pipeline.stats.last_latency_s is not None:
             self.latency.observe(self._pipeline.stats.last_latency_s)
+        arm = getattr(poses, "arm", None)
+        if arm is not None:
+            for j, v in arm["joint_angles_rad"].items():
+                self.joint_angle.labels(j).set(v)
+                self.joint_angle_std.labels(j).set(arm["joint_std_rad"][j])
+            self.arm_rms.set(arm["rms_px"])
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST
