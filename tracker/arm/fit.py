@@ -260,8 +260,10 @@ class ArmFitter:
         if fit is None:
             return None, []
         measured = {e.name for e in estimates}
-        filled = [e for e in kinematic_estimates(self.model, fit, self.settings) if e.name not in measured]
-        return arm_block(self.model, fit), filled
+        P, C = tag_position_covariances(self.model, fit)
+        missing = [t for t, name in enumerate(self.model.tag_names) if name not in measured]
+        filled = kinematic_estimates(self.model, fit, self.settings, P, C, missing) if missing else []
+        return arm_block(self.model, fit, P, C), filled
 
 
 def tag_position_covariances(model: ArmModel, fit: ArmFit) -> tuple[np.ndarray, np.ndarray]:
@@ -271,11 +273,14 @@ def tag_position_covariances(model: ArmModel, fit: ArmFit) -> tuple[np.ndarray, 
     return P, np.einsum("tin,nm,tjm->tij", J, fit.cov, J)
 
 
-def kinematic_estimates(model: ArmModel, fit: ArmFit, settings: ArmFitSettings) -> list[JointEstimate]:
-    P, C = tag_position_covariances(model, fit)
+def kinematic_estimates(model: ArmModel, fit: ArmFit, settings: ArmFitSettings, P: np.ndarray, C: np.ndarray,
+                        tags: list[int]) -> list[JointEstimate]:
+    """The chain's estimates of the given tags (indices into model.tag_names); P, C from
+    tag_position_covariances. A tag less certain than max_position_sigma_m is left out."""
     poses = model.tag_poses(fit.T_nodes)
     out = []
-    for t, name in enumerate(model.tag_names):
+    for t in tags:
+        name = model.tag_names[t]
         ev = np.linalg.eigvalsh(C[t])
         if not np.all(np.isfinite(ev)) or np.sqrt(max(ev.max(), 0.0)) > settings.max_position_sigma_m:
             continue
@@ -284,8 +289,9 @@ def kinematic_estimates(model: ArmModel, fit: ArmFit, settings: ArmFitSettings) 
     return out
 
 
-def arm_block(model: ArmModel, fit: ArmFit) -> dict:
-    """The poses' extra key `arm`, as plain Python numbers and lists (JSON as it is)."""
+def arm_block(model: ArmModel, fit: ArmFit, P: np.ndarray, C: np.ndarray) -> dict:
+    """The poses' extra key `arm`, as plain Python numbers and lists (JSON as it is); P, C:
+    the tags' positions and covariances from tag_position_covariances."""
     names = model.chain.joint_names
     std = np.sqrt(np.clip(np.diag(fit.cov), 0, None))
     T_tip = model.tip_pose(fit.T_nodes)
@@ -294,7 +300,6 @@ def arm_block(model: ArmModel, fit: ArmFit) -> dict:
     C_tip = J_tip @ fit.cov @ J_tip.T
     J_rot = rotation_jacobian(model.chain, fit.axes_w, tip_node)
     C_rot = J_rot @ fit.cov @ J_rot.T
-    P, C = tag_position_covariances(model, fit)
     return {
         "joint_angles_rad": {n: round(float(v), 7) for n, v in zip(names, fit.q)},
         "joint_std_rad": {n: _f(v) for n, v in zip(names, std)},

@@ -11,7 +11,9 @@ Entity tree (mirrors the rig):
     world/arm                                    line strip through the joints, config order
     world/trajectories/<joint>                   the last `trajectory_s` seconds
     world/truth/<joint>                          ground truth, when known (simulator)
+    world/arm_model/...                          the URDF at the fitted angles (tracker/arm/rerun.py)
     plots/<joint>/position_m (x, y, z), plots/<joint>/quality (views, reprojection RMS px)
+    plots/arm/joint_angles_rad                   one series per joint, when the scene has an arm
 Timelines: "frame" (frame-set sequence) and "capture_time" (seconds).
 """
 
@@ -36,12 +38,13 @@ from tracker.io.scene import SceneSpec
 
 log = logging.getLogger("armtrack.rerun")
 
-METHOD_COLOURS = {"nview": (40, 200, 90), "pairwise_centroid": (60, 140, 255), "mono": (255, 170, 0)}
+METHOD_COLOURS = {"nview": (40, 200, 90), "pairwise_centroid": (60, 140, 255), "mono": (255, 170, 0),
+                  "kinematic": (190, 90, 255)}
 TRUTH_COLOUR = (230, 60, 60)
 # Per-frame logs carry a class id, not a colour: one static AnnotationContext maps ids to
 # colours and labels (converting colours on every call cost ~0.7 ms per frame set).
 CLASSES = {"nview": 1, "pairwise_centroid": 2, "mono": 3, "truth": 4, "arm": 5, "tag": 6, "reprojection": 7,
-           "x": 8, "y": 9, "z": 10}
+           "x": 8, "y": 9, "z": 10, "kinematic": 11}
 CLASS_COLOURS = {**METHOD_COLOURS, "truth": TRUTH_COLOUR, "arm": (180, 180, 180), "tag": (255, 220, 0),
                  "reprojection": (255, 0, 255), "x": (255, 0, 0), "y": (0, 255, 0), "z": (0, 0, 255)}
 MODES = ("spawn", "connect", "save", "web")
@@ -107,6 +110,11 @@ class RerunLogger:
         self.plot_batch = 10
         self.logged = 0
         self.log_static()
+        self.arm = None
+        if getattr(scene, "arm", None) is not None:  # the URDF at the fitted angles (tracker/arm/rerun.py)
+            from tracker.arm.rerun import ArmRerun
+
+            self.arm = ArmRerun(self.rec, scene.arm)
 
     # ------------------------------------------------------------------ static
     def log_static(self) -> None:
@@ -173,6 +181,8 @@ class RerunLogger:
                 rec.log(f"world/truth/{name}", rr.Points3D.from_fields(positions=[p]))
         if fs is not None and self.logged % self.camera_every == 0:
             self._log_cameras(fs, positions, images or {})
+        if self.arm is not None and getattr(poses, "arm", None) is not None:
+            self.arm.log(rec, poses.arm)
         self.logged += 1
         if self.logged % self.plot_batch == 0:
             self.flush_plots()

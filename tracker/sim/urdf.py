@@ -42,7 +42,18 @@ def sim_urdf(sim: SimSettings) -> yourdfpy.URDF:
     arm = sim.arm
     lo, hi = joint_limits(sim)
     n = len(sim.joints)
-    links = [yourdfpy.Link(name="base_link")] + [yourdfpy.Link(name=f"link{k}") for k in range(n)]
+    def bar(length: float) -> list:
+        # a grey cylinder along the link (for viewers: Rerun draws the URDF's visuals)
+        if length <= 0:
+            return []
+        return [yourdfpy.Visual(name="bar", origin=make_transform(np.eye(3), [0, 0, length / 2]),
+                                geometry=yourdfpy.Geometry(cylinder=yourdfpy.Cylinder(radius=0.015, length=length)),
+                                material=yourdfpy.Material(name="grey", color=yourdfpy.Color(rgba=np.array(
+                                    [0.55, 0.55, 0.6, 1.0]))))]
+
+    lengths = [arm.base_height_m] + list(arm.link_lengths_m[: n - 1])
+    links = [yourdfpy.Link(name="base_link", visuals=bar(lengths[0]))]
+    links += [yourdfpy.Link(name=f"link{k}", visuals=bar(lengths[k] if k > 0 else 0.0)) for k in range(n)]
     links.append(yourdfpy.Link(name="tool"))
     joints = [yourdfpy.Joint(name="base_yaw", type="revolute", parent="base_link", child="link0",
                              origin=make_transform(np.eye(3), [0, 0, arm.base_height_m]), axis=np.array([0, 0, 1.0]),
