@@ -132,6 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gt", help="per-frame ground truth gt.csv")
     r.add_argument("--truth-points", help="fixed truth points YAML (named poses held over frames or times)")
     r.add_argument("--rig", help="rig YAML, for the calibration summary and error against distance")
+    r.add_argument("--commanded", help="the robot's commanded poses YAML: ISO 9283 pose accuracy and repeatability")
+    r.add_argument("--encoders", help="with --commanded: encoder readings CSV (frame,timestamp_s,joint,angle_rad)")
+    r.add_argument("--arm", help="with --commanded: scene.json or arm.json with the arm block (joint-angle commands)")
+    r.add_argument("--iso-point", default="end_effector",
+                   help="with --commanded: the measured point, end_effector (default) or a joint tag's name")
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=cmd_report)
 
@@ -149,7 +154,8 @@ def cmd_report(a: argparse.Namespace) -> int:
         p = Path(path)
         files[label or p.stem] = p
     out = build_report(files, a.out, Path(a.gt) if a.gt else None, Path(a.truth_points) if a.truth_points else None,
-                       Path(a.rig) if a.rig else None)
+                       Path(a.rig) if a.rig else None, Path(a.commanded) if a.commanded else None,
+                       Path(a.encoders) if a.encoders else None, a.iso_point, Path(a.arm) if a.arm else None)
     for k, p in out.items():
         print(f"{k}: {p}")
     return 0

@@ -373,9 +373,29 @@ def write_report(out_dir: str | Path, runs: list[RunAnalysis], gt: dict | None, 
 
 
 def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Path | None = None,
-                 truth_points_path: Path | None = None, rig_path: Path | None = None) -> dict[str, Path]:
+                 truth_points_path: Path | None = None, rig_path: Path | None = None,
+                 commanded_path: Path | None = None, encoders_path: Path | None = None,
+                 iso_point: str = "end_effector", arm_path: Path | None = None) -> dict[str, Path]:
+    """commanded_path: the robot's commanded poses: the ISO 9283 report (tracker/offline/iso9283.py)
+    of the first poses file, with encoders_path (joint readings CSV) and arm_path (a scene.json
+    or arm.json, for poses commanded in joint angles) where given."""
+    iso = {}
+    if commanded_path is not None:
+        from tracker.offline.iso9283 import build_iso_report
+
+        model = None
+        if arm_path is not None:
+            from tracker.arm.model import load_arm_model, read_arm_file
+
+            arm = read_arm_file(arm_path)
+            model = load_arm_model(_scene_for_arm(arm), arm)
+        first = next(iter(poses_files.values()))
+        iso = build_iso_report(list(read_poses(first)), commanded_path, out_dir, encoders_path, iso_point, model)
+        if gt_path is None and truth_points_path is None:
+            return iso
     if gt_path is None and truth_points_path is None:
-        raise DataError("report: give a truth source, --gt gt.csv or --truth-points truth.yaml")
+        raise DataError("report: give a truth source, --gt gt.csv or --truth-points truth.yaml (or the robot's "
+                        "commanded poses, --commanded)")
     runs_poses = {label: list(read_poses(p)) for label, p in poses_files.items()}
     for label, ps in runs_poses.items():
         if not ps:
@@ -394,4 +414,12 @@ def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Pat
         s = Path(str(p) + ".summary.json")
         if s.is_file():
             meta["throughput"][label] = json.loads(s.read_text())
-    return write_report(out_dir, runs, gt, rig, meta)
+    return {**write_report(out_dir, runs, gt, rig, meta), **iso}
+
+
+def _scene_for_arm(arm):
+    """A scene holding just the arm's tags (the kinematics need only the chain and mounts)."""
+    from tracker.io.scene import SceneSpec
+
+    return SceneSpec(cameras=["-"], world_tags=[{"id": 0, "size_m": 1.0}],
+                     joints=[{"name": n, "tag_id": 1000 + i, "size_m": 0.05} for i, n in enumerate(arm.tags)], arm=arm)
