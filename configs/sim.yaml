@@ -78,6 +78,8 @@ sim:
     joint_min_rad: [-0.5, -0.3, -0.2, -0.3]   # base yaw, shoulder, elbow, wrist
     joint_max_rad: [0.5, 0.5, 0.9, 0.6]
     tag_tilt_rad: 0.45   # tags face the cameras, tilted up from vertical
+    rigid_tags: false    # true: tags fixed on their links, as a URDF describes them (data sets then get
+                         # arm/arm.urdf, the mounts in scene.json's arm block, gt_joints.csv; see README, The arm)
   n_hold_poses: 3        # fixed poses the arm holds (the paper's truth points)
   hold_frames: 15
   move_frames: 25        # frames of smooth swing between holds (fewer: faster; 25 -> wrist up to 0.7 m/s)
@@ -85,6 +87,6 @@ sim:
   blur_sigma_px: 0.6     # optical blur, Gaussian sigma
   supersample: 4         # anti-aliasing factor of the renderer
   table_size_m: 1.2
-  occlusions: []         # e.g. [{camera: cam2, tag_id: 3, distance_m: 0.4, size_m: 0.11}]
+  occlusions: []         # e.g. [{camera: cam2, tag_id: 3, distance_m: 0.4, size_m: 0.11, start_s: 0.0, end_s: null}]
   board: {type: chessboard, squares_x: 12, squares_y: 9, square_m: 0.03}  # squares as printed
   calib_views: 20        # board views rendered per camera into calib/<camera>/

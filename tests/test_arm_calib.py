@@ -51,10 +51,14 @@ def test_base_and_mounts_within_bounds(calibrated):
     true, nominal, doc, ds = calibrated
     Tb, Te, Tn = np.array(true.T_world_base), np.array(doc["arm"]["T_world_base"]), np.array(nominal.T_world_base)
     assert np.linalg.norm(Tn[:3, 3] - Tb[:3, 3]) > 0.005  # the start was off
+    print(f"base error {np.linalg.norm(Te[:3, 3] - Tb[:3, 3]) * 1e3:.3f} mm, "
+          f"{rotation_angle_deg(Te[:3, :3], Tb[:3, :3]):.4f} deg")
     assert np.linalg.norm(Te[:3, 3] - Tb[:3, 3]) < 1e-3
     assert rotation_angle_deg(Te[:3, :3], Tb[:3, :3]) < 0.1
     for name, m in true.tags.items():
         T, E = np.array(m.T_link_tag), np.array(doc["arm"]["tags"][name]["T_link_tag"])
+        print(f"{name} mount error {np.linalg.norm(E[:3, 3] - T[:3, 3]) * 1e3:.3f} mm, "
+              f"{rotation_angle_deg(E[:3, :3], T[:3, :3]):.4f} deg")
         assert np.linalg.norm(E[:3, 3] - T[:3, 3]) < 1e-3, name
         # the reported uncertainty covers the error
         std = np.linalg.norm(doc["std"][name]["position_mm"]) * 1e-3
@@ -73,6 +77,7 @@ def test_joint_angles_with_the_calibrated_mounts(calibrated, tmp_path_factory):
     poses = list(read_poses(out))
     err = np.abs(angle_errors_deg(session, poses))
     assert len(err) == len(poses) == 40
+    print(f"calibrated mounts: angle error median {np.median(err):.4f} deg, p96 {np.percentile(err, 96):.4f} deg")
     assert np.median(err) < 0.1 and np.percentile(err, 96) < 0.3, (np.median(err), np.percentile(err, 96))
     assert np.percentile(end_effector_errors_mm(session, poses), 96) < 1.0
 

@@ -32,6 +32,8 @@ def test_joint_angles_and_end_effector_against_truth(nominal):
     err = np.abs(angle_errors_deg(ds, poses))
     assert np.median(err) < 0.1 and np.percentile(err, 96) < 0.3, (np.median(err), np.percentile(err, 96))
     ee = end_effector_errors_mm(ds, poses)
+    print(f"nominal: angle error median {np.median(err):.4f} deg, p96 {np.percentile(err, 96):.4f} deg; "
+          f"end effector p96 {np.percentile(ee, 96):.4f} mm")
     assert np.percentile(ee, 96) < 1.0, np.percentile(ee, 96)
     a = poses[10].arm
     assert set(a["joint_angles_rad"]) == {"base_yaw", "pitch1", "pitch2", "pitch3"}
@@ -58,6 +60,7 @@ def test_hidden_tag_comes_from_the_chain(nominal, occluded):
         sig.append(np.sqrt(np.linalg.eigvalsh(np.array(j.covariance_m2)).max()))
         assert HIDDEN not in p.arm["tags_seen"]
     errs = np.array(errs) * 1e3
+    print(f"hidden {HIDDEN}: kinematic position error median {np.median(errs):.3f} mm, max {errs.max():.3f} mm")
     assert errs.max() < 2.0, errs.max()
     assert np.mean(errs <= 3 * np.array(sig) * 1e3 + 0.05) > 0.9  # an honest covariance
     # outside the window it is measured again

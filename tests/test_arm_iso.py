@@ -92,6 +92,7 @@ def test_ap_and_rp_of_a_known_robot(arm, tmp_path):
                  "--out", str(out)]) == 0
     doc = json.loads((out / "iso9283.json").read_text())
     assert [p["pose"] for p in doc["poses"]] == ["P1", "P2", "P3", "P4", "P5"]
+    print("AP (mm):", [round(p["AP_mm"], 4) for p in doc["poses"]], "RP (mm):", [round(p["RP_mm"], 4) for p in doc["poses"]])
     for p in doc["poses"]:
         assert p["cycles"] == 30
         assert abs(p["AP_mm"] - 0.5) < 0.05, (p["pose"], p["AP_mm"])
