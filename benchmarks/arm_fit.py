@@ -21,6 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
+from tracker.arm.fit import ArmFitter  # noqa: E402
 from tracker.datatypes import FrameSet  # noqa: E402
 from tracker.fuse.pipeline import Tracker  # noqa: E402
 from tracker.io.config import SimArmSpec, default_sim_settings  # noqa: E402
@@ -45,16 +46,6 @@ def frame_sets(sim, scene, rig, n: int) -> list[FrameSet]:
     return out
 
 
-def per_set_ms(fn, sets: list[FrameSet], repeats: int) -> np.ndarray:
-    out = []
-    for _ in range(repeats):
-        for fs in sets:
-            t0 = time.perf_counter()
-            fn(fs)
-            out.append(time.perf_counter() - t0)
-    return np.array(out) * 1e3
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=30)
@@ -76,18 +67,24 @@ def main() -> None:
     t0 = time.perf_counter()
     fitter.fit(sets[0], [])
     first_ms = (time.perf_counter() - t0) * 1e3
+    # the three alternate frame set by frame set, so that the machine's load hits them alike;
+    # the stand-alone fitter follows the same sequence as the tracker's
+    solo = ArmFitter(fitter.model, fitter.cameras, fitter.settings)
+    solo.fit(sets[0], [])
     fuse_plain, fuse_arm, fit = [], [], []
-    for _ in range(a.repeats):  # interleaved, so that the machine's load hits all alike
-        fuse_plain.append(per_set_ms(t_plain.fuse, sets, 1))
-        fuse_arm.append(per_set_ms(t_arm.fuse, sets, 1))
-        fit.append(per_set_ms(lambda fs: fitter.fit(fs, []), sets, 1))
+    for _ in range(a.repeats):
+        for fs in sets:
+            for fn, acc in ((t_plain.fuse, fuse_plain), (t_arm.fuse, fuse_arm), (lambda f: solo.fit(f, []), fit)):
+                t0 = time.perf_counter()
+                fn(fs)
+                acc.append(time.perf_counter() - t0)
     t_plain.close()
     t_arm.close()
-    fuse_plain, fuse_arm, fit = (np.concatenate(x) for x in (fuse_plain, fuse_arm, fit))
+    fuse_plain, fuse_arm, fit = (np.array(x) * 1e3 for x in (fuse_plain, fuse_arm, fit))
     rows = [[name, float(np.median(x)), float(np.percentile(x, 90)), float(np.percentile(x, 99)), len(x)]
             for name, x in (("Tracker.fuse, no arm", fuse_plain), ("Tracker.fuse with the arm fit", fuse_arm),
                             ("arm fit alone (ArmFitter.fit)", fit))]
-    added = float(np.median(fuse_arm) - np.median(fuse_plain))
+    added = float(np.median(fuse_arm - fuse_plain))
     table = md_table(["per frame set", "median (ms)", "p90 (ms)", "p99 (ms)", "n"], rows)
     print(table)
     print(f"the arm adds {added:.2f} ms per frame set (median); first fit (many starts) {first_ms:.0f} ms")
@@ -96,8 +93,8 @@ def main() -> None:
                   f"Four-joint chain (the simulator's arm with four tags), three cameras at 1280x720, "
                   f"{a.frames} rendered frame sets detected once, fused {a.repeats} times each in order "
                   "(each fit starts from the previous angles). Target: the arm adds under 3 ms per frame set.\n\n"
-                  f"{table}\n\nThe arm adds **{added:.2f} ms** per frame set (median of Tracker.fuse with minus "
-                  f"without). The first fit, from {fitter.settings.n_starts} guesses (no previous angles), took "
+                  f"{table}\n\nThe arm adds **{added:.2f} ms** per frame set (median over frame sets of "
+                  f"Tracker.fuse with minus without, timed one after the other). The first fit, from {fitter.settings.n_starts} guesses (no previous angles), took "
                   f"{first_ms:.0f} ms.\n")
 
 
