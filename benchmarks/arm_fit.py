@@ -25,7 +25,7 @@ from tracker.arm.fit import ArmFitter  # noqa: E402
 from tracker.datatypes import FrameSet  # noqa: E402
 from tracker.fuse.pipeline import Tracker  # noqa: E402
 from tracker.io.config import SimArmSpec, default_sim_settings  # noqa: E402
-from tracker.io.scene import JointSpec, read_scene  # noqa: E402
+from tracker.io.scene import JointSpec  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
 from tracker.sim.urdf import sim_arm_spec, write_sim_urdf  # noqa: E402
@@ -92,7 +92,8 @@ def main() -> None:
                   f"Machine: {machine_info()}.\n\n"
                   f"Four-joint chain (the simulator's arm with four tags), three cameras at 1280x720, "
                   f"{a.frames} rendered frame sets detected once, fused {a.repeats} times each in order "
-                  "(each fit starts from the previous angles). Target: the arm adds under 3 ms per frame set.\n\n"
+                  "(each fit starts from the previous angles). Target: the arm adds under 3 ms per frame set. "
+                  "The machine is shared with other work: absolute times vary by up to 2x between runs.\n\n"
                   f"{table}\n\nThe arm adds **{added:.2f} ms** per frame set (median over frame sets of "
                   f"Tracker.fuse with minus without, timed one after the other). The first fit, from {fitter.settings.n_starts} guesses (no previous angles), took "
                   f"{first_ms:.0f} ms.\n")

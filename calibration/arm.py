@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from tracker.arm.fit import ArmFitter, Observations, gather_observations
+from tracker.arm.fit import ArmFitter, gather_observations
 from tracker.arm.model import ArmModel, forward_kinematics, load_arm_model
 from tracker.datatypes import FrameSet
 from tracker.errors import DataError
@@ -220,7 +220,8 @@ def calibrate_arm(frame_sets: list[FrameSet], model: ArmModel, cameras: dict[str
         pos = [a for a, v in zip("xyz", s["position_mm"]) if v > 0.25 * PRIOR_T_M * 1e3]
         what = (["rotation about " + "/".join(rot)] if rot else []) + (["position along " + "/".join(pos)] if pos else [])
         if what:
-            unobs.append(f"{'base' if k == 'base' else k + ' mount'} {' and '.join(what)} (world axes)")
+            unobs.append(f"{'base' if k == 'base' else k + ' mount'} {' and '.join(what)} "
+                         f"({'world' if k == 'base' else 'its link' + chr(39) + 's'} axes)")
     change = {"base": {"position_mm": float(np.linalg.norm(base[:3, 3] - model.T_world_base[:3, 3]) * 1e3),
                        "rotation_deg": rotation_angle_deg(base[:3, :3], model.T_world_base[:3, :3])}}
     per_tag = {}

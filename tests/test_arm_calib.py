@@ -90,3 +90,21 @@ def test_arm_calibration_errors_are_one_line(calibrated, tmp_path, capsys):
     assert main(["calibrate", "arm", "--dataset", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert "scene.json: no 'arm' block" in err and len(err.splitlines()) == 1
+
+
+def test_zero_offsets_from_encoder_readings(calibrated, tmp_path):
+    """Encoders that read 0.6 degrees low on pitch1 and 0.4 high on pitch2: `--zero-offsets`
+    finds both (base_yaw's and the last joint's zeros are not observable, see calibration/arm.py)."""
+    *_, ds = calibrated
+    off = {"pitch1": np.radians(0.6), "pitch2": -np.radians(0.4)}
+    lines = (ds / "encoders.csv").read_text().splitlines()
+    out = [lines[0]]
+    for line in lines[1:]:
+        f, t, j, a = line.split(",")
+        out.append(f"{f},{t},{j},{float(a) - off.get(j, 0.0):.9f}")
+    (tmp_path / "enc.csv").write_text("\n".join(out) + "\n")
+    assert main(["calibrate", "arm", "--dataset", str(ds), "--joints", str(tmp_path / "enc.csv"), "--zero-offsets",
+                 "--out", str(tmp_path / "arm.json"), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "arm.json").read_text())
+    for j, v in off.items():
+        assert abs(np.degrees(doc["zero_offsets_rad"][j] - v)) < 0.05, (j, doc["zero_offsets_rad"][j], v)

@@ -113,8 +113,8 @@ def pose_statistics(commanded: np.ndarray, attained: np.ndarray, approach: list[
     """ISO 9283 AP, RP and vAP of one pose. commanded (3,) m; attained (n, 3) m, one per cycle."""
     n = len(attained)
     mean = attained.mean(axis=0)
-    l = np.linalg.norm(attained - mean, axis=1)
-    s_l = float(np.sqrt(np.sum((l - l.mean()) ** 2) / (n - 1))) if n > 1 else float("nan")
+    dist = np.linalg.norm(attained - mean, axis=1)  # l_j
+    s_l = float(np.sqrt(np.sum((dist - dist.mean()) ** 2) / (n - 1))) if n > 1 else float("nan")
     groups = {a: attained[[i for i, b in enumerate(approach) if b == a]].mean(axis=0) for a in sorted(set(approach))}
     names = list(groups)
     v = [float(np.linalg.norm(groups[a] - groups[b])) for i, a in enumerate(names) for b in names[i + 1:]]
@@ -122,8 +122,8 @@ def pose_statistics(commanded: np.ndarray, attained: np.ndarray, approach: list[
         "cycles": n,
         "AP_mm": float(np.linalg.norm(mean - commanded) * 1e3),
         "AP_xyz_mm": ((mean - commanded) * 1e3).tolist(),
-        "RP_mm": float((l.mean() + 3 * s_l) * 1e3),
-        "l_mean_mm": float(l.mean() * 1e3),
+        "RP_mm": float((dist.mean() + 3 * s_l) * 1e3),
+        "l_mean_mm": float(dist.mean() * 1e3),
         "S_l_mm": s_l * 1e3,
         "vAP_mm": max(v) * 1e3 if v else None,
         "approach_directions": len(names),
