@@ -135,3 +135,19 @@ def test_dataset_has_urdf_mounts_and_joint_truth(tmp_path):
     m = load_arm_model(scene)
     T, _, _ = forward_kinematics(m.chain, world.truth(1).q_rad, m.T_world_base)
     assert np.allclose(m.tag_poses(T)[2], world.truth(1).T_world_tags[3], atol=1e-9)
+
+
+def test_unseen_tag_from_the_chain_or_only_in_the_arm_block(arm):
+    from tracker.arm.fit import ArmFitter
+
+    sim, _, m, _ = arm
+    world = SimWorld(sim)
+    fs = _synthetic_frame_set(sim, m, 12, 0.1, np.random.default_rng(2))
+    fs = FrameSet(fs.frame, fs.timestamp, {c: [d for d in ds if d.tag_id != 3] for c, ds in fs.detections.items()})
+    block, filled = ArmFitter(m, world.rig.cameras).fit(fs, [])
+    assert [e.method for e in filled] == ["kinematic"] * 4  # fusion measured nothing here: all four from the chain
+    e = next(e for e in filled if e.tag_id == 3)
+    assert e.views == () and np.linalg.norm(e.position_w - world.truth(12).T_world_tags[3][:3, 3]) < 1e-3
+    assert block["tags_seen"] == ["joint1", "joint2", "joint4"]
+    block, filled = ArmFitter(m, world.rig.cameras, ArmFitSettings(kinematic_joints=False)).fit(fs, [])
+    assert filled == [] and np.allclose(block["tags"]["joint3"]["position_m"], e.position_w, atol=1e-9)

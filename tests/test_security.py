@@ -101,7 +101,7 @@ def test_api_fuzzed_against_its_own_schema(api):
 
     schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
-    assert len(ops) == 7  # joints, joint, history, cameras, health, stats, metrics
+    assert len(ops) == 8  # joints, joint, history, arm, cameras, health, stats, metrics
     for op in ops:
         @given(case=op.as_strategy())
         @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)

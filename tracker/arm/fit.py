@@ -35,6 +35,7 @@ class ArmFitSettings:
     max_position_sigma_m: float = 0.05  # kinematic positions less certain than this are not reported
     n_starts: int = 24  # guesses when there is no previous solution (or it was lost)
     xtol: float = 1e-6  # relative step at which the fit stops (1e-6 of ~1 rad: far below the noise)
+    kinematic_joints: bool = True  # tags fusion did not measure go into the poses' joints from the chain
 
 
 @dataclass(frozen=True)
@@ -262,7 +263,8 @@ class ArmFitter:
         measured = {e.name for e in estimates}
         P, C = tag_position_covariances(self.model, fit)
         missing = [t for t, name in enumerate(self.model.tag_names) if name not in measured]
-        filled = kinematic_estimates(self.model, fit, self.settings, P, C, missing) if missing else []
+        filled = (kinematic_estimates(self.model, fit, self.settings, P, C, missing)
+                  if missing and self.settings.kinematic_joints else [])
         return arm_block(self.model, fit, P, C), filled
 
 
@@ -329,4 +331,5 @@ def arm_fitter_for(scene, cameras: dict[str, Camera], pixel_sigma_px: float = 0.
     arm = scene.arm
     return ArmFitter(load_arm_model(scene), cameras,
                      ArmFitSettings(pixel_sigma_px=pixel_sigma_px, prior_sigma_rad=arm.prior_sigma_rad,
-                                    max_rms_px=arm.max_rms_px, max_position_sigma_m=max_position_sigma_m))
+                                    max_rms_px=arm.max_rms_px, max_position_sigma_m=max_position_sigma_m,
+                                    kinematic_joints=getattr(arm, "kinematic_joints", True)))

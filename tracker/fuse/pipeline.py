@@ -80,10 +80,12 @@ class Tracker:
         self.times = StageTimes()
         self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px)
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
-        # the arm's joint angles (tracker/arm/), when the scene has an `arm` block
-        from tracker.arm.fit import arm_fitter_for
+        self.arm_fitter = None  # the arm's joint angles (tracker/arm/), when the scene has an `arm` block
+        if getattr(scene, "arm", None) is not None:
+            from tracker.arm.fit import arm_fitter_for
 
-        self.arm_fitter = arm_fitter_for(scene, rig.cameras, self.fusion.pixel_sigma_px, self.fusion.max_position_sigma_m)
+            self.arm_fitter = arm_fitter_for(scene, rig.cameras, self.fusion.pixel_sigma_px,
+                                             self.fusion.max_position_sigma_m)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
@@ -112,7 +114,9 @@ class Tracker:
         out = {}
         for m in self.methods:
             est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion)
-            arm, filled = self.arm_fitter.fit(fs, est) if self.arm_fitter is not None and m == self.methods[0] else (None, [])
+            arm, filled = None, []
+            if self.arm_fitter is not None and m == self.methods[0]:
+                arm, filled = self.arm_fitter.fit(fs, est)
             out[m] = poses_frame(fs.frame, fs.timestamp, est + filled, fs.missing)
             if arm is not None:
                 out[m].arm = arm  # extra key: joint angles, end effector (tracker/arm/fit.py: arm_block)
