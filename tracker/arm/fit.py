@@ -244,7 +244,7 @@ class ArmFitter:
             fit = fit_angles(self.model, obs, self.q_prev, self.q_prev, self.settings)
         if fit is None or not fit.rms_px <= self.settings.max_rms_px:
             rng = np.random.default_rng(0)
-            tries = [fit_angles(self.model, obs, q0, None, self.settings, solver="scipy")
+            tries = [fit_angles(self.model, obs, q0, None, self.settings)
                      for q0 in _starts(self.model.chain, self.settings.n_starts, rng)]
             best = min(tries, key=lambda f: f.rms_px if np.isfinite(f.rms_px) else np.inf)
             if fit is None or best.rms_px < fit.rms_px:
