@@ -6,7 +6,7 @@ from __future__ import annotations
 import httpx
 import numpy as np
 import pytest
-from live_helpers import ServerThread, free_port, wait_until
+from live_helpers import ServerProcess, ServerThread, free_port, wait_until
 
 from server.app import create_app
 from tests.arm_data import arm_sim
@@ -25,17 +25,20 @@ def frames():
     return prerender(SimWorld(SIM), progress=False)
 
 
-def _serve(cfg, frames):
+def _serve(cfg, frames, process: bool = False):
     pipeline, world = build_pipeline(cfg, fps=30.0, sim_images=frames, progress=False)
+    if process:  # as `serve` runs it: the server in a process of its own, fed the poses as JSON
+        return ServerProcess(ServerConfig(port=free_port()), pipeline), world
     return ServerThread(create_app(ServerConfig(), pipeline), free_port()), world
 
 
-def test_arm_over_rest_and_metrics(frames, tmp_path):
+@pytest.mark.parametrize("process", [False, True], ids=["server_thread", "server_process"])
+def test_arm_over_rest_and_metrics(frames, tmp_path, process):
     write_sim_urdf(SIM, tmp_path / "arm.urdf")
     scene = SIM.scene_spec().model_copy(update={"arm": sim_arm_spec(SIM, "arm.urdf")})
     cfg = ArmtrackConfig(sim=SIM, scene=scene, live=LiveConfig(camera_workers="thread"))
     cfg._base_dir = tmp_path  # the urdf is relative to the config's folder
-    srv, world = _serve(cfg, frames)
+    srv, world = _serve(cfg, frames, process)
     with srv:
         wait_until(lambda: httpx.get(srv.base + "/v1/arm").status_code == 200, 30)
         for _ in range(3):
