@@ -15,6 +15,7 @@ import json
 import numpy as np
 import pytest
 import yaml
+from scipy.spatial.transform import Rotation
 
 from tests.arm_data import arm_sim
 from tracker.arm.model import load_arm_model
@@ -26,6 +27,13 @@ from tracker.sim.scene import Trajectory
 from tracker.sim.urdf import sim_arm_spec, write_sim_urdf
 
 FPS = 10.0
+
+
+def tip_pose(model, q):
+    from tracker.arm.model import forward_kinematics
+
+    T, _, _ = forward_kinematics(model.chain, q, model.T_world_base)
+    return model.tip_pose(T)
 HOLD, MOVE = 4, 2  # frames per hold and per move between poses
 ENCODER_OFFSET = {"pitch2": 0.002}  # rad the encoder reads low on pitch2
 
@@ -59,10 +67,11 @@ def _session(d, model, q_c, run, names, commanded_in_joints=(0, 2)):
     with PosesWriter(d / "poses.jsonl") as w:
         for f, (q, x) in enumerate(frames):
             p = PosesFrame(frame=f, timestamp=f / FPS, joints=[])
+            quat = Rotation.from_matrix(tip_pose(model, q)[:3, :3]).as_quat()
             p.arm = {"joint_angles_rad": {n: float(v) for n, v in zip(names, q)},
                      "joint_std_rad": {n: 1e-4 for n in names}, "rms_px": 0.1,
                      "end_effector": {"link": "tool", "position_m": [float(v) for v in x],
-                                      "orientation_xyzw": [0.0, 0.0, 0.0, 1.0]}}
+                                      "orientation_xyzw": [round(float(v), 9) for v in quat]}}
             w.write(p)
     cmd = {"units": "mm", "poses": []}
     for p in range(len(q_c)):
@@ -97,6 +106,16 @@ def test_ap_and_rp_of_a_known_robot(arm, tmp_path):
         assert p["cycles"] == 30
         assert abs(p["AP_mm"] - 0.5) < 0.05, (p["pose"], p["AP_mm"])
         assert abs(p["RP_mm"] - 0.05) < 0.005, (p["pose"], p["RP_mm"])
+    # orientation, for the poses commanded in joint angles (P1, P3): from the simulator's exact rotations
+    for k in (0, 2):
+        Rc = tip_pose(model, q_c[k])[:3, :3]
+        d = np.degrees([Rotation.from_matrix(Rc.T @ tip_pose(model, run.q_attained[c, k])[:3, :3]).as_rotvec()
+                        for c in range(30)])
+        res = doc["poses"][k]
+        assert np.allclose(res["AP_abc_deg"], d.mean(axis=0), atol=1e-4)
+        assert np.allclose(res["RP_abc_deg"], 3 * d.std(axis=0, ddof=1), atol=1e-4)
+        assert max(res["RP_abc_deg"]) > 1e-3  # the cycles did turn the tool
+    assert "AP_abc_deg" not in doc["poses"][1]  # commanded by position alone: no orientation to compare
     # the per-joint difference to the encoders: the offset they were given, nothing else
     enc = doc["encoders"]
     assert abs(enc["pitch2"]["mean_deg"] + np.degrees(0.002)) < 1e-6

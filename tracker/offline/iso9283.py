@@ -3,12 +3,15 @@ effector at each commanded pose over its cycles, multi-directional pose accuracy
 (vAP), and the measured joint angles against encoder readings. Pure computation over
 PosesFrame lists (with the `arm` key) plus file readers and the document writers.
 
-Definitions (ISO 9283:1998, 7.2.1, 7.2.2, 7.2.3), positions only:
+Definitions (ISO 9283:1998, 7.2.1, 7.2.2, 7.2.3):
 - attained position of cycle j: x_j, the mean of the measured positions in its hold;
 - AP = |x_mean - x_commanded|, with its components AP_x, AP_y, AP_z (x_mean - x_c);
 - RP = l_mean + 3 S_l, l_j = |x_j - x_mean|, S_l = sqrt(sum (l_j - l_mean)^2 / (n - 1));
 - vAP = the largest distance between the mean attained positions of two approach
-  directions (cycles labelled by `approach`, else by the pose held before).
+  directions (cycles labelled by `approach`, else by the pose held before);
+- orientation, where the command fixes it (joint angles, or orientation_xyzw): APa, APb,
+  APc = the mean of each cycle's deviation angles about the commanded tool axes, and
+  RPa, RPb, RPc = +-3 S of them (each cycle's orientation: the mean rotation of its hold).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ class CommandedPose:
     joint_angles_rad: dict[str, float] | None
     holds: list[tuple[float, float]]
     approach: list[str | None]
+    orientation_xyzw: np.ndarray | None = None  # commanded orientation (Cartesian commands), optional
 
 
 def read_commanded(path: str | Path, fps: float | None = None) -> tuple[list[CommandedPose], float]:
@@ -77,26 +81,33 @@ def read_commanded(path: str | Path, fps: float | None = None) -> tuple[list[Com
         appr = p.get("approach") or [None] * len(holds)
         if len(appr) != len(holds):
             raise DataError(f"{where}.approach: expected one label per hold ({len(holds)}), got {len(appr)}")
-        out.append(CommandedPose(name, pos, q, holds, [None if a is None else str(a) for a in appr]))
+        quat = None
+        if "orientation_xyzw" in p:
+            quat = np.array(p["orientation_xyzw"], dtype=np.float64).reshape(-1)
+            if quat.shape != (4,) or not 0.99 < np.linalg.norm(quat) < 1.01:
+                raise DataError(f"{where}.orientation_xyzw: expected a unit quaternion [x, y, z, w]")
+        out.append(CommandedPose(name, pos, q, holds, [None if a is None else str(a) for a in appr], quat))
     return out, settle
 
 
-def end_effector_series(poses: list[PosesFrame], source: str = "end_effector") -> tuple[np.ndarray, np.ndarray]:
-    """(times (N,) s, positions (N, 3) m): the arm block's end effector, or a joint tag's
-    measured position (source = its name)."""
-    t, x = [], []
+def end_effector_series(poses: list[PosesFrame], source: str = "end_effector"
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(times (N,) s, positions (N, 3) m, orientations (N, 4) xyzw or None): the arm block's
+    end effector, or a joint tag's measured position (source = its name; no orientation)."""
+    t, x, o = [], [], []
     for p in poses:
         if source == "end_effector":
             a = getattr(p, "arm", None)
             if a is not None:
                 t.append(p.timestamp)
                 x.append(a["end_effector"]["position_m"])
+                o.append(a["end_effector"]["orientation_xyzw"])
         else:
             j = next((j for j in p.joints if j.name == source), None)
             if j is not None:
                 t.append(p.timestamp)
                 x.append(j.position_m)
-    return np.array(t), np.array(x).reshape(-1, 3)
+    return np.array(t), np.array(x).reshape(-1, 3), (np.array(o).reshape(-1, 4) if o else None)
 
 
 @dataclass
@@ -107,6 +118,8 @@ class PoseResult:
     approach: list[str]
     hold_jitter_m: np.ndarray  # (n,) std of the samples within each hold (the instrument's noise floor)
     stats: dict = field(default_factory=dict)
+    commanded_R: np.ndarray | None = None  # (3, 3)
+    attained_R: np.ndarray | None = None  # (n, 3, 3) per cycle
 
 
 def pose_statistics(commanded: np.ndarray, attained: np.ndarray, approach: list[str]) -> dict:
@@ -132,11 +145,23 @@ def pose_statistics(commanded: np.ndarray, attained: np.ndarray, approach: list[
     }
 
 
+def orientation_statistics(R_c: np.ndarray, R: np.ndarray) -> dict:
+    """ISO 9283 orientation AP (APa, APb, APc) and RP (+-3 S_a, S_b, S_c), degrees: the
+    angles a, b, c of each cycle's deviation R_c^T R_j about the commanded tool axes x, y, z
+    (its rotation vector; small angles)."""
+    from scipy.spatial.transform import Rotation
+
+    d = np.degrees(Rotation.from_matrix(np.einsum("ji,njk->nik", R_c, R)).as_rotvec())
+    return {"AP_abc_deg": d.mean(axis=0).tolist(), "RP_abc_deg": (3 * d.std(axis=0, ddof=1)).tolist()}
+
+
 def analyse_poses(poses: list[PosesFrame], commanded: list[CommandedPose], settle_s: float = 0.0,
                   source: str = "end_effector", model=None) -> list[PoseResult]:
     """Every commanded pose's cycles, from the measured positions in its holds. model: an
     ArmModel, needed for poses commanded in joint angles."""
-    t, x = end_effector_series(poses, source)
+    from scipy.spatial.transform import Rotation
+
+    t, x, quats = end_effector_series(poses, source)
     if len(t) == 0:
         raise DataError("report: no measured end-effector positions in the poses (no 'arm' key: give the scene an arm "
                         "block, or choose a joint tag with --iso-point)")
@@ -147,24 +172,34 @@ def analyse_poses(poses: list[PosesFrame], commanded: list[CommandedPose], settl
         before[(k, t0)] = commanded[k_prev].name
     out = []
     for k, cp in enumerate(commanded):
-        xc = cp.position_m if cp.position_m is not None else _commanded_from_joints(cp, model)
-        att, jit, appr = [], [], []
+        if cp.position_m is not None:
+            xc = cp.position_m
+            Rc = None if cp.orientation_xyzw is None else Rotation.from_quat(cp.orientation_xyzw).as_matrix()
+        else:
+            xc, Rc = _commanded_from_joints(cp, model)
+        att, jit, appr, rots = [], [], [], []
         for (t0, t1), a in zip(cp.holds, cp.approach):
             sel = (t >= t0 + settle_s) & (t <= t1)
             if not sel.any():
                 continue
             att.append(x[sel].mean(axis=0))
+            if quats is not None:
+                rots.append(Rotation.from_quat(quats[sel]).mean().as_matrix())
             jit.append(float(np.sqrt(x[sel].var(axis=0).sum())) if sel.sum() > 1 else float("nan"))
             appr.append(a if a is not None else f"from {before.get((k, t0), 'start')}")
         if len(att) < 2:
             raise DataError(f"commanded pose {cp.name}: {len(att)} cycles have measurements in their holds; "
                             "at least 2 are needed (check that the hold times match the poses' timestamps)")
         A = np.array(att)
-        out.append(PoseResult(cp.name, xc, A, appr, np.array(jit), pose_statistics(xc, A, appr)))
+        stats = pose_statistics(xc, A, appr)
+        R_att = np.array(rots) if rots and Rc is not None else None
+        if R_att is not None:
+            stats.update(orientation_statistics(Rc, R_att))
+        out.append(PoseResult(cp.name, xc, A, appr, np.array(jit), stats, Rc, R_att))
     return out
 
 
-def _commanded_from_joints(cp: CommandedPose, model) -> np.ndarray:
+def _commanded_from_joints(cp: CommandedPose, model) -> tuple[np.ndarray, np.ndarray]:
     from tracker.arm.model import forward_kinematics
 
     if model is None:
@@ -174,7 +209,8 @@ def _commanded_from_joints(cp: CommandedPose, model) -> np.ndarray:
         raise DataError(f"commanded pose {cp.name}: joint_angles_rad lacks {missing}")
     q = np.array([cp.joint_angles_rad[j] for j in model.chain.joint_names])
     T, _, _ = forward_kinematics(model.chain, q, model.T_world_base)
-    return model.tip_pose(T)[:3, 3].copy()
+    tip = model.tip_pose(T)
+    return tip[:3, 3].copy(), tip[:3, :3].copy()
 
 
 def read_encoders(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -218,7 +254,7 @@ def encoder_differences(poses: list[PosesFrame], encoders: dict[str, tuple[np.nd
 
 # ---------------------------------------------------------------------------- documents
 def iso_content(results: list[PoseResult], encoders: dict | None, source: str) -> dict:
-    return {"standard": "ISO 9283 (positions: AP, RP, vAP)", "position_source": source,
+    return {"standard": "ISO 9283 (AP, RP, vAP; orientation AP and RP where commanded)", "position_source": source,
             "poses": [{"pose": r.name, **r.stats, "hold_jitter_median_mm": float(np.nanmedian(r.hold_jitter_m) * 1e3),
                        "attained_m": r.attained_m.tolist(), "approach": r.approach} for r in results],
             "encoders": encoders}
@@ -238,6 +274,14 @@ def iso_markdown(content: dict) -> list[str]:
         out.append(f"| {p['pose']} | {p['cycles']} | {p['AP_mm']:.4f} | {ax:.4f} | {ay:.4f} | {az:.4f} | "
                    f"{p['RP_mm']:.4f} | {p['l_mean_mm']:.4f} | {p['S_l_mm']:.4f} | {v} | "
                    f"{p['approach_directions']} | {p['hold_jitter_median_mm']:.4f} |")
+    ori = [p for p in content["poses"] if "AP_abc_deg" in p]
+    if ori:
+        out += ["", "### Orientation (about the commanded tool axes)", "",
+                "| pose | APa (deg) | APb (deg) | APc (deg) | RPa (+-deg) | RPb (+-deg) | RPc (+-deg) |",
+                "|---|---|---|---|---|---|---|"]
+        for p in ori:
+            a, r = p["AP_abc_deg"], p["RP_abc_deg"]
+            out.append(f"| {p['pose']} | " + " | ".join(f"{v:.4f}" for v in a + r) + " |")
     if content.get("encoders"):
         out += ["", "### Measured joint angles minus encoder readings", "",
                 "| joint | n | mean (deg) | std (deg) | max abs (deg) |", "|---|---|---|---|---|"]
