@@ -120,7 +120,7 @@ def test_api_fuzzed_against_its_own_schema(api):
 
     schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
-    assert len(ops) == 8  # info, joints, joint, history, cameras, health, stats, metrics (not the page: no data)
+    assert len(ops) == 9  # info, joints, joint, history, arm, cameras, health, stats, metrics (not the page)
     for op in ops:
         @given(case=op.as_strategy())
         @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
