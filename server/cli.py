@@ -105,8 +105,9 @@ def _Server(config):
 
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
-                banner=None, rerun_images: bool = False) -> int:
-    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration."""
+                banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None) -> int:
+    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration.
+    Simulated cameras' frames come from the frame cache (tracker/sim/cache.py) unless sim_cache is False."""
     import uvicorn
 
     from server.app import create_app
@@ -118,7 +119,12 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
         from tracker.io.rerun_log import check_target
 
         check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
-    pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
+    sim_images = None
+    if sim_cache and cfg.sim is not None and (not cfg.cameras or any(c.source == "sim" for c in cfg.cameras.values())):
+        from tracker.sim.cache import cached_sim_frames
+
+        sim_images = cached_sim_frames(cfg.sim, cache_dir=cache_dir, progress=progress)
+    pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images, sim_images=sim_images)
     if record:
         from tracker.io.recorder import Recorder
 
@@ -182,7 +188,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
-                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images)
+                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images,
+                       sim_cache=not a.no_cache, cache_dir=a.cache_dir)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -210,7 +217,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
     return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
                        rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner,
-                       rerun_images=a.rerun_images)
+                       rerun_images=a.rerun_images, sim_cache=not a.no_cache, cache_dir=a.cache_dir)
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
@@ -268,6 +275,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="off | spawn | connect URL | save FILE.rrd | web")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
+        p.add_argument("--cache-dir", help="where simulated cameras' rendered frames are kept between runs (default "
+                                            "$ARMTRACK_CACHE_DIR, else $XDG_CACHE_HOME/armtrack or ~/.cache/armtrack)")
+        p.add_argument("--no-cache", action="store_true", help="render simulated cameras' frames afresh, keep nothing")
 
     s = sub.add_parser("serve", help="run cameras -> tracking -> REST/WebSocket server")
     s.add_argument("--config", required=True, help="config YAML (cameras, rig, scene, server)")

@@ -163,10 +163,24 @@ def _extra_commands():
     return regs
 
 
+class _PlainFormatter(logging.Formatter):
+    """Log lines for a person: the message alone, "warning: " / "error: " before those that
+    are (-v adds the time, level and logger name)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = super().format(record)
+        return msg if record.levelno < logging.WARNING else f"{record.levelname.lower()}: {msg}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if a.verbose:
+        logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    else:
+        handler = logging.StreamHandler()
+        handler.setFormatter(_PlainFormatter())
+        logging.basicConfig(level=logging.INFO, handlers=[handler])
     if getattr(a, "command", None) is None:
         parser.print_help()
         return 0

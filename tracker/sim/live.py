@@ -227,10 +227,11 @@ class SimCameras:
     camera processes, the folder that holds the frames (removed by close())."""
 
     def __init__(self, world: SimWorld, fps: float | None, n_frames: int | None = None, progress: bool = True,
-                 frames: dict[str, list[np.ndarray]] | None = None, for_processes: bool = False):
+                 frames: dict[str, list[np.ndarray] | FramesFile] | None = None, for_processes: bool = False):
         frames = frames or prerender(world, n_frames, progress)
         self._tmp = None
-        if for_processes:
+        # frames in files already (the frame cache) are mapped by each camera process as they are
+        if for_processes and not all(isinstance(f, FramesFile) for f in frames.values()):
             self._tmp = tempfile.TemporaryDirectory(prefix="armtrack-sim-")
             frames = frames_to_files(frames, Path(self._tmp.name))
         clocks = {c.name: (c.phase_s, c.fps, c.time_offset_s, c.timestamp_jitter_s) for c in world.sim.cameras}
