@@ -4,9 +4,11 @@ armtrack.commands entry point)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import json
 import logging
+import signal
 import socket
 import sys
 import threading
@@ -103,6 +105,26 @@ def _Server(config):
     return _make_server_class()(config)
 
 
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGTERM raises KeyboardInterrupt, as SIGINT does, until the server takes the signals
+    over: a service stopped while it sets up closes what it opened (the default action would
+    end the process there, leaving the simulated trigger's semaphores to the resource
+    tracker, which then warns of them)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
                 banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None) -> int:
@@ -114,50 +136,67 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
     from tracker.live.service import build_pipeline
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
-    rr_logger = None
     if rerun_mode != "off":
         from tracker.io.rerun_log import check_target
 
         check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
-    sim_images = None
-    if sim_cache and cfg.sim is not None and (not cfg.cameras or any(c.source == "sim" for c in cfg.cameras.values())):
-        from tracker.sim.cache import cached_sim_frames
-
-        sim_images = cached_sim_frames(cfg.sim, cache_dir=cache_dir, progress=progress)
-    pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images, sim_images=sim_images)
-    if record:
-        from tracker.io.recorder import Recorder
-
-        rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
-        pipeline.add_sink(rec)
-    if rerun_mode != "off":
-        from tracker.io.rerun_log import LiveRerun
-
-        # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
-        rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                              sim_settings=world.sim if world is not None else None, camera_every=4,
-                              images=rerun_images)
-        rr_logger.attach(pipeline)
-    app = create_app(settings, pipeline)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
-                            timeout_graceful_shutdown=3)
-    server = _Server(config)
-    stop = threading.Event()
-    if banner:
-        banner(settings)
-    _status_thread(pipeline, stop)
-    if duration_s is not None:
-        threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
+    pipeline = rr_logger = rec = None
+    started = interrupted = False
     try:
-        server.run()
+        with _signals_interrupt():  # until uvicorn takes SIGINT/SIGTERM over (in server.run)
+            sim_images = None
+            if sim_cache and cfg.sim is not None and (not cfg.cameras or any(c.source == "sim" for c in cfg.cameras.values())):
+                from tracker.sim.cache import cached_sim_frames
+
+                sim_images = cached_sim_frames(cfg.sim, cache_dir=cache_dir, progress=progress)
+            pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images, sim_images=sim_images)
+            if record:
+                from tracker.io.recorder import Recorder
+
+                rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
+                pipeline.add_sink(rec)
+            if rerun_mode != "off":
+                from tracker.io.rerun_log import LiveRerun
+
+                # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
+                rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
+                                      sim_settings=world.sim if world is not None else None, camera_every=4,
+                                      images=rerun_images)
+                rr_logger.attach(pipeline)
+            app = create_app(settings, pipeline)
+            config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
+                                    timeout_graceful_shutdown=3)
+            server = _Server(config)
+            stop = threading.Event()
+            if banner:
+                banner(settings)
+            _status_thread(pipeline, stop)
+            timer = None
+            if duration_s is not None:
+                timer = threading.Timer(duration_s, lambda: setattr(server, "should_exit", True))
+                timer.daemon = True  # stopped earlier by a signal: do not wait for it
+                timer.start()
+            started = True
+            try:
+                server.run()
+            finally:
+                stop.set()
+                if timer is not None:
+                    timer.cancel()
+    except KeyboardInterrupt:
+        interrupted = True  # stopped (Ctrl-C, SIGTERM) before the server took the signals over
     finally:
-        stop.set()
+        # what was opened is closed in every case (the lifespan stops a started pipeline)
+        if pipeline is not None and not pipeline.running and pipeline.sim is not None:
+            pipeline.sim.close()
         if rr_logger is not None:
             rr_logger.close()
-        if record:
+        if rec is not None:
             rec.close()
-            print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} --out poses.jsonl)")
-    print("\nstopped cleanly")
+            if started:
+                print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} "
+                      f"--out poses.jsonl)")
+    print("\nstopped while starting" if interrupted else "\nstopped cleanly")
     return 0
 
 

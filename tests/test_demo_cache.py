@@ -113,3 +113,32 @@ def test_second_demo_reads_the_cache_and_both_runs_are_quiet(tmp_path):
         assert "tracking started: 3 cameras" in r.stderr and "stopped cleanly" in r.stdout
         assert re.search(r"\d+ frame sets \| +[\d.]+ sets/s", r.stdout), r.stdout
     print(f"demo answered after {t_first:.1f} s (rendering 8 frame sets), then {t_second:.1f} s (from the cache)")
+
+
+def test_stopped_while_it_starts_it_closes_what_it_opened(tmp_path):
+    """SIGTERM while the service sets up (the simulated trigger's semaphores exist, the
+    server has not taken the signals over yet) ends it cleanly: no leaked-semaphore warning."""
+    import signal
+
+    d = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
+    d["sim"]["frames"] = 2
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    err = open(tmp_path / "err", "w+")
+    proc = subprocess.Popen([str(BIN), "demo", "--config", str(cfg), "--duration", "30", "--port", "0",
+                             "--cache-dir", str(tmp_path / "cache"), "--rerun", "save", str(tmp_path / "d.rrd")],
+                            stdout=subprocess.PIPE, stderr=err, text=True, cwd=tmp_path)
+    try:
+        t0 = time.monotonic()
+        while "2/2" not in (tmp_path / "err").read_text() and time.monotonic() - t0 < 120:
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)  # rendered: building the cameras and their trigger, the Rerun process
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err.seek(0)
+    stderr = err.read()
+    assert proc.returncode == 0, stderr
+    assert "stopped while starting" in out, out
+    _assert_plain(stderr)
