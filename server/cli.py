@@ -127,8 +127,10 @@ def _signals_interrupt():
 
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
-                banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None) -> int:
-    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration.
+                banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None,
+                frame_sets: int | None = None) -> int:
+    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM, duration_s
+    or frame_sets fused.
     Simulated cameras' frames come from the frame cache (tracker/sim/cache.py) unless sim_cache is False."""
     import uvicorn
 
@@ -171,6 +173,9 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
             if banner:
                 banner(settings)
             _status_thread(pipeline, stop)
+            if frame_sets is not None:  # after the recorder and Rerun: the last set is in both
+                pipeline.add_sink(lambda fs, poses, images: pipeline.stats.frame_sets >= frame_sets
+                                  and setattr(server, "should_exit", True))
             timer = None
             if duration_s is not None:
                 timer = threading.Timer(duration_s, lambda: setattr(server, "should_exit", True))
@@ -228,7 +233,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
                        rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images,
-                       sim_cache=not a.no_cache, cache_dir=a.cache_dir)
+                       sim_cache=not a.no_cache, cache_dir=a.cache_dir, frame_sets=a.frame_sets)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -256,7 +261,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
     return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
                        rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner,
-                       rerun_images=a.rerun_images, sim_cache=not a.no_cache, cache_dir=a.cache_dir)
+                       rerun_images=a.rerun_images, sim_cache=not a.no_cache, cache_dir=a.cache_dir,
+                       frame_sets=a.frame_sets)
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
@@ -310,6 +316,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--port", type=int, help="port (default 8000, or server.port / ARMTRACK_PORT)")
         p.add_argument("--record", help="record detections and poses to this folder (replayable)")
         p.add_argument("--duration", type=float, help="stop after this many seconds")
+        p.add_argument("--frame-sets", type=int, metavar="N", help="stop after N frame sets have been fused")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
                        help="off | spawn | connect URL | save FILE.rrd | web")
         p.add_argument("--rerun-images", action="store_true",

@@ -33,7 +33,7 @@ class ServerThread:
     def __enter__(self):
         self.thread.start()
         wait_until(lambda: httpx.get(self.base + "/v1/health", timeout=1, headers=self.headers).json()["status"]
-                   in ("ok", "degraded"), 30)
+                   in ("ok", "degraded"), 90)
         return self
 
     def __exit__(self, *exc):

@@ -68,10 +68,10 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     cfg = tmp_path / "sim.yaml"
     src = (Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text()
     cfg.write_text(src.replace("frames: 120 ", "frames: 12 "))
-    # 6 s: the duration counts from start, and the camera processes take a second or two to come up
-    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--duration", "6", "--rerun", "save", rrd, "--record", rec,
+    # a count of frame sets, not a duration: on a busy machine the cameras take seconds to come up
+    r = subprocess.run([str(BIN), "demo", "--config", cfg, "--frame-sets", "70", "--rerun", "save", rrd, "--record", rec,
                         "--rerun-images"],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"rerun {rrd}" in r.stdout
     lines = [json.loads(x) for x in (rec / "poses.jsonl").read_text().splitlines()]

@@ -38,10 +38,11 @@ def frames():
     return prerender(SimWorld(SIM), progress=False)
 
 
-def collect(pipeline, seconds):
+def collect(pipeline, n, timeout_s=60.0, until=None):
+    """The next n frame sets' poses (or fewer, once until(poses) holds), waiting up to timeout_s."""
     got = []
-    pipeline.add_sink(lambda fs, p, im: got.append(p))
-    time.sleep(seconds)
+    pipeline.add_sink(lambda fs, p, im: got.append(p) if len(got) < n else None)
+    wait_until(lambda: len(got) >= n or (until is not None and got and until(got[-1])), timeout_s)
     return got
 
 
@@ -52,13 +53,16 @@ def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
     bad = next(s for s in sources if s.name == "cam2")
     pipeline.start()
     try:
-        wait_until(lambda: pipeline.stats.frame_sets > 15, 20)
+        wait_until(lambda: pipeline.stats.frame_sets > 15, 60)
         bad.mode = mode
         wait_until(lambda: pipeline.camera_status()["cam2"].state == state and
-                   (mode != "out_of_order" or "not after" in (pipeline.camera_status()["cam2"].last_error or "")), 10)
-        time.sleep(0.6)
-        got = collect(pipeline, 1.5)
-        assert len(got) >= 30, f"only {len(got)} frame sets in 1.5 s with cam2 {mode}"
+                   (mode != "out_of_order" or "not after" in (pipeline.camera_status()["cam2"].last_error or "")), 30)
+        t0 = time.monotonic()
+        got = collect(pipeline, 40)
+        # the first few may still have waited for cam2; then no set waits for it (sync.timeout_s
+        # 0.1 s each would cap the rate at 10 sets/s)
+        rate = 39 / (time.monotonic() - t0)
+        assert rate > 12, f"{rate:.1f} frame sets/s with cam2 {mode}"
         recent = got[-20:]
         for p in recent:
             assert all("cam2" not in j.views for j in p.joints)
@@ -68,10 +72,9 @@ def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
                 assert np.linalg.norm(np.array(j.position_m) - truth[j.tag_id]) < 0.005
         assert pipeline.running
         bad.mode = None
-        wait_until(lambda: pipeline.camera_status()["cam2"].state == "running", 15)
-        time.sleep(0.5)
-        got = collect(pipeline, 1.0)
-        assert any("cam2" in j.views for p in got for j in p.joints)
+        wait_until(lambda: pipeline.camera_status()["cam2"].state == "running", 30)
+        got = collect(pipeline, 300, until=lambda p: any("cam2" in j.views for j in p.joints))
+        assert any("cam2" in j.views for j in got[-1].joints)
     finally:
         bad.mode = None
         pipeline.stop()
@@ -220,7 +223,7 @@ def test_recording_survives_sigkill(tmp_path):
     proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=1).json()["frame_sets"] > 40, 60)
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=2).json()["frame_sets"] > 40, 180)
         n_before = httpx.get(f"http://127.0.0.1:{port}/v1/stats").json()["frame_sets"]
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)

@@ -2,6 +2,7 @@
 app's own OpenAPI schema on a real uvicorn."""
 
 import logging
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -81,16 +82,22 @@ def test_token_is_never_logged(tmp_path, frames):
     cfg.write_text(yaml.safe_dump(d))
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
-    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port), "--duration", "6"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging), and
+    # the server runs until told to stop: a --duration could end it before its cameras were up
+    log = open(tmp_path / "serve.log", "w+")
+    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         h = {"Authorization": f"Bearer {token}"}
-        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=1).status_code == 200, 40)
-        httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"})
-        out, _ = proc.communicate(timeout=30)
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=2).status_code == 200, 180)
+        httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"}, timeout=10)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    log.seek(0)
+    out = log.read()
     assert proc.returncode == 0, out
     assert token not in out
 

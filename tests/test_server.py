@@ -39,7 +39,7 @@ def live(sim_frames):
 
 
 def test_rest_matches_truth(live):
-    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 20, 20)
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 20, 60)
     n_views = []
     for _ in range(5):
         r = httpx.get(live.base + "/v1/joints")
@@ -109,14 +109,15 @@ def test_stalled_client_does_not_slow_another(live):
 def test_camera_stopped_mid_run_degrades_to_two_views(live):
     assert live.pipeline.camera_workers == "process"  # the service's default: cameras in processes
     trigger = live.pipeline.sim.trigger
-    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 20)
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 60)
     trigger.unplug("cam2")  # the simulated cable: the camera process's source fails from now on
     try:
         cams = wait_until(lambda: {c["name"]: c for c in httpx.get(live.base + "/v1/cameras").json()
-                                   if c["name"] == "cam2" and c["state"] == "retrying"}, 5)
+                                   if c["name"] == "cam2" and c["state"] == "retrying"}, 20)
         assert "unplugged" in cams["cam2"]["last_error"]
         assert httpx.get(live.base + "/v1/health").json()["status"] == "degraded"
-        time.sleep(0.5)
+        # the sets that were waiting for cam2 when it went are out
+        wait_until(lambda: httpx.get(live.base + "/v1/joints").json().get("missing_cameras") == ["cam2"], 20)
         with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
             frames = [json.loads(ws.recv(timeout=5)) for _ in range(10)]
         for f in frames:
@@ -129,29 +130,29 @@ def test_camera_stopped_mid_run_degrades_to_two_views(live):
         assert s["fps"] > 20  # no waiting for the dead camera
     finally:
         trigger.replug("cam2")
-    wait_until(lambda: all(c["state"] == "running" for c in httpx.get(live.base + "/v1/cameras").json()), 10)
+    wait_until(lambda: all(c["state"] == "running" for c in httpx.get(live.base + "/v1/cameras").json()), 60)
 
 
 def test_killed_camera_process_is_restarted_while_the_others_measure(live):
     """A camera process that dies (a crash in a native library, the OOM killer) is restarted
     with back-off; meanwhile the frame sets come from the two other cameras."""
-    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 20)
+    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 10, 60)
     worker = live.pipeline.workers["cam1"]
     pid = worker.pid
     os.kill(pid, signal.SIGKILL)
     cam = wait_until(lambda: next(c for c in httpx.get(live.base + "/v1/cameras").json()
-                                  if c["name"] == "cam1" and c["state"] == "retrying"), 5)
+                                  if c["name"] == "cam1" and c["state"] == "retrying"), 20)
     assert "camera process exited with code -9" in cam["last_error"]
     with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
         f = json.loads(ws.recv(timeout=5))
     assert f["joints"] and all("cam1" not in j["views"] for j in f["joints"])
     wait_until(lambda: next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")["state"]
-               == "running", 15)
+               == "running", 60)
     assert worker.pid != pid and worker.restarts == 1
     before = next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")["frames"]
-    time.sleep(0.5)
-    after = next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")
-    assert after["frames"] > before and after["failures"] >= 1  # counters carry on across the restart
+    after = wait_until(lambda: (lambda c: c if c["frames"] > before else None)(
+        next(c for c in httpx.get(live.base + "/v1/cameras").json() if c["name"] == "cam1")), 20)
+    assert after["failures"] >= 1  # counters carry on across the restart
 
 
 def test_token_is_required_when_set(sim_frames):
@@ -181,9 +182,9 @@ def test_serve_shuts_down_cleanly_on_signal(tmp_path, sig):
     proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(tmp_path / "rec")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=1).json()["frame_sets"] > 10, 60)
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=2).json()["frame_sets"] > 10, 180)
         proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=20)
+        out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
