@@ -110,9 +110,9 @@ def open_file_source(path: str | Path) -> FolderSource | VideoSource:
 NETWORK_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://")
 NETWORK_OPEN_TIMEOUT_S = 10.0  # a camera that does not answer is reported (retrying), not waited for
 NETWORK_READ_TIMEOUT_S = 5.0  # a stream silent for longer is closed and reopened
-# FFmpeg's RTSP default is UDP, which loses packets of large frames on a loaded machine (a
-# grey smear, then wrong corners); TCP does not. nobuffer + a short probe: no burst of stale
-# frames at open (measured: ~3 s of frames, all stamped at once, without them).
+# FFmpeg's RTSP default is UDP, which can drop packets of large frames when the reader falls
+# behind (a grey smear, then wrong corners); TCP cannot. nobuffer + a short probe: no burst of
+# stale frames at open (measured without them: ~3 s of frames, all stamped at once).
 FFMPEG_NETWORK_OPTIONS = "rtsp_transport;tcp|fflags;nobuffer|analyzeduration;200000|probesize;200000"
 
 
