@@ -130,11 +130,8 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                 banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None,
                 frame_sets: int | None = None) -> int:
     """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM, duration_s
-    or frame_sets fused.
-    Simulated cameras' frames come from the frame cache (tracker/sim/cache.py) unless sim_cache is False."""
-    import uvicorn
-
-    from server.app import create_app
+    or frame_sets fused. Simulated cameras' frames come from the frame cache
+    (tracker/sim/cache.py) unless sim_cache is False."""
     from tracker.live.service import build_pipeline
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
@@ -144,8 +141,9 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
         check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
     pipeline = rr_logger = rec = None
     started = interrupted = False
+    stop = threading.Event()
     try:
-        with _signals_interrupt():  # until uvicorn takes SIGINT/SIGTERM over (in server.run)
+        with _signals_interrupt():  # until the server (or the loop below it) takes SIGINT/SIGTERM over
             sim_images = None
             if sim_cache and cfg.sim is not None and (not cfg.cameras or any(c.source == "sim" for c in cfg.cameras.values())):
                 from tracker.sim.cache import cached_sim_frames
@@ -165,33 +163,26 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                                       sim_settings=world.sim if world is not None else None, camera_every=4,
                                       images=rerun_images)
                 rr_logger.attach(pipeline)
-            app = create_app(settings, pipeline)
-            config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
-                                    timeout_graceful_shutdown=3)
-            server = _Server(config)
-            stop = threading.Event()
-            if banner:
-                banner(settings)
-            _status_thread(pipeline, stop)
-            if frame_sets is not None:  # after the recorder and Rerun: the last set is in both
-                pipeline.add_sink(lambda fs, poses, images: pipeline.stats.frame_sets >= frame_sets
-                                  and setattr(server, "should_exit", True))
-            timer = None
-            if duration_s is not None:
-                timer = threading.Timer(duration_s, lambda: setattr(server, "should_exit", True))
-                timer.daemon = True  # stopped earlier by a signal: do not wait for it
-                timer.start()
+            from server.app import RerunInfo
+
+            rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
+
+            def full_banner(settings):
+                if banner:
+                    banner(settings)
+                if rerun_info.viewer_url:
+                    print(f"  Rerun web viewer: {rerun_info.viewer_url}")
+
             started = True
-            try:
-                server.run()
-            finally:
-                stop.set()
-                if timer is not None:
-                    timer.cancel()
+            if settings.process:
+                _serve_from_process(settings, pipeline, stop, full_banner, duration_s, rerun_info, frame_sets)
+            else:
+                _serve_in_process(settings, pipeline, stop, full_banner, duration_s, rerun_info, frame_sets)
     except KeyboardInterrupt:
         interrupted = True  # stopped (Ctrl-C, SIGTERM) before the server took the signals over
     finally:
-        # what was opened is closed in every case (the lifespan stops a started pipeline)
+        stop.set()
+        # what was opened is closed in every case (a started pipeline is stopped by whoever started it)
         if pipeline is not None and not pipeline.running and pipeline.sim is not None:
             pipeline.sim.close()
         if rr_logger is not None:
@@ -203,6 +194,73 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                       f"--out poses.jsonl)")
     print("\nstopped while starting" if interrupted else "\nstopped cleanly")
     return 0
+
+
+def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
+                      rerun_info=None, frame_sets: int | None = None) -> None:
+    """uvicorn in this process: the app's lifespan starts and stops the pipeline."""
+    import uvicorn
+
+    from server.app import create_app
+
+    app = create_app(settings, pipeline, rerun=rerun_info)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
+                            timeout_graceful_shutdown=3)
+    server = _Server(config)
+    if banner:
+        banner(settings)
+    _status_thread(pipeline, stop)
+    if frame_sets is not None:  # added after the recorder and Rerun: the last set is in both
+        pipeline.add_sink(lambda fs, poses, images: pipeline.stats.frame_sets >= frame_sets
+                          and setattr(server, "should_exit", True))
+    timer = None
+    if duration_s is not None:
+        timer = threading.Timer(duration_s, lambda: setattr(server, "should_exit", True))
+        timer.daemon = True  # stopped earlier by a signal: not waited for
+        timer.start()
+    try:
+        server.run()
+    finally:
+        if timer is not None:
+            timer.cancel()
+
+
+def _serve_from_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
+                        rerun_info=None, frame_sets: int | None = None) -> None:
+    """The server in a process of its own (server/process.py); this process tracks until
+    SIGINT/SIGTERM, the duration, or the server's end."""
+    import signal
+
+    from server.process import ServerProcess
+
+    srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel(), rerun=rerun_info)
+    try:
+        srv.start()
+    except RuntimeError as exc:
+        raise ConfigError(str(exc)) from None
+    done = threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: done.set())
+    try:
+        pipeline.start()
+        log.info("tracking started: %d cameras", len(pipeline.workers))
+        if banner:
+            banner(settings)
+        _status_thread(pipeline, stop)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        while (not done.is_set() and srv.alive and (t_end is None or time.monotonic() < t_end)
+               and (frame_sets is None or pipeline.stats.frame_sets < frame_sets)):
+            done.wait(0.2)
+        if not srv.alive and not done.is_set() and (t_end is None or time.monotonic() < t_end):
+            log.error("the server process ended (exit code %s); stopping", srv.proc.exitcode)
+    finally:
+        srv.stop()
+        pipeline.stop()
+        log.info("tracking stopped")
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _settings_from(a, cfg):
@@ -228,7 +286,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     settings = _settings_from(a, cfg)
 
     def banner(s):
-        print(f"ArmTrack serving on http://{s.host}:{s.port}  (REST /v1/joints, WebSocket /v1/stream, "
+        print(f"ArmTrack serving on http://{s.host}:{s.port}  (live page /, REST /v1/joints, WebSocket /v1/stream, "
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
@@ -252,6 +310,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
     def banner(s):
         base = f"http://{s.host}:{s.port}"
         print("ArmTrack demo: three simulated cameras, live.")
+        print(f"  live page:    {base}/")
         print(f"  joints now:   {base}/v1/joints        (curl {base}/v1/joints)")
         print(f"  live stream:  armtrack watch ws://{s.host}:{s.port}/v1/stream")
         print(f"  API docs:     {base}/docs     cameras: {base}/v1/cameras     stats: {base}/v1/stats")
@@ -318,7 +377,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--duration", type=float, help="stop after this many seconds")
         p.add_argument("--frame-sets", type=int, metavar="N", help="stop after N frame sets have been fused")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
-                       help="off | spawn | connect URL | save FILE.rrd | web")
+                       help="off | spawn | connect URL | save FILE.rrd | web [GRPC_PORT:WEB_PORT] (default 9876:9090)")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
         p.add_argument("--cache-dir", help="where simulated cameras' rendered frames are kept between runs (default "

@@ -1,6 +1,8 @@
 """Security: loopback by default, tokens, CORS, no file paths, and schemathesis against the
 app's own OpenAPI schema on a real uvicorn."""
 
+import base64
+import json
 import logging
 import signal
 import subprocess
@@ -82,8 +84,8 @@ def test_token_is_never_logged(tmp_path, frames):
     cfg.write_text(yaml.safe_dump(d))
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
-    # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging), and
-    # the server runs until told to stop: a --duration could end it before its cameras were up
+    # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine);
+    # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging)
     log = open(tmp_path / "serve.log", "w+")
     proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
                             stdout=log, stderr=subprocess.STDOUT, text=True)
@@ -91,7 +93,20 @@ def test_token_is_never_logged(tmp_path, frames):
         h = {"Authorization": f"Bearer {token}"}
         wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=2).status_code == 200, 180)
         httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"}, timeout=10)
-        proc.send_signal(signal.SIGTERM)
+        # the browser's way (the live page): the token in a WebSocket subprotocol, right and wrong
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        def b64url(text):
+            return base64.urlsafe_b64encode(text.encode()).decode().rstrip("=")
+
+        url = f"ws://127.0.0.1:{port}/v1/stream"
+        with connect(url, subprotocols=["armtrack", "bearer." + b64url(token)]) as ws:
+            assert "joints" in json.loads(ws.recv(timeout=10))
+        with pytest.raises(InvalidStatus):
+            with connect(url, subprotocols=["armtrack", "bearer." + b64url(token[::-1])]) as ws:
+                ws.recv(timeout=5)
+        proc.send_signal(signal.SIGINT)
         proc.wait(60)
     finally:
         if proc.poll() is None:
@@ -99,7 +114,8 @@ def test_token_is_never_logged(tmp_path, frames):
     log.seek(0)
     out = log.read()
     assert proc.returncode == 0, out
-    assert token not in out
+    assert token not in out and token[::-1] not in out
+    assert b64url(token) not in out and b64url(token[::-1]) not in out
 
 
 def test_api_fuzzed_against_its_own_schema(api):
@@ -108,7 +124,7 @@ def test_api_fuzzed_against_its_own_schema(api):
 
     schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
-    assert len(ops) == 7  # joints, joint, history, cameras, health, stats, metrics
+    assert len(ops) == 8  # info, joints, joint, history, cameras, health, stats, metrics (not the page: no data)
     for op in ops:
         @given(case=op.as_strategy())
         @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
