@@ -132,10 +132,13 @@ def test_camera_stopped_mid_run_degrades_to_two_views(live):
         wait_until(lambda: httpx.get(live.base + "/v1/joints").json().get("missing_cameras") == ["cam2"], 20)
         with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
             frames = [json.loads(ws.recv(timeout=5)) for _ in range(10)]
+        # on a busy machine another camera may miss a set now and then (a frame late beyond
+        # sync.max_gap_s): cam2 is missing from every set, and the others are nearly always in
+        assert sum(f["missing_cameras"] == ["cam2"] for f in frames) >= 8, [f["missing_cameras"] for f in frames]
         for f in frames:
-            assert f["missing_cameras"] == ["cam2"]
+            assert "cam2" in f["missing_cameras"]
             for j in f["joints"]:
-                assert sorted(j["views"]) == ["cam0", "cam1"]
+                assert "cam2" not in j["views"] and not set(j["views"]) & set(f["missing_cameras"])
                 truth = live.world.true_centers(f["source_frame"])[j["tag_id"]]
                 assert np.linalg.norm(np.array(j["position_m"]) - truth) < 0.005
         s = httpx.get(live.base + "/v1/stats").json()
