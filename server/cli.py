@@ -4,9 +4,11 @@ armtrack.commands entry point)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import json
 import logging
+import signal
 import socket
 import sys
 import threading
@@ -103,61 +105,99 @@ def _Server(config):
     return _make_server_class()(config)
 
 
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGTERM raises KeyboardInterrupt, as SIGINT does, until the server takes the signals
+    over: a service stopped while it sets up closes what it opened (the default action would
+    end the process there, leaving the simulated trigger's semaphores to the resource
+    tracker, which then warns of them)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
-                banner=None, rerun_images: bool = False) -> int:
-    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM or duration."""
+                banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None,
+                frame_sets: int | None = None) -> int:
+    """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM, duration_s
+    or frame_sets fused. Simulated cameras' frames come from the frame cache
+    (tracker/sim/cache.py) unless sim_cache is False."""
     from tracker.live.service import build_pipeline
 
     keep_images = record_frames or (rerun_mode != "off" and rerun_images)
-    rr_logger = None
     if rerun_mode != "off":
         from tracker.io.rerun_log import check_target
 
         check_target(rerun_mode, rerun_target)  # before minutes of set-up, not after
-    pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images)
-    if record:
-        from tracker.io.recorder import Recorder
-
-        rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
-        pipeline.add_sink(rec)
-    if rerun_mode != "off":
-        from tracker.io.rerun_log import LiveRerun
-
-        # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
-        rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
-                              sim_settings=world.sim if world is not None else None, camera_every=4,
-                              images=rerun_images)
-        rr_logger.attach(pipeline)
-    from server.app import RerunInfo
-
-    rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
-
-    def full_banner(settings):
-        if banner:
-            banner(settings)
-        if rerun_info.viewer_url:
-            print(f"  Rerun web viewer: {rerun_info.viewer_url}")
-
+    pipeline = rr_logger = rec = None
+    started = interrupted = False
     stop = threading.Event()
     try:
-        if settings.process:
-            _serve_from_process(settings, pipeline, stop, full_banner, duration_s, rerun_info)
-        else:
-            _serve_in_process(settings, pipeline, stop, full_banner, duration_s, rerun_info)
+        with _signals_interrupt():  # until the server (or the loop below it) takes SIGINT/SIGTERM over
+            sim_images = None
+            if sim_cache and cfg.sim is not None and (not cfg.cameras or any(c.source == "sim" for c in cfg.cameras.values())):
+                from tracker.sim.cache import cached_sim_frames
+
+                sim_images = cached_sim_frames(cfg.sim, cache_dir=cache_dir, progress=progress)
+            pipeline, world = build_pipeline(cfg, progress=progress, keep_images=keep_images, sim_images=sim_images)
+            if record:
+                from tracker.io.recorder import Recorder
+
+                rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
+                pipeline.add_sink(rec)
+            if rerun_mode != "off":
+                from tracker.io.rerun_log import LiveRerun
+
+                # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
+                rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
+                                      sim_settings=world.sim if world is not None else None, camera_every=4,
+                                      images=rerun_images)
+                rr_logger.attach(pipeline)
+            from server.app import RerunInfo
+
+            rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
+
+            def full_banner(settings):
+                if banner:
+                    banner(settings)
+                if rerun_info.viewer_url:
+                    print(f"  Rerun web viewer: {rerun_info.viewer_url}")
+
+            started = True
+            if settings.process:
+                _serve_from_process(settings, pipeline, stop, full_banner, duration_s, rerun_info, frame_sets)
+            else:
+                _serve_in_process(settings, pipeline, stop, full_banner, duration_s, rerun_info, frame_sets)
+    except KeyboardInterrupt:
+        interrupted = True  # stopped (Ctrl-C, SIGTERM) before the server took the signals over
     finally:
         stop.set()
+        # what was opened is closed in every case (a started pipeline is stopped by whoever started it)
+        if pipeline is not None and not pipeline.running and pipeline.sim is not None:
+            pipeline.sim.close()
         if rr_logger is not None:
             rr_logger.close()
-        if record:
+        if rec is not None:
             rec.close()
-            print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} --out poses.jsonl)")
-    print("\nstopped cleanly")
+            if started:
+                print(f"\nrecording: {rec.count} frame sets in {record}/ (replay: armtrack track --replay {record} "
+                      f"--out poses.jsonl)")
+    print("\nstopped while starting" if interrupted else "\nstopped cleanly")
     return 0
 
 
 def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
-                      rerun_info=None) -> None:
+                      rerun_info=None, frame_sets: int | None = None) -> None:
     """uvicorn in this process: the app's lifespan starts and stops the pipeline."""
     import uvicorn
 
@@ -170,13 +210,23 @@ def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duratio
     if banner:
         banner(settings)
     _status_thread(pipeline, stop)
+    if frame_sets is not None:  # added after the recorder and Rerun: the last set is in both
+        pipeline.add_sink(lambda fs, poses, images: pipeline.stats.frame_sets >= frame_sets
+                          and setattr(server, "should_exit", True))
+    timer = None
     if duration_s is not None:
-        threading.Timer(duration_s, lambda: setattr(server, "should_exit", True)).start()
-    server.run()
+        timer = threading.Timer(duration_s, lambda: setattr(server, "should_exit", True))
+        timer.daemon = True  # stopped earlier by a signal: not waited for
+        timer.start()
+    try:
+        server.run()
+    finally:
+        if timer is not None:
+            timer.cancel()
 
 
 def _serve_from_process(settings, pipeline, stop: threading.Event, banner, duration_s: float | None,
-                        rerun_info=None) -> None:
+                        rerun_info=None, frame_sets: int | None = None) -> None:
     """The server in a process of its own (server/process.py); this process tracks until
     SIGINT/SIGTERM, the duration, or the server's end."""
     import signal
@@ -200,7 +250,8 @@ def _serve_from_process(settings, pipeline, stop: threading.Event, banner, durat
             banner(settings)
         _status_thread(pipeline, stop)
         t_end = None if duration_s is None else time.monotonic() + duration_s
-        while not done.is_set() and srv.alive and (t_end is None or time.monotonic() < t_end):
+        while (not done.is_set() and srv.alive and (t_end is None or time.monotonic() < t_end)
+               and (frame_sets is None or pipeline.stats.frame_sets < frame_sets)):
             done.wait(0.2)
         if not srv.alive and not done.is_set() and (t_end is None or time.monotonic() < t_end):
             log.error("the server process ended (exit code %s); stopping", srv.proc.exitcode)
@@ -239,7 +290,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
               f"docs /docs, metrics /metrics)")
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
-                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images)
+                       rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images,
+                       sim_cache=not a.no_cache, cache_dir=a.cache_dir, frame_sets=a.frame_sets)
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -268,7 +320,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
     return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
                        rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner,
-                       rerun_images=a.rerun_images)
+                       rerun_images=a.rerun_images, sim_cache=not a.no_cache, cache_dir=a.cache_dir,
+                       frame_sets=a.frame_sets)
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
@@ -322,10 +375,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--port", type=int, help="port (default 8000, or server.port / ARMTRACK_PORT)")
         p.add_argument("--record", help="record detections and poses to this folder (replayable)")
         p.add_argument("--duration", type=float, help="stop after this many seconds")
+        p.add_argument("--frame-sets", type=int, metavar="N", help="stop after N frame sets have been fused")
         p.add_argument("--rerun", nargs="+", default=default_rerun, metavar="MODE",
                        help="off | spawn | connect URL | save FILE.rrd | web [GRPC_PORT:WEB_PORT] (default 9876:9090)")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
+        p.add_argument("--cache-dir", help="where simulated cameras' rendered frames are kept between runs (default "
+                                            "$ARMTRACK_CACHE_DIR, else $XDG_CACHE_HOME/armtrack or ~/.cache/armtrack)")
+        p.add_argument("--no-cache", action="store_true", help="render simulated cameras' frames afresh, keep nothing")
 
     s = sub.add_parser("serve", help="run cameras -> tracking -> REST/WebSocket server")
     s.add_argument("--config", required=True, help="config YAML (cameras, rig, scene, server)")

@@ -84,13 +84,15 @@ def test_token_is_never_logged(tmp_path, frames):
     cfg.write_text(yaml.safe_dump(d))
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
-    # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine)
+    # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine);
+    # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging)
+    log = open(tmp_path / "serve.log", "w+")
     proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         h = {"Authorization": f"Bearer {token}"}
-        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=1).status_code == 200, 40)
-        httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"})
+        wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers=h, timeout=2).status_code == 200, 180)
+        httpx.get(f"http://127.0.0.1:{port}/v1/joints", headers={"Authorization": "Bearer wrong"}, timeout=10)
         # the browser's way (the live page): the token in a WebSocket subprotocol, right and wrong
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
@@ -105,10 +107,12 @@ def test_token_is_never_logged(tmp_path, frames):
             with connect(url, subprotocols=["armtrack", "bearer." + b64url(token[::-1])]) as ws:
                 ws.recv(timeout=5)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
+    log.seek(0)
+    out = log.read()
     assert proc.returncode == 0, out
     assert token not in out and token[::-1] not in out
     assert b64url(token) not in out and b64url(token[::-1]) not in out
