@@ -151,8 +151,10 @@ def test_page_shows_the_live_joints_cameras_and_stats(sim_frames, browser):
                 assert np.linalg.norm((pos2[n] - pos1[n]) - (truth2[n] - truth1[n])) < 6.0
 
             # cameras (polled every second): all running, none suspect, health ok, rates plausible
+            # (the calibration check needs 30 sightings per pair before it says anything)
             shown = wait_until(lambda: (r := read_page(page))["cameras"] and len(r["cameras"]) == 3 and all(
-                c[1] == "running" for c in r["cameras"].values()) and r["health"].startswith("ok") and r, 20)
+                c[1] == "running" for c in r["cameras"].values()) and r["health"].startswith("ok")
+                and len(r["calib"]) == 3 and all(c[2] != "-" for c in r["calib"].values()) and r, 20)
             assert sorted(shown["cameras"]) == ["cam0", "cam1", "cam2"]
             assert all(c[3] == "no" and 0 < float(c[2]) < 0.15 for c in shown["calib"].values()), shown["calib"]
             assert shown["warnings"] == ["no calibration warnings"]
