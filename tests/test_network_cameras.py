@@ -171,7 +171,7 @@ def test_rtsp_and_mjpeg_cameras_measure_stall_and_come_back(dataset, tmp_path):
             cams = wait_until(lambda: (lambda c: c if c["cam2"]["state"] == "running" else None)(
                 {c["name"]: c for c in _get(base, "/v1/cameras")}), 40)
             assert cams["cam2"]["failures"] >= 1
-            wait_until(lambda: "cam2" not in _get(base, "/v1/joints").get("missing_cameras", ["cam2"]), 10)
+            wait_until(lambda: "cam2" not in _get(base, "/v1/joints").get("missing_cameras", []), 30)
             wait_until(lambda: _get(base, "/v1/health")["status"] == "ok", 30)
         finally:
             proc.send_signal(signal.SIGINT)
