@@ -94,10 +94,10 @@ def server_sink(pipeline, rerun: bool = False):
     """What the server asks of the tracking thread per frame set: the server runs in a
     process of its own (server/process.py), so this is encoding the poses and writing them
     down its pipe (to a real reading process here); with rerun, also packing the frame set
-    for the Rerun process and writing it down a second pipe (tracker/io/rerun_log.py)."""
+    for the Rerun process and writing it down a second pipe (tracker/io/rerun_live.py)."""
     from server.process import ServerProcess
     from tracker.io.config import ServerConfig
-    from tracker.io.rerun_log import pack_frame_set
+    from tracker.io.rerun_live import pack_frame_set
     from tracker.live.handoff import PipeWriter
     from tracker.live.worker import MP_CONTEXT
 

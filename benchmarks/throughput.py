@@ -70,7 +70,7 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
     logger = None
     tmp = None
     if rerun:
-        from tracker.io.rerun_log import LiveRerun
+        from tracker.io.rerun_live import LiveRerun
 
         tmp = tempfile.TemporaryDirectory()
         logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, "save", str(Path(tmp.name) / "b.rrd"),

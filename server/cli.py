@@ -156,7 +156,7 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                 rec = Recorder(record, pipeline.tracker.rig, pipeline.tracker.scene, frames=record_frames)
                 pipeline.add_sink(rec)
             if rerun_mode != "off":
-                from tracker.io.rerun_log import LiveRerun
+                from tracker.io.rerun_live import LiveRerun
 
                 # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
                 rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
