@@ -39,3 +39,25 @@ def load_yaml_file(path: str | Path, what: str, error: type[ValueError] = Config
         return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise error(f"{path}: invalid YAML ({exc})") from None
+
+
+def load_json_file(path: str | Path, what: str, error: type[ValueError] = ConfigError) -> object:
+    """Parse a JSON file; a missing or malformed file is `error` naming the file, `what` it
+    is, and where the JSON breaks."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+
+
+def length_scale(doc: dict, path: str | Path, error: type[ValueError] = DataError) -> float:
+    """A YAML document's `units:` (m, the default, or mm) as the factor to metres."""
+    units = doc.get("units", "m")
+    if units not in ("m", "mm"):
+        raise error(f"{path}: units: expected 'm' or 'mm', got {units!r}")
+    return 1e-3 if units == "mm" else 1.0

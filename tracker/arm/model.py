@@ -268,19 +268,12 @@ def load_arm_model(scene: SceneSpec, arm: ArmSpec | None = None) -> ArmModel:
 def read_arm_file(path: str | Path) -> ArmSpec:
     """The `arm` block of a JSON file: an arm.json of `armtrack calibrate arm` ({"arm": ...})
     or a scene.json; its urdf resolved against the file's folder."""
-    import json
-
     from pydantic import ValidationError
 
-    from tracker.errors import format_validation_error
+    from tracker.errors import format_validation_error, load_json_file
 
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: arm file not found")
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    doc = load_json_file(path, "arm file")
     if not isinstance(doc, dict) or not isinstance(doc.get("arm"), dict):
         raise ConfigError(f"{path}: expected an object with an 'arm' block")
     try:

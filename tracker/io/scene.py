@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from tracker.errors import ConfigError, format_validation_error
+from tracker.errors import ConfigError, format_validation_error, load_json_file
 from tracker.geometry.transforms import validate_transform
 
 
@@ -129,12 +129,7 @@ class SceneSpec(BaseModel):
 
 def read_scene(path: str | Path) -> SceneSpec:
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: scene file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    data = load_json_file(path, "scene file")
     try:
         return SceneSpec.model_validate(data).with_arm_paths(path.parent)
     except ValidationError as exc:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.errors import DataError, load_yaml_file
+from tracker.errors import DataError, length_scale, load_yaml_file
 from tracker.io.poses import PosesFrame
 
 
@@ -48,10 +48,7 @@ def read_commanded(path: str | Path, fps: float | None = None) -> tuple[list[Com
     d = load_yaml_file(path, "commanded poses file", DataError)
     if not isinstance(d, dict) or not isinstance(d.get("poses"), list) or not d["poses"]:
         raise DataError(f"{path}: expected 'poses:' with a list of commanded poses")
-    units = d.get("units", "m")
-    if units not in ("m", "mm"):
-        raise DataError(f"{path}: units: expected 'm' or 'mm', got {units!r}")
-    scale = 1e-3 if units == "mm" else 1.0
+    scale = length_scale(d, path)
     settle = float(d.get("settle_s", 0.0))
     out = []
     for i, p in enumerate(d["poses"]):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.errors import DataError, load_yaml_file
+from tracker.errors import DataError, length_scale, load_yaml_file
 from tracker.io.poses import PosesFrame, read_poses
 from tracker.io.rig import CameraRig
 from tracker.offline.accuracy import error_stats_mm, read_gt
@@ -48,10 +48,7 @@ def read_truth_points(path: str | Path, known_joints: set[str] | None = None) ->
     d = load_yaml_file(path, "truth file", DataError)
     if not isinstance(d, dict) or not isinstance(d.get("poses"), list) or not d["poses"]:
         raise DataError(f"{path}: expected 'poses:' with a list of named poses")
-    units = d.get("units", "m")
-    if units not in ("m", "mm"):
-        raise DataError(f"{path}: units: expected 'm' or 'mm', got {units!r}")
-    scale = 0.001 if units == "mm" else 1.0
+    scale = length_scale(d, path)
     out = []
     for i, p in enumerate(d["poses"]):
         where = f"{path}: poses[{i}]"
