@@ -234,10 +234,7 @@ def _serve_from_process(settings, pipeline, stop: threading.Event, banner, durat
     from server.process import ServerProcess
 
     srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel(), rerun=rerun_info)
-    try:
-        srv.start()
-    except RuntimeError as exc:
-        raise ConfigError(str(exc)) from None
+    srv.launch()  # the server starts while the cameras do
     done = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
@@ -245,6 +242,10 @@ def _serve_from_process(settings, pipeline, stop: threading.Event, banner, durat
             old[sig] = signal.signal(sig, lambda signum, frame: done.set())
     try:
         pipeline.start()
+        try:
+            srv.wait_ready()
+        except RuntimeError as exc:
+            raise ConfigError(str(exc)) from None
         log.info("tracking started: %d cameras", len(pipeline.workers))
         if banner:
             banner(settings)

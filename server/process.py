@@ -71,9 +71,17 @@ class ServerProcess:
         self._status: threading.Thread | None = None
 
     def start(self, timeout_s: float = 60.0) -> None:
+        self.launch()
+        self.wait_ready(timeout_s)
+
+    def launch(self) -> None:
+        """Spawn the server process and return at once: its imports and uvicorn's start-up
+        (about a second) can overlap the cameras' start. wait_ready() completes start()."""
         self.proc.start()
         self._data_r.close()
         self._ctrl_child.close()
+
+    def wait_ready(self, timeout_s: float = 60.0) -> None:
         if not self._ctrl.poll(timeout_s):
             self.proc.kill()
             raise RuntimeError(f"the server process did not start within {timeout_s:.0f} s")
