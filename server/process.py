@@ -248,7 +248,7 @@ def _server_main(settings, info: dict, data_conn, ctrl_conn) -> None:
     import uvicorn
 
     from server.app import create_app
-    from server.cli import _Server
+    from server.run import _Server
 
     logging.basicConfig(level=info["log_level"], format="%(levelname)s %(name)s: %(message)s")
     remote = RemotePipeline(info, data_conn)

@@ -66,7 +66,7 @@ def _demo(cfg: Path, cache: Path, tmp_path: Path, port: int) -> tuple[subprocess
     """Run the demo as a user does; (result, seconds from start until the server answered)."""
     t0 = time.monotonic()
     out, err = open(tmp_path / f"demo{port}.out", "w+"), open(tmp_path / f"demo{port}.err", "w+")
-    proc = subprocess.Popen([str(BIN), "demo", "--config", str(cfg), "--duration", "8", "--port", str(port),
+    proc = subprocess.Popen([str(BIN), "demo", "--config", str(cfg), "--duration", "5", "--port", str(port),
                              "--cache-dir", str(cache), "--rerun", "save", str(tmp_path / f"demo{port}.rrd")],
                             stdout=out, stderr=err, cwd=tmp_path)
     answered = None

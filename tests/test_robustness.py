@@ -192,7 +192,8 @@ def _swarm(url: str, seconds: float, q) -> None:
 
         readers, idle = [], []
         for k in range(100):
-            ws = await websockets.connect(url, max_queue=4)
+            # close_timeout: an idle client's close handshake waits behind the frames it never read
+            ws = await websockets.connect(url, max_queue=4, close_timeout=1)
             (readers if k % 2 == 0 else idle).append(ws)  # half never read
         counts = [0] * len(readers)
 
@@ -203,8 +204,7 @@ def _swarm(url: str, seconds: float, q) -> None:
                 counts[i] += 1
 
         await asyncio.gather(*(read(i, ws) for i, ws in enumerate(readers)))
-        for ws in readers + idle:
-            await ws.close()
+        await asyncio.gather(*(ws.close() for ws in readers + idle))
         return counts
 
     q.put(asyncio.run(main()))
