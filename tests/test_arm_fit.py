@@ -22,8 +22,16 @@ def nominal(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def occluded(tmp_path_factory):
+    """The occluded set tracked twice: with arm.kinematic_joints (the hidden tag from the
+    chain, in `joints`) and with the default (left out of `joints`, as the conventions ask)."""
+    from tracker.io.scene import read_scene
+
     ds = cached_dataset(tmp_path_factory, "occluded", occluded_sim())
-    return ds, track(ds, tmp_path_factory.mktemp("arm_occ") / "poses.jsonl")
+    arm = read_scene(ds / "scene.json").arm
+    filled = track(ds, tmp_path_factory.mktemp("arm_occ") / "poses.jsonl",
+                   arm=arm.model_copy(update={"kinematic_joints": True}))
+    default = track(ds, tmp_path_factory.mktemp("arm_occ_default") / "poses.jsonl")
+    return ds, filled, default
 
 
 def test_joint_angles_and_end_effector_against_truth(nominal):
@@ -47,7 +55,7 @@ def test_joint_angles_and_end_effector_against_truth(nominal):
 
 
 def test_hidden_tag_comes_from_the_chain(nominal, occluded):
-    ds, poses = occluded
+    ds, poses, default = occluded
     gt = read_gt(ds / "gt.csv")
     hidden = [p for p in poses if HIDE_S[0] + 0.05 < p.timestamp < HIDE_S[1] - 0.05]
     assert len(hidden) >= 25
@@ -63,6 +71,11 @@ def test_hidden_tag_comes_from_the_chain(nominal, occluded):
     print(f"hidden {HIDDEN}: kinematic position error median {np.median(errs):.3f} mm, max {errs.max():.3f} mm")
     assert errs.max() < 2.0, errs.max()
     assert np.mean(errs <= 3 * np.array(sig) * 1e3 + 0.05) > 0.9  # an honest covariance
+    # by default the unmeasured joint is left out of `joints`, and is in the arm block's tags only
+    hidden_default = [p for p in default if HIDE_S[0] + 0.05 < p.timestamp < HIDE_S[1] - 0.05]
+    assert len(hidden_default) == len(hidden)
+    for p in hidden_default:
+        assert HIDDEN not in [j.name for j in p.joints] and HIDDEN in p.arm["tags"], p.frame
     # outside the window it is measured again
     assert all(next(j for j in p.joints if j.name == HIDDEN).method == "nview" for p in poses if p.timestamp > HIDE_S[1] + 0.1)
     # the other joints: their angles and the other tags no worse than with the tag visible

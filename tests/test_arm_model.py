@@ -144,7 +144,7 @@ def test_unseen_tag_from_the_chain_or_only_in_the_arm_block(arm):
     world = SimWorld(sim)
     fs = _synthetic_frame_set(sim, m, 12, 0.1, np.random.default_rng(2))
     fs = FrameSet(fs.frame, fs.timestamp, {c: [d for d in ds if d.tag_id != 3] for c, ds in fs.detections.items()})
-    block, filled = ArmFitter(m, world.rig.cameras).fit(fs, [])
+    block, filled = ArmFitter(m, world.rig.cameras, ArmFitSettings(kinematic_joints=True)).fit(fs, [])
     assert [e.method for e in filled] == ["kinematic"] * 4  # fusion measured nothing here: all four from the chain
     e = next(e for e in filled if e.tag_id == 3)
     assert e.views == () and np.linalg.norm(e.position_w - world.truth(12).T_world_tags[3][:3, 3]) < 1e-3

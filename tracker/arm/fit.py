@@ -35,7 +35,7 @@ class ArmFitSettings:
     max_position_sigma_m: float = 0.05  # kinematic positions less certain than this are not reported
     n_starts: int = 24  # guesses when there is no previous solution (or it was lost)
     xtol: float = 1e-6  # relative step at which the fit stops (1e-6 of ~1 rad: far below the noise)
-    kinematic_joints: bool = True  # tags fusion did not measure go into the poses' joints from the chain
+    kinematic_joints: bool = False  # True: tags fusion did not measure go into the poses' joints from the chain
 
 
 @dataclass(frozen=True)
@@ -332,4 +332,4 @@ def arm_fitter_for(scene, cameras: dict[str, Camera], pixel_sigma_px: float = 0.
     return ArmFitter(load_arm_model(scene), cameras,
                      ArmFitSettings(pixel_sigma_px=pixel_sigma_px, prior_sigma_rad=arm.prior_sigma_rad,
                                     max_rms_px=arm.max_rms_px, max_position_sigma_m=max_position_sigma_m,
-                                    kinematic_joints=getattr(arm, "kinematic_joints", True)))
+                                    kinematic_joints=getattr(arm, "kinematic_joints", False)))

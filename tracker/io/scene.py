@@ -70,8 +70,9 @@ class ArmSpec(BaseModel):
     tags: dict[str, ArmTagMount] = Field(min_length=1, description="joint name (of `joints`) -> its tag's mount")
     prior_sigma_rad: float = Field(default=0.3, gt=0, description="weak prior: each angle near its previous value")
     max_rms_px: float = Field(default=3.0, gt=0, description="a fit worse than this starts again from many guesses")
-    kinematic_joints: bool = Field(default=True, description="a joint tag no camera measured is put in the poses' "
-                                   "joints from the chain (method kinematic); false: only in the arm block's tags")
+    kinematic_joints: bool = Field(default=False, description="true: a joint tag no camera measured is put in the "
+                                   "poses' joints from the chain (method kinematic); false (default, as the "
+                                   "conventions ask: an unmeasured joint is left out): only in the arm block's tags")
 
     @field_validator("T_world_base")
     @classmethod
