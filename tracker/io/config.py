@@ -88,6 +88,10 @@ class SimSettings(_Strict):
     move_frames: int = Field(default=25, ge=0)
     noise_sigma_dn: float = Field(default=2.0, ge=0, description="sensor noise, grey levels")
     blur_sigma_px: float = Field(default=0.6, ge=0, description="optical blur, Gaussian sigma in pixels")
+    light_level: float = Field(default=1.0, gt=0, le=1.0, description="scene brightness, fraction of the nominal "
+                               "light (grey levels of tags, table and background scale with it)")
+    shutter_s: float = Field(default=0.0, ge=0, description="exposure time; > 0: motion blur, each frame the mean of "
+                             "renders spread over the exposure (centred on the frame's instant)")
     supersample: int = Field(default=4, ge=1, le=8)
     table_size_m: float = Field(default=1.2, ge=0)
     occlusions: list[SimOcclusion] = Field(default_factory=list)
@@ -247,6 +251,15 @@ FREE_RUNNING_PHASES_S = (0.0, 0.011, 0.022)  # three untriggered 30 fps cameras,
 FREE_RUNNING_JITTER_S = 0.0005  # timestamp noise of a host-stamped USB camera
 
 
+POOR_LIGHT = dict(light_level=0.45, noise_sigma_dn=6.0, blur_sigma_px=1.0, shutter_s=1 / 60)
+
+
+def poor_light(sim: SimSettings) -> SimSettings:
+    """The same scene in poor light with motion blur (issue 12): 45% light, sensor noise 6
+    grey levels, 1 px optical blur, a 1/60 s shutter."""
+    return sim.model_copy(update=POOR_LIGHT)
+
+
 def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings:
     """The three-camera rig of configs/sim.yaml (free_running=True: as there, the cameras
     untriggered at phases 0 / 11 / 22 ms with 0.5 ms timestamp noise; False: triggered
@@ -279,5 +292,5 @@ def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings
 __all__ = [
     "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "LiveConfig", "ServerConfig",
     "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
-    "default_sim_settings", "load_config",
+    "default_sim_settings", "load_config", "poor_light",
 ]

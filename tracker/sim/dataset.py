@@ -21,6 +21,8 @@ from tracker.sim.render import TexturedQuad, distortion_maps, finish_image, rend
 from tracker.sim.scene import SimWorld
 
 BOARD_TEXELS_PER_SQUARE = 16
+MOTION_STEP_PX = 0.5  # motion blur: sub-exposure renders at most this far apart (tag centre, image)
+MOTION_MAX_SAMPLES = 24
 
 
 class SimRenderer:
@@ -39,9 +41,38 @@ class SimRenderer:
         """(H, W) uint8 grey image of camera `camera` at frame `frame`."""
         sim = self.world.sim
         cam = self.world.rig[camera]
-        ideal = render_ideal(self.world.quads(frame, camera), cam.K, cam.R, cam.t, cam.image_size, ss=sim.supersample)
+        light = sim.light_level
+        levels = dict(background_dn=110.0 * light, black_dn=25.0 * light, white_dn=225.0 * light, ss=sim.supersample)
+        if sim.shutter_s > 0:
+            ideal = self._motion_blurred(camera, frame, levels)
+        else:
+            ideal = render_ideal(self.world.quads(frame, camera), cam.K, cam.R, cam.t, cam.image_size, **levels)
         rng = np.random.default_rng([sim.seed, frame, self.world.rig.names.index(camera)])
-        return finish_image(ideal, self._maps_for(cam), sim.blur_sigma_px, sim.noise_sigma_dn, rng)
+        return finish_image(ideal, self._maps_for(cam), sim.blur_sigma_px, sim.noise_sigma_dn, rng,
+                            background_dn=110.0 * light)
+
+    def _motion_blurred(self, camera: str, frame: int, levels: dict) -> np.ndarray:
+        """The mean of renders at instants spread evenly over the exposure (shutter_s, centred
+        on the frame's instant): enough of them that no joint tag moves more than
+        MOTION_STEP_PX between two, so the blur follows each tag's own image motion."""
+        sim = self.world.sim
+        cam = self.world.rig[camera]
+        u0 = self.world.nominal(camera, frame)
+        half = 0.5 * sim.shutter_s * sim.fps  # half the exposure, in nominal frames
+        ends = [self.world.truth_at_nominal(u0 + s * half).T_world_tags for s in (-1.0, 1.0)]
+        motion_px = 0.0
+        for tid in ends[0]:
+            a, b = (cam.project(np.array([e[tid][:3, 3]]))[0] for e in ends)
+            motion_px = max(motion_px, float(np.linalg.norm(a - b)))
+        n = int(min(max(np.ceil(motion_px / MOTION_STEP_PX) + 1, 1), MOTION_MAX_SAMPLES))
+        if n == 1:
+            return render_ideal(self.world.quads_at_nominal(u0, camera), cam.K, cam.R, cam.t, cam.image_size, **levels)
+        acc = None
+        for s in np.linspace(-1.0, 1.0, n):
+            img = render_ideal(self.world.quads_at_nominal(u0 + s * half, camera), cam.K, cam.R, cam.t,
+                               cam.image_size, **levels)
+            acc = img if acc is None else acc + img
+        return acc / n
 
 
 # ---------------------------------------------------------------------------- calibration boards

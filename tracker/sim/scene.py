@@ -253,6 +253,14 @@ class SimWorld:
         return self._quads(self.truth_at_nominal(float(frame) if camera is None else self._nominal(camera, frame)),
                            camera)
 
+    def nominal(self, camera: str, frame: int) -> float:
+        """Camera's frame as a nominal frame number u (the middle of its exposure)."""
+        return self._nominal(camera, frame)
+
+    def quads_at_nominal(self, u: float, camera: str) -> list[TexturedQuad]:
+        """What `camera` sees at nominal frame u (any instant: motion blur samples its exposure)."""
+        return self._quads(self.truth_at_nominal(u), camera)
+
     def _quads(self, tr: SimFrameTruth, camera: str | None) -> list[TexturedQuad]:
         quads = list(self.static_quads)
         for j in self.sim.joints:
