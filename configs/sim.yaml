@@ -12,7 +12,9 @@ detector:                # pupil-apriltags, one detector per camera worker
   quad_decimate: 2.0     # quad search on a 2x-decimated image; edges refined at full resolution
   quad_sigma: 0.0
   refine_edges: true     # needed for sub-pixel corners at quad_decimate > 1
-  decode_sharpening: 0.25
+  decode_sharpening: 1.0  # sharpens the decoded bits only (corners unchanged): dim, blurred tags keep their margins
+  adaptive_margin: true  # the margin threshold scales down with a dim tag's contrast (to 0.3x at most)
+  research: true         # a wanted tag missing where predicted is searched for again there (weak-tag settings)
   max_hamming: 0         # bit errors accepted when decoding
   min_decision_margin: 20.0  # weaker detections are rejected
   subpixel_refine: false # cv2.cornerSubPix on the corners (measured: no gain, see benchmarks/results.md)

@@ -114,6 +114,9 @@ class CameraInfo(BaseModel):
         "RMS residual of tag centres triangulated from that pair alone, pixels (tenths of a pixel: it agrees)")
     calibration_suspect: bool = Field(default=False, description="it disagrees with every other camera while other "
                                       "cameras agree: moved, or its calibration is wrong")
+    detection: dict | None = Field(default=None, description="second looks for missed tags (searches, recovered, "
+                                   "far_rejections) and, per wanted tag, size_px, margin, contrast_dn, blur_px and "
+                                   "reason: ok | too small | too dark | too blurred | not found")
 
 
 class Health(BaseModel):
@@ -304,7 +307,7 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
                 frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
                 reprojection_error_px=cam.reprojection_error_px,
                 pair_agreement_px=round(agreement[name], 4) if name in agreement else None,
-                calibration_suspect=name in suspects))
+                calibration_suspect=name in suspects, detection=st.detection))
         return out
 
     @app.get("/v1/health", response_model=Health, dependencies=auth)

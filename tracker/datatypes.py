@@ -81,3 +81,4 @@ class JointEstimate:
     quat_xyzw_w: np.ndarray | None = None
     rejected_views: tuple[str, ...] = ()
     pair_residuals_px: dict[tuple[str, str], float] | None = None
+    mono_prior: str | None = None  # a mono estimate that also used the joint's multi-view track: "track"

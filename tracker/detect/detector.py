@@ -18,6 +18,8 @@ import pupil_apriltags
 from tracker.datatypes import TagDetection
 
 APRILTAG_TO_OPENCV_PX = -0.5
+NOMINAL_CONTRAST_DN = 200.0  # white - black of a well-lit print (the simulator's 25 / 225)
+MIN_MARGIN_FRACTION = 0.3  # the adaptive threshold never goes below this fraction of the configured one
 
 
 @dataclass(frozen=True)
@@ -27,11 +29,19 @@ class DetectorSettings:
     quad_decimate: float = 2.0
     quad_sigma: float = 0.0
     refine_edges: bool = True
-    decode_sharpening: float = 0.25
+    # 1.0, not the library's 0.25: it only sharpens the bit samples that decoding reads (corners
+    # are unchanged) and lifts the margins of dim, blurred tags from ~25 to > 100 (poor-light
+    # scene, benchmarks/results.md poor_light)
+    decode_sharpening: float = 1.0
     max_hamming: int = 0
     min_decision_margin: float = 20.0
     subpixel_refine: bool = False  # cv2.cornerSubPix on the corners (see benchmarks/results.md)
     subpixel_window_px: int = 3
+    # the margin threshold scales with the tag's own contrast (white - black grey levels, of
+    # NOMINAL_CONTRAST_DN at full light): a dim tag's margins are proportionally lower
+    adaptive_margin: bool = True
+    # re-search a wanted tag missing near where it was predicted (tracker/detect/research.py)
+    research: bool = True
 
 
 class TagDetector:
@@ -80,7 +90,10 @@ class TagDetector:
         s = self.settings
         out = []
         for d in self.detect_raw(gray):
-            if d.hamming > s.max_hamming or d.decision_margin < s.min_decision_margin:
+            if d.hamming > s.max_hamming:
+                continue
+            if d.decision_margin < s.min_decision_margin and (
+                    not s.adaptive_margin or d.decision_margin < margin_threshold(gray, d.corners, s.min_decision_margin)):
                 continue
             corners = np.asarray(d.corners, dtype=np.float64) + APRILTAG_TO_OPENCV_PX
             center = np.asarray(d.center, dtype=np.float64) + APRILTAG_TO_OPENCV_PX
@@ -97,3 +110,27 @@ def refine_corners_subpix(gray: np.ndarray, corners_px: np.ndarray, window_px: i
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001)
     cv2.cornerSubPix(gray, pts, (window_px, window_px), (-1, -1), crit)
     return pts.reshape(-1, 2).astype(np.float64)
+
+
+def tag_contrast_dn(gray: np.ndarray, corners_px: np.ndarray) -> float:
+    """White - black grey levels of a tag: the 95th - 5th percentile of the pixels in its
+    corners' bounding box grown by a third (the white border is in it). corners_px (4, 2)."""
+    lo = corners_px.min(axis=0)
+    hi = corners_px.max(axis=0)
+    pad = (hi - lo) / 3
+    h, w = gray.shape[:2]
+    x0, y0 = int(max(lo[0] - pad[0], 0)), int(max(lo[1] - pad[1], 0))
+    x1, y1 = int(min(hi[0] + pad[0] + 1, w)), int(min(hi[1] + pad[1] + 1, h))
+    patch = gray[y0:y1, x0:x1]
+    if patch.size < 4:
+        return 0.0
+    p5, p95 = np.percentile(patch, [5, 95])
+    return float(p95 - p5)
+
+
+def margin_threshold(gray: np.ndarray, corners_px, min_decision_margin: float) -> float:
+    """The decision-margin threshold for one tag, scaled by its contrast (the margin is in
+    grey levels of the sharpened samples, so it falls with the light): the configured one
+    at NOMINAL_CONTRAST_DN or more, down to MIN_MARGIN_FRACTION of it."""
+    c = tag_contrast_dn(gray, np.asarray(corners_px, dtype=np.float64))
+    return min_decision_margin * float(np.clip(c / NOMINAL_CONTRAST_DN, MIN_MARGIN_FRACTION, 1.0))

@@ -20,6 +20,10 @@ import numpy as np
 
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.research import Researcher, TagDiagnostic, diagnose, tag_size_px
+
+TRACK_MAX_AGE = 3  # frames a lost tag's predicted position is searched again (its own track)
+DIAG_EVERY = 30  # frames between the diagnostics of tags that are found (cheap, but not on every frame)
 
 
 def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pad_px: int) -> list[tuple[int, int, int, int]]:
@@ -100,6 +104,11 @@ class RoiDetector:
         self._last_fine = -np.inf
         self.full_searches = 0
         self._closed = False
+        # the second look for wanted tags lost where their track predicts them (research.py)
+        self.researcher = Researcher(settings) if settings.research else None
+        self._track: dict[int, tuple[TagDetection, np.ndarray, int]] = {}  # id -> (last, px/frame, frames lost)
+        self.diagnostics: dict[int, TagDiagnostic] = {}
+        self._frames = 0
 
     def close(self) -> None:
         self._closed = True
@@ -107,6 +116,59 @@ class RoiDetector:
             self.full.close()
             self.fine.close()
         self.crop.close()
+        if self.researcher is not None:
+            self.researcher.close()
+
+    def search_near(self, image: np.ndarray, tag_id: int, center_px: np.ndarray, size_px: float, camera: str = "",
+                    frame: int = 0) -> TagDetection | None:
+        """The second look for one wanted tag near center_px (distorted px; e.g. where the
+        other cameras put it); a tag found is tracked from then on."""
+        if self.researcher is None:
+            return None
+        d = self.researcher.search(image, tag_id, np.asarray(center_px, dtype=np.float64), size_px, camera, frame)
+        if d is not None:
+            self._prev[tag_id] = d
+            self._track[tag_id] = (d, np.zeros(2), 0)
+        return d
+
+    def status(self) -> dict:
+        """Counters and per-tag diagnostics, for the camera's status."""
+        out = {"tags": {str(t): dg.as_dict() for t, dg in sorted(self.diagnostics.items())}}
+        if self.researcher is not None:
+            out.update(self.researcher.counters())
+        return out
+
+    def _second_look(self, image: np.ndarray, camera: str, frame: int) -> None:
+        """Wanted tags tracked until lately but not found now: searched for again where their
+        track predicts them; then the tracks and diagnostics are brought up to date."""
+        gray = image if image.ndim == 2 else None
+        for tid, (last, vel, age) in list(self._track.items()):
+            if tid in self._prev:
+                continue
+            pred = last.center_px + vel * (age + 1)
+            size = tag_size_px(last.corners_px)
+            d = None
+            if self.researcher is not None and age < TRACK_MAX_AGE:
+                d = self.researcher.search(image, tid, pred, size, camera, frame,
+                                           max_offset_px=0.5 * size + 6.0 + float(np.linalg.norm(vel)))
+            if d is not None:
+                self._prev[tid] = d
+            elif gray is not None:
+                self.diagnostics[tid] = diagnose(gray, tid, pred, size, float("nan"), False)
+        for tid, d in self._prev.items():
+            old = self._track.get(tid)
+            vel = (d.center_px - old[0].center_px) / (old[2] + 1) if old is not None else np.zeros(2)
+            self._track[tid] = (d, vel, 0)
+            if gray is not None and (tid not in self.diagnostics or not self.diagnostics[tid].found
+                                     or self._frames % DIAG_EVERY == 0):
+                self.diagnostics[tid] = diagnose(gray, tid, d.center_px, tag_size_px(d.corners_px),
+                                                 d.decision_margin, True)
+        for tid in [t for t in self._track if t not in self._prev]:
+            last, vel, age = self._track[tid]
+            if age + 1 > TRACK_MAX_AGE:
+                del self._track[tid]
+            else:
+                self._track[tid] = (last, vel, age + 1)
 
     def _full_search(self, image: np.ndarray, camera: str, frame: int, fine: bool = False) -> list[TagDetection]:
         with self._full_lock:
@@ -148,6 +210,8 @@ class RoiDetector:
                 dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
+        self._frames += 1
+        self._second_look(image, camera, frame)
         missing = self.wanted - set(self._prev)
         if missing:
             due = not self._busy.is_set() and self._retry_due(missing, now)

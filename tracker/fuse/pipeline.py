@@ -15,6 +15,7 @@ from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.detect.roi import RoiDetector
 from tracker.fuse.calib_check import CalibrationCheck
 from tracker.fuse.fusion import FusionSettings, fuse_joints
+from tracker.fuse.track_prior import JointTracks, predicted_pixels, with_link_prior, with_track_prior
 from tracker.io.config import DetectorConfig, FusionConfig
 from tracker.io.poses import PosesFrame, poses_frame
 from tracker.io.rig import CameraRig
@@ -78,6 +79,8 @@ class Tracker:
         self.detectors = {name: RoiDetector(ds, wanted, retry_interval_s=0.0, discover_async=False) if wanted
                           else TagDetector(ds) for name in rig.names}
         self.times = StageTimes()
+        self.tracks = JointTracks()  # each joint's recent multi-view estimates (track_prior.py)
+        self.mono_prior = fusion.mono_prior
         self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px)
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
         self.arm_fitter = None  # the arm's joint angles (tracker/arm/), when the scene has an `arm` block
@@ -109,11 +112,71 @@ class Tracker:
         self.times.detect_s += time.perf_counter() - t0
         return out
 
+    def second_look(self, frame: int, timestamp: float, images: dict[str, np.ndarray | None],
+                    dets: dict[str, list[TagDetection]]) -> dict[str, list[TagDetection]]:
+        """Joint tags some camera missed: each such camera searches again where the joint's
+        multi-view track predicts it (tracker/detect/research.py), before fusion. Only for
+        missing tags: a frame set with every tag found costs nothing more."""
+        sizes = {j.tag_id: j.size_m for j in self.scene.joints}
+        names = {j.tag_id: j.name for j in self.scene.joints}
+        seen = {c: {d.tag_id for d in ds} for c, ds in dets.items()}
+        wanted = {tid for tid in sizes if any(tid not in seen[c] for c in seen)}
+        if not wanted:
+            return dets
+        # where the tag is: this frame's estimate from the cameras that saw it (with the
+        # track and link priors), else the joint's track
+        fs = FrameSet(frame, timestamp, dets)
+        now = {e.tag_id: e for e in self._with_priors(fuse_frameset(fs, self.rig, self.scene, self.methods[0],
+                                                                     self.fusion), timestamp)}
+        preds = {}
+        for tid in wanted:
+            p = self.tracks.predict(names[tid], timestamp)
+            if tid in now:
+                preds[tid] = now[tid].position_w
+            elif p is not None:
+                preds[tid] = p[0]
+        if not preds:
+            return dets
+        out = {c: list(ds) for c, ds in dets.items()}
+        cams = {c: self.rig[c] for c in dets if hasattr(self.detectors[c], "search_near")}
+        for cam, tags in predicted_pixels(cams, preds, sizes).items():
+            for tid, (uv, size_px) in tags.items():
+                if tid in seen[cam]:
+                    continue
+                d = self.detectors[cam].search_near(images[cam], tid, uv, size_px, cam, frame)
+                if d is not None:
+                    out[cam].append(d)
+        return out
+
+    def _with_priors(self, est: list[JointEstimate], timestamp: float) -> list[JointEstimate]:
+        """Mono estimates combined with the joint's track and its rigid links to neighbours
+        that several cameras measured (tracker/fuse/track_prior.py)."""
+        if not self.mono_prior or not any(e.method == "mono" for e in est):
+            return est
+        multi = {e.name: e for e in est if e.method != "mono" and len(e.views) >= 2 and e.covariance_m2 is not None}
+        out = []
+        for e in est:
+            if e.method == "mono":
+                e = with_track_prior(e, self.tracks.predict(e.name, timestamp))
+                links = []
+                for ln in self.scene.link_distances:
+                    if e.name in ln.joints:
+                        other = ln.joints[1] if ln.joints[0] == e.name else ln.joints[0]
+                        if other in multi:
+                            links.append((multi[other].position_w, multi[other].covariance_m2, ln.distance_m,
+                                          ln.sigma_m))
+                e = with_link_prior(e, links)
+            out.append(e)
+        return out
+
     def fuse(self, fs: FrameSet) -> dict[str, PosesFrame]:
         t0 = time.perf_counter()
         out = {}
         for m in self.methods:
             est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion)
+            est = self._with_priors(est, fs.timestamp)
+            if m == self.methods[0]:
+                self.tracks.update(fs.timestamp, est)
             arm, filled = None, []
             if self.arm_fitter is not None and m == self.methods[0]:
                 arm, filled = self.arm_fitter.fit(fs, est)
@@ -128,6 +191,8 @@ class Tracker:
 
     def process(self, frame: int, timestamp: float, images: dict[str, np.ndarray | None]) -> tuple[FrameSet, dict[str, PosesFrame]]:
         dets = self.detect_all(frame, images)
+        if self.detector_settings.research:
+            dets = self.second_look(frame, timestamp, images, dets)
         missing = tuple(c for c in self.rig.names if c not in dets)
         fs = FrameSet(frame, timestamp, dets, missing)
         return fs, self.fuse(fs)

@@ -16,7 +16,7 @@ from pydantic import (
 )
 
 from tracker.errors import ConfigError, format_validation_error, load_yaml_file
-from tracker.io.scene import BoardSpec, JointSpec, SceneSpec, WorldTagSpec, read_scene
+from tracker.io.scene import BoardSpec, JointSpec, LinkDistanceSpec, SceneSpec, WorldTagSpec, read_scene
 
 
 class _Strict(BaseModel):
@@ -122,6 +122,9 @@ class SimSettings(_Strict):
             world_tags=[WorldTagSpec(id=t.id, size_m=t.size_m, T_world_tag=t.T_world_tag) for t in self.world_tags],
             joints=[JointSpec(name=j.name, tag_id=j.tag_id, size_m=j.size_m) for j in self.joints],
             board=BoardSpec(**self.board.model_dump()) if self.board else None,
+            # the simulated tags sit on the arm's joints: consecutive ones are a link length apart
+            link_distances=[LinkDistanceSpec(joints=(a.name, b.name), distance_m=L, sigma_m=0.0005)
+                            for a, b, L in zip(self.joints[:-1], self.joints[1:], self.arm.link_lengths_m)],
         )
 
 
@@ -132,11 +135,14 @@ class DetectorConfig(_Strict):
     quad_decimate: float = Field(default=2.0, ge=1.0)
     quad_sigma: float = Field(default=0.0, ge=0.0)
     refine_edges: bool = True
-    decode_sharpening: float = Field(default=0.25, ge=0.0)
+    decode_sharpening: float = Field(default=1.0, ge=0.0)
     max_hamming: int = Field(default=0, ge=0, le=3)
     min_decision_margin: float = Field(default=20.0, ge=0.0)
     subpixel_refine: bool = False
     subpixel_window_px: int = Field(default=3, ge=2)
+    adaptive_margin: bool = Field(default=True, description="the margin threshold scales with each tag's contrast")
+    research: bool = Field(default=True, description="a wanted tag missing where it was predicted is searched for "
+                           "again there with settings for weak tags (full resolution, sharpening 2, low margin)")
 
 
 class FusionConfig(_Strict):
@@ -147,6 +153,8 @@ class FusionConfig(_Strict):
     use_corners: bool = True
     allow_mono: bool = True
     pixel_sigma_px: float = Field(default=0.3, gt=0, description="pixel noise the covariances assume at least")
+    mono_prior: bool = Field(default=True, description="a one-view (mono) estimate also uses the joint's recent "
+                             "multi-view track (position, velocity) for the depth one view measures poorly")
     calibration_check_px: float = Field(default=0.15, gt=0, description="camera pairs whose tag centres, triangulated "
                                         "from the pair alone, reproject worse than this (median px) and than 4x the "
                                         "best pair disagree; a camera in no agreeing pair is calibration suspect")

@@ -26,6 +26,8 @@ class JointPose(BaseModel):
     orientation_xyzw: tuple[float, float, float, float] | None = Field(
         default=None, description="tag orientation in the world frame, unit quaternion x y z w")
     rejected_views: list[str] | None = Field(default=None, description="cameras that saw the tag but were gated out")
+    mono_prior: str | None = Field(default=None, description="mono only: 'track' when the joint's recent multi-view "
+                                   "track fixed the depth that one view measures poorly")
 
 
 class PosesFrame(BaseModel):
@@ -47,6 +49,8 @@ def _joint_dict(e: JointEstimate) -> dict:
         d["orientation_xyzw"] = [round(v, 6) for v in e.quat_xyzw_w.tolist()]
     if e.rejected_views:
         d["rejected_views"] = list(e.rejected_views)
+    if e.mono_prior:
+        d["mono_prior"] = e.mono_prior
     return d
 
 

@@ -35,6 +35,15 @@ class JointSpec(BaseModel):
     size_m: float = Field(gt=0, description="edge of the black square, metres")
 
 
+class LinkDistanceSpec(BaseModel):
+    """Two joint tags on one rigid link: the distance between their centres is known."""
+
+    model_config = ConfigDict(extra="forbid")
+    joints: tuple[str, str] = Field(description="the two joints' names")
+    distance_m: float = Field(gt=0, description="distance between the two tag centres, metres")
+    sigma_m: float = Field(default=0.001, gt=0, description="how well that distance is known, metres")
+
+
 class BoardSpec(BaseModel):
     model_config = ConfigDict(extra="allow")
     type: str = Field(pattern="^(chessboard|charuco)$")
@@ -91,6 +100,9 @@ class SceneSpec(BaseModel):
     joints: list[JointSpec] = Field(default_factory=list)
     board: BoardSpec | None = None
     arm: ArmSpec | None = Field(default=None, description="the arm's URDF and tag mounts (joint angles)")
+    link_distances: list[LinkDistanceSpec] = Field(
+        default_factory=list, description="joint tags on one rigid link and their distance: a joint that only one "
+        "camera sees is put at that distance from a neighbour that several cameras see")
 
     @field_validator("world_tags")
     @classmethod
@@ -108,6 +120,16 @@ class SceneSpec(BaseModel):
         if len(set(names)) != len(names) or len(set(ids)) != len(ids):
             raise ValueError("joint names and tag ids must be unique")
         return v
+
+    @model_validator(mode="after")
+    def _link_joints(self):
+        names = [j.name for j in self.joints]
+        for k, ln in enumerate(self.link_distances):
+            bad = [n for n in ln.joints if n not in names]
+            if bad or ln.joints[0] == ln.joints[1]:
+                raise ValueError(f"link_distances[{k}].joints: {list(ln.joints)} must be two different joints of the "
+                                 f"scene (joints: {names})")
+        return self
 
     @model_validator(mode="after")
     def _arm_tags(self):

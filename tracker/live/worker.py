@@ -63,6 +63,12 @@ class CameraStatus:
     last_error: str | None = None
     fps: float = 0.0
     detect_ms: float = 0.0
+    # the detector's second looks and per-tag diagnostics (tracker/detect/research.py): size,
+    # margin, contrast, blur and why a wanted tag is missed; refreshed every STATUS_EVERY frames
+    detection: dict | None = None
+
+
+STATUS_EVERY = 15
 
 
 @dataclass(frozen=True)
@@ -147,6 +153,8 @@ class CameraWorker(threading.Thread):
                 st.state = "running"
                 st.last_frame_time = t_cap
                 st.detect_ms = 0.9 * st.detect_ms + 0.1 * dt * 1e3 if st.frames > 1 else dt * 1e3
+                if st.frames % STATUS_EVERY == 1 and hasattr(self.detector, "status"):
+                    st.detection = self.detector.status()
                 self._times.append(time.monotonic())
                 if len(self._times) >= 2:
                     st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
