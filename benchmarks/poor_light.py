@@ -1,9 +1,16 @@
 """Poor light and motion blur (issue 12): detection recall, wrong detections, methods and
-errors of the whole tracking step on the simulator's poor-light scene (45% light, noise 6
-grey levels, 1 px blur, 1/60 s shutter) and on the nominal scene, for a few detector
-settings. Writes the `poor_light` section of results.md.
+errors of the whole tracking step (real AprilTag detection on rendered frames, then fusion)
+against the exact truth, before and after the recall work, on three scenes:
 
-    python benchmarks/poor_light.py [--frames 60] [--no-write] [--only LABEL ...]
+- poor light, fast arm: 45% light, noise 6 grey levels, 1 px blur, 1/60 s shutter, the arm
+  holding 3 frames and swinging in 8 (the wrist blurred by up to ~10 px), cameras at ~1.7 m;
+- poor light at 2.7-3.1 m: the same light on the default arm, the cameras moved out to
+  2.7, 2.9 and 3.1 m (joint tags ~25 px);
+- nominal: the default scene (full light, noise 2, blur 0.6 px, no motion blur), ~1.7 m.
+
+Writes the `poor_light` section of results.md.
+
+    python benchmarks/poor_light.py [--frames 30] [--no-write]
 """
 
 from __future__ import annotations
@@ -11,54 +18,75 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 from _common import machine_info, write_section
 
 from tracker.io.config import DetectorConfig, FusionConfig, default_sim_settings, poor_light
 from tracker.sim.evaluate import score_sim_tracking
 
-# label -> (detector overrides, fusion overrides)
-VARIANTS = {
-    "before (issue 12 defaults: sharpening 0.25, margin 20, no re-search, mono from tag size)":
-        (dict(decode_sharpening=0.25, min_decision_margin=20.0, adaptive=False, research=False),
-         dict(mono_prior=False)),
-    "after (defaults)": ({}, {}),
-}
+BEFORE = (dict(decode_sharpening=0.25, adaptive_margin=False, research=False), dict(mono_prior=False))
+AFTER = ({}, {})
+TARGET = np.array([0.0, 0.25, 0.2])  # the default cameras' look-at point
+
+
+def far_cameras(sim, distances=(2.7, 2.9, 3.1)):
+    cams = []
+    for c, dist in zip(sim.cameras, distances):
+        d = np.array(c.position_m) - TARGET
+        cams.append(c.model_copy(update={"position_m": tuple(TARGET + dist * d / np.linalg.norm(d))}))
+    return sim.model_copy(update={"cameras": cams})
+
+
+def scenes(frames: int):
+    base = default_sim_settings(frames=120, seed=1)
+    return [("poor light, fast arm", poor_light(default_sim_settings(frames=120, seed=1, move_frames=8, hold_frames=3)),
+             frames, False),
+            ("poor light, 2.7-3.1 m", poor_light(far_cameras(base)), frames, True),
+            ("nominal", base, 2 * frames, False)]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--only", nargs="*")
     args = ap.parse_args()
     rows = []
-    for scene_name, sim in (("poor light", poor_light(default_sim_settings(frames=120, seed=1))),
-                            ("nominal", default_sim_settings(frames=120, seed=1))):
-        for label, (dopts, fopts) in VARIANTS.items():
-            if args.only and not any(o in label for o in args.only):
-                continue
+    for name, sim, n, ref in scenes(args.frames):
+        for label, (dopts, fopts) in (("before", BEFORE), ("after", AFTER)):
             t0 = time.perf_counter()
-            s = score_sim_tracking(sim, args.frames, DetectorConfig(**dopts), FusionConfig(**fopts))
+            s = score_sim_tracking(sim, n, DetectorConfig(**dopts), FusionConfig(**fopts), reference=ref)
             r = s.row()
             r["wall_s"] = time.perf_counter() - t0
-            print(scene_name, label, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
-            rows.append((scene_name, label, r))
+            print(name, label, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
+            rows.append((name, label, n, r))
     if args.no_write:
         return
-    lines = [f"Machine: {machine_info()}. The machine was shared with three other engineers' work while this ran "
-             f"(2 cores): wall times are indicative only.", "",
-             f"{args.frames} frame sets, three triggered cameras at ~1.7 m, true rig, real AprilTag detection on the "
-             "rendered frames. Pairs: joint-tag/frame pairs; views: cameras with a correct detection of the tag "
-             "(centre within 5 px of its true image); wrong: detections further off (used: in an estimate's views); "
-             "NEES ratio: median of e^T C^-1 e over its expected 2.366 (1 = honest covariances).", "",
-             "| scene | settings | >= 2 views % | reported % | mono % | median mm | p96 mm | under 3 mm % | "
-             "mono p96 mm | nview p96 mm | wrong (used) | NEES ratio | wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for scene_name, label, r in rows:
-        lines.append(f"| {scene_name} | {label} | {r['multi_view_pct']:.1f} | {r['reported_pct']:.1f} | "
+    lines = [f"Machine: {machine_info()}. The machine (2 cores) was shared with three other engineers' work while "
+             "this ran: detection times are indicative only.", "",
+             "Three triggered cameras, true rig, real AprilTag detection on the rendered frames. before = the "
+             "settings of issue 12 (decode_sharpening 0.25, fixed min_decision_margin 20, no second look, mono from "
+             "the tag size alone); after = today's defaults (sharpening 1.0, margin threshold scaled by the tag's "
+             "contrast, second look for missing joint tags, mono with the track and link priors). Pairs: "
+             "joint-tag/frame pairs; views: cameras with a correct detection of the tag (centre within 5 px of its "
+             "true image); wrong: joint-tag detections further off (in brackets: used in an estimate); NEES: median "
+             "e^T C^-1 e over its expected 2.366 (1 = honest; < 1 conservative).", "",
+             "| scene | settings | sets | >= 2 views % | reported % | mono % | median mm | p96 mm | < 3 mm % | "
+             "mono p96 mm | wrong (used) | second looks / recovered / far | NEES all / mono | detect ms/set |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, label, n, r in rows:
+        lines.append(f"| {name} | {label} | {n} | {r['multi_view_pct']:.1f} | {r['reported_pct']:.1f} | "
                      f"{r['mono_pct']:.1f} | {r['median_mm']:.3f} | {r['p96_mm']:.3f} | {r['under_3mm_pct']:.1f} | "
-                     f"{r['mono_p96_mm']:.2f} | {r['nview_p96_mm']:.3f} | {r['wrong_detections']} ({r['wrong_used']}) | "
-                     f"{r['nees_ratio']:.2f} | {r['wall_s']:.0f} |")
+                     f"{r['mono_p96_mm']:.2f} | {r['wrong_detections']} ({r['wrong_used']}) | "
+                     f"{r['second_looks']} / {r['recovered']} / {r['far_rejections']} | "
+                     f"{r['nees_ratio']:.2f} / {r['mono_nees_ratio']:.2f} | {r['detect_ms_per_set']:.1f} |")
+    far = [r for name, label, n, r in rows if "2.7" in name]
+    if far:
+        lines += ["", "Poor light at 2.7-3.1 m, against a full-resolution search of every image with no margin "
+                  "threshold (what can be seen): " + "; ".join(
+                      f"{label}: {r['reference_multi_view_pct']:.1f}% of pairs seen by >= 2 cameras there, joints "
+                      f"reported where they are: " + ", ".join(f"{j} {v:.0f}%" for j, v in
+                                                              r["reported_where_visible_pct"].items())
+                      for (name, label, n, _), r in zip([x for x in rows if "2.7" in x[0]], far))]
     write_section("poor_light", "\n".join(lines))
 
 

@@ -134,6 +134,7 @@ class Researcher:
         self.searches += 1
         off = np.array([x0, y0], dtype=np.float64)
         best = None
+        far = False
         crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
         for det, up in self.passes:
             img = crop if up == 1 else cv2.resize(crop, None, fx=up, fy=up, interpolation=cv2.INTER_LINEAR)
@@ -144,7 +145,7 @@ class Researcher:
                 corners = (d.corners_px + 0.5) / up - 0.5 + off
                 c = (d.center_px + 0.5) / up - 0.5 + off
                 if np.linalg.norm(c - center_px) > max_off:
-                    self.far_rejections += 1
+                    far = True
                     continue
                 if best is None or d.decision_margin > best.decision_margin:
                     best = TagDetection(camera, frame, tag_id, corners, c, d.decision_margin, d.hamming)
@@ -152,6 +153,8 @@ class Researcher:
                 break
         if best is not None:
             self.recovered += 1
+        elif far:
+            self.far_rejections += 1  # the wanted id, but only far from where it should be
         return best
 
     def counters(self) -> dict:

@@ -202,6 +202,8 @@ class RoiDetector:
                 self._last_fine = now
                 dets = self._full_search(image, camera, frame, fine=True)
             self._prev = self._best(dets)
+            self._frames += 1
+            self._second_look(image, camera, frame)
             return dets
         dets = []
         for x0, y0, x1, y1 in _boxes(list(seeds.values()), image.shape[:2], self.grow, self.min_pad_px):

@@ -103,7 +103,8 @@ def with_link_prior(e: JointEstimate, links: list[tuple[np.ndarray, np.ndarray, 
     for each neighbour measured by several cameras. Each is the measurement |x - p_n| = L,
     linearised about the estimate (re-linearised twice), added as information along
     n = (x - p_n) / |x - p_n| with variance sigma_L^2 + n^T C_n n. The one view fixes the
-    directions across its ray; a link well across the ray fixes the depth."""
+    directions across its ray; a link fixes the position along itself, so the depth as far
+    as the link points along the view ray (a link square to the ray adds nothing)."""
     if e.method != "mono" or e.covariance_m2 is None or not links:
         return e
     x0 = np.asarray(e.position_w, dtype=np.float64)

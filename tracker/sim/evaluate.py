@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tracker.datatypes import TagDetection
+from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.fuse.pipeline import Tracker
 from tracker.io.config import DetectorConfig, FusionConfig, SimSettings
 from tracker.sim.cache import cached_sim_frames
@@ -61,36 +63,62 @@ class SimScore:
                 "nees_ratio": self.nees_ratio, **self.extra}
 
 
+def _correct_views(world: SimWorld, f: int, dets: dict[str, list[TagDetection]], truth: dict[int, np.ndarray]
+                   ) -> tuple[dict[int, set[str]], dict[int, set[str]]]:
+    """tag id -> cameras whose detection of it is within WRONG_PX of its true image, and
+    -> cameras whose detection is further off."""
+    good: dict[int, set[str]] = {t: set() for t in truth}
+    bad: dict[int, set[str]] = {t: set() for t in truth}
+    for cam, ds in dets.items():
+        for d in ds:
+            if d.tag_id not in truth:
+                continue
+            uv = world.rig[cam].project(truth[d.tag_id][None])[0]
+            ok = np.linalg.norm(d.center_px - uv) <= WRONG_PX
+            (good if ok else bad)[d.tag_id].add(cam)
+    return good, bad
+
+
 def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorConfig = DetectorConfig(),
-                       fusion: FusionConfig = FusionConfig(), progress: bool = False) -> SimScore:
+                       fusion: FusionConfig = FusionConfig(), progress: bool = False,
+                       reference: bool = False) -> SimScore:
     """Track the first n_frames frame sets of `sim` (triggered cameras, the true rig) and
-    score every joint tag of every frame against the truth."""
+    score every joint tag of every frame against the truth. reference: also search every
+    image at full resolution with no margin threshold (the issue's reference for what can
+    be seen): extra["reference_multi_view_pct"], and per joint the share of the frames where
+    >= 2 cameras see it so that the joint was reported (extra["reported_where_visible_pct"])."""
     world = SimWorld(sim)
     frames = cached_sim_frames(sim, n_frames, progress=progress)
     scene = sim.scene_spec()
     tracker = Tracker(world.rig, scene, detector, fusion)
+    ref_det = TagDetector(DetectorSettings(family=scene.tag_family, quad_decimate=1.0, decode_sharpening=1.0,
+                                           min_decision_margin=0.0, adaptive_margin=False)) if reference else None
+    ref_multi = 0
+    visible: Counter = Counter()
+    visible_reported: Counter = Counter()
     hist: Counter = Counter()
     methods: Counter = Counter()
     errs: dict[str, list[float]] = {}
     nees: list[float] = []
+    mono_nees: list[float] = []
     wrong = wrong_used = reported = 0
     try:
         for f in range(n_frames):
             images = {c: np.asarray(frames[c][f]) for c in world.rig.names}
             fs, poses = tracker.process(f, f / sim.fps, images)
             truth = world.true_centers(f)
-            good: dict[int, set[str]] = {j.tag_id: set() for j in scene.joints}
-            bad: dict[int, set[str]] = {j.tag_id: set() for j in scene.joints}
-            for cam, dets in fs.detections.items():
-                for d in dets:
-                    if d.tag_id not in truth:
-                        continue
-                    uv = world.rig[cam].project(truth[d.tag_id][None])[0]
-                    ok = np.linalg.norm(d.center_px - uv) <= WRONG_PX
-                    (good if ok else bad)[d.tag_id].add(cam)
+            good, bad = _correct_views(world, f, fs.detections, truth)
             for j in scene.joints:
                 hist[len(good[j.tag_id])] += 1
                 wrong += len(bad[j.tag_id])
+            reported_now = {j.name for j in poses[tracker.methods[0]].joints}
+            if ref_det is not None:
+                ref_good, _ = _correct_views(world, f, {c: ref_det.detect(im, c, f) for c, im in images.items()}, truth)
+                for j in scene.joints:
+                    if len(ref_good[j.tag_id]) >= 2:
+                        ref_multi += 1
+                        visible[j.name] += 1
+                        visible_reported[j.name] += j.name in reported_now
             for j in poses[tracker.methods[0]].joints:
                 methods[j.method] += 1
                 reported += 1
@@ -101,7 +129,23 @@ def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorConfig
                 if cov is not None:
                     C = np.asarray(cov, dtype=np.float64).reshape(3, 3)
                     nees.append(float(e @ np.linalg.solve(C, e)))
+                    if j.method == "mono":
+                        mono_nees.append(nees[-1])
     finally:
+        times = tracker.times
+        research = [d.status() for d in tracker.detectors.values() if hasattr(d, "status")]
         tracker.close()
+        if ref_det is not None:
+            ref_det.close()
+    extra = {}
+    if reference:
+        extra["reference_multi_view_pct"] = 100 * ref_multi / max(n_frames * len(scene.joints), 1)
+        extra["reported_where_visible_pct"] = {j.name: 100 * visible_reported[j.name] / max(visible[j.name], 1)
+                                               for j in scene.joints}
+    extra["detect_ms_per_set"] = 1e3 * times.detect_s / max(times.frames, 1)
+    extra["second_looks"] = sum(r.get("searches", 0) for r in research)
+    extra["recovered"] = sum(r.get("recovered", 0) for r in research)
+    extra["far_rejections"] = sum(r.get("far_rejections", 0) for r in research)
+    extra["mono_nees_ratio"] = (float(np.median(mono_nees) / CHI2_3_MEDIAN) if mono_nees else float("nan"))
     return SimScore(n_frames, n_frames * len(scene.joints), dict(hist), wrong, wrong_used, dict(methods),
-                    {m: np.array(v) for m, v in errs.items()}, np.array(nees), reported)
+                    {m: np.array(v) for m, v in errs.items()}, np.array(nees), reported, extra)
