@@ -6,6 +6,8 @@ against the exact truth, before and after the recall work, on three scenes:
   holding 3 frames and swinging in 8 (the wrist blurred by up to ~10 px), cameras at ~1.7 m;
 - poor light at 2.7-3.1 m: the same light on the default arm, the cameras moved out to
   2.7, 2.9 and 3.1 m (joint tags ~25 px);
+- poor light, the wrist tag occluded in two of the three cameras: one view left for it,
+  what the one-view priors (track, rigid link to joint2) are for;
 - nominal: the default scene (full light, noise 2, blur 0.6 px, no motion blur), ~1.7 m.
 
 Writes the `poor_light` section of results.md.
@@ -21,7 +23,7 @@ import time
 import numpy as np
 from _common import machine_info, write_section
 
-from tracker.io.config import DetectorConfig, FusionConfig, default_sim_settings, poor_light
+from tracker.io.config import DetectorConfig, FusionConfig, SimOcclusion, default_sim_settings, poor_light
 from tracker.sim.evaluate import score_sim_tracking
 
 BEFORE = (dict(decode_sharpening=0.25, adaptive_margin=False, research=False), dict(mono_prior=False))
@@ -42,6 +44,9 @@ def scenes(frames: int):
     return [("poor light, fast arm", poor_light(default_sim_settings(frames=120, seed=1, move_frames=8, hold_frames=3)),
              frames, False),
             ("poor light, 2.7-3.1 m", poor_light(far_cameras(base)), frames, True),
+            ("poor light, wrist occluded in cam0 and cam2 (one view left)",
+             poor_light(default_sim_settings(frames=120, seed=1, occlusions=[
+                 SimOcclusion(camera="cam0", tag_id=3), SimOcclusion(camera="cam2", tag_id=3)])), frames, False),
             ("nominal", base, 2 * frames, False)]
 
 

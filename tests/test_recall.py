@@ -96,7 +96,7 @@ def test_link_prior_fixes_the_depth_of_a_one_view_estimate():
     for _ in range(300):
         x = truth + rng.multivariate_normal(np.zeros(3), C)
         pn = neighbour + rng.multivariate_normal(np.zeros(3), Cn)
-        e = with_link_prior(JointEstimate("j", 1, x, ("cam0",), 0.1, "mono", C), [(pn, Cn, L, 5e-4)])
+        e = with_link_prior(JointEstimate("j", 1, x, ("cam0",), 0.1, "mono", C), np.zeros(3), [(pn, Cn, L, 5e-4)])
         assert e.mono_prior == "link"
         d = e.position_w - truth
         errs.append(np.linalg.norm(d))

@@ -165,7 +165,7 @@ class Tracker:
                         if other in multi:
                             links.append((multi[other].position_w, multi[other].covariance_m2, ln.distance_m,
                                           ln.sigma_m))
-                e = with_link_prior(e, links)
+                e = with_link_prior(e, self.rig[e.views[0]].center_w, links)
             out.append(e)
         return out
 

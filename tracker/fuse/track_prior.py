@@ -25,6 +25,7 @@ MAX_TRACK_AGE_S = 0.25  # a prediction from multi-view estimates older than this
 ACCEL_M_S2 = 20.0  # acceleration the prediction allows (measured: the fast simulated arm's wrist reaches ~12 m/s^2)
 MAX_PRIOR_CHI2 = 25.0  # a mono estimate this far (Mahalanobis^2) from the prediction: one of them is wrong
 MULTI_VIEW = ("nview", "pairwise_centroid")
+NEAR_ROOT_MARGIN_M = 0.01  # the link's other root must be this much further from the mono depth as well
 
 
 class JointTracks:
@@ -96,46 +97,64 @@ def predicted_pixels(cameras: dict[str, Camera], positions_w: dict[int, np.ndarr
     return out
 
 
-def with_link_prior(e: JointEstimate, links: list[tuple[np.ndarray, np.ndarray, float, float]]) -> JointEstimate:
+def with_link_prior(e: JointEstimate, camera_center_w: np.ndarray,
+                    links: list[tuple[np.ndarray, np.ndarray, float, float]]) -> JointEstimate:
     """A mono estimate put at the known distances from neighbours on rigid links.
 
-    links: (neighbour's position (3,) m, its covariance (3, 3) m^2, distance m, its sigma m)
-    for each neighbour measured by several cameras. Each is the measurement |x - p_n| = L,
-    linearised about the estimate (re-linearised twice), added as information along
-    n = (x - p_n) / |x - p_n| with variance sigma_L^2 + n^T C_n n. The one view fixes the
-    directions across its ray; a link fixes the position along itself, so the depth as far
-    as the link points along the view ray (a link square to the ray adds nothing)."""
+    The one view fixes the tag's ray from its camera (centre camera_center_w (3,) m) well
+    and the depth along it poorly. links: (neighbour's position (3,) m, its covariance
+    (3, 3) m^2, distance m, its sigma m) for each neighbour measured by several cameras.
+    Each gives the depth s where the ray meets the sphere |x - p_n| = L (the root nearer
+    the mono depth; none when the ray misses it or the other root is nearly as near), with sigma
+    (sigma_L^2 + n^T C_n n)^0.5 / |cos| (cos: between the ray and n = (x - p_n) / L, so a
+    link square to the ray adds little). The depths are fused along the ray; the directions
+    across it keep the mono covariance."""
     if e.method != "mono" or e.covariance_m2 is None or not links:
         return e
-    x0 = np.asarray(e.position_w, dtype=np.float64)
     C0 = np.asarray(e.covariance_m2, dtype=np.float64)
-    try:
-        I0 = np.linalg.inv(C0)
-    except np.linalg.LinAlgError:
+    x0 = np.asarray(e.position_w, dtype=np.float64)
+    c = np.asarray(camera_center_w, dtype=np.float64)
+    s0 = float(np.linalg.norm(x0 - c))
+    if s0 <= 0:
         return e
-    x = x0.copy()
-    for _ in range(3):
-        info, vec = I0.copy(), I0 @ x0
-        for pn, Cn, L, sL in links:
-            r = x - pn
-            dist = float(np.linalg.norm(r))
-            if dist < 1e-6:
+    d = (x0 - c) / s0
+    var0 = float(d @ C0 @ d)
+    info, acc = 1.0 / var0, s0 / var0
+    used = False
+    for pn, Cn, L, sL in links:
+        q = np.asarray(pn, dtype=np.float64) - c
+        b = float(d @ q)
+        disc = b * b - float(q @ q) + L * L
+        n_t = c + b * d - pn  # from the neighbour to the ray's closest point: square to the ray
+        n_t = n_t / max(float(np.linalg.norm(n_t)), 1e-9)
+        var_t = sL**2 + float(n_t @ Cn @ n_t)  # (the tangent depth b hardly depends on either)
+        if disc <= var_t:
+            # the ray (nearly) touches the sphere: the depth is the closest point's, to within
+            # the sphere's radius error and the (small) chord
+            s_l, var_l = b, var_t + max(disc, 0.0) + float(d @ Cn @ d)
+        else:
+            roots = [b - np.sqrt(disc), b + np.sqrt(disc)]
+            k = int(np.argmin([abs(r - s0) for r in roots]))
+            n = (c + roots[k] * d - pn) / L
+            cos = abs(float(n @ d))
+            var_l = (sL**2 + float(n @ Cn @ n)) / max(cos, 1e-3) ** 2
+            if abs(roots[1 - k] - s0) < 3.0 * abs(roots[k] - s0) + 3.0 * np.sqrt(var_l) + NEAR_ROOT_MARGIN_M:
+                # both roots are plausible: the link cannot tell which (the mono depth's own
+                # sigma is not used to decide: it carries the IPPE ambiguity, far above its
+                # error; their middle was measured worse than the mono depth)
                 continue
-            n = r / dist
-            var = sL**2 + float(n @ Cn @ n)
-            # n . x = L + n . p_n  (linearised |x - p_n| = L)
-            info += np.outer(n, n) / var
-            vec += n * (L + float(n @ pn)) / var
-        try:
-            C = np.linalg.inv(info)
-        except np.linalg.LinAlgError:
-            return e
-        x = C @ vec
-    # the links must agree with the view: a neighbour further than the link allows (a wrong
-    # detection, a wrong distance) leaves the estimate as it was
-    d = x - x0
-    if float(d @ I0 @ d) > MAX_PRIOR_CHI2:
+            s_l = roots[k]
+        if (s_l - s0) ** 2 > MAX_PRIOR_CHI2 * (var0 + var_l):
+            continue  # far from the view's depth: a wrong neighbour or distance
+        info += 1.0 / var_l
+        acc += s_l / var_l
+        used = True
+    if not used:
         return e
+    s = acc / info
+    P = np.eye(3) - np.outer(d, d)
+    scale = s / s0
+    C = scale**2 * (P @ C0 @ P) + np.outer(d, d) / info
     C = 0.5 * (C + C.T)
     tag = "link" if e.mono_prior is None else f"{e.mono_prior}+link"
-    return replace(e, position_w=x, covariance_m2=C, mono_prior=tag)
+    return replace(e, position_w=c + s * d, covariance_m2=C, mono_prior=tag)
