@@ -88,6 +88,8 @@ sim:
   move_frames: 25        # frames of smooth swing between holds (fewer: faster; 25 -> wrist up to 0.7 m/s)
   noise_sigma_dn: 2.0    # Gaussian sensor noise, grey levels
   blur_sigma_px: 0.6     # optical blur, Gaussian sigma
+  light_level: 1.0       # scene brightness, fraction of full light (poor light: 0.45, with noise 6, blur 1.0)
+  shutter_s: 0.0         # exposure time; > 0 renders motion blur (poor light: 0.0167, a 1/60 s shutter)
   supersample: 4         # anti-aliasing factor of the renderer
   table_size_m: 1.2
   occlusions: []         # e.g. [{camera: cam2, tag_id: 3, distance_m: 0.4, size_m: 0.11, start_s: 0.0, end_s: null}]
