@@ -62,7 +62,8 @@ def test_camera_status_tells_why_a_tag_is_missed():
     img, uv = _frame_with_tag()
     det = RoiDetector(DetectorSettings(), {1, 2, 3}, retry_interval_s=0.0, discover_async=False)
     try:
-        det.detect(img, "cam1", 0)
+        for f in range(3):  # found tags are diagnosed one per frame
+            det.detect(img, "cam1", f)
         st = det.status()
         assert st["tags"]["2"]["found"] and st["tags"]["2"]["reason"] == "ok"
         assert 20 < st["tags"]["2"]["size_px"] < 50 and 60 < st["tags"]["2"]["contrast_dn"] < 110

@@ -48,11 +48,23 @@ def blur_sigma_px(gray: np.ndarray, box: tuple[int, int, int, int], contrast_dn:
     patch = cv2.GaussianBlur(patch, (0, 0), 0.5)  # noise would pass for sharp edges
     gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    g = float(np.percentile(np.hypot(gx, gy), 99))
+    g = float(_quantile(np.hypot(gx, gy).ravel(), 0.99))
     if g <= 0:
         return float("inf")
     # the 0.5 px smoothing above adds in quadrature
     return float(np.sqrt(max((contrast_dn / (SQRT_2PI * g)) ** 2 - 0.25, 0.0)))
+
+
+def _quantile(v: np.ndarray, q: float) -> float:
+    """The q-quantile of v (nearest rank; np.partition: ~5x cheaper than np.percentile)."""
+    k = int(round(q * (v.size - 1)))
+    return float(np.partition(v, k)[k])
+
+
+def _spread(v: np.ndarray, lo: float, hi: float) -> float:
+    ks = [int(round(lo * (v.size - 1))), int(round(hi * (v.size - 1)))]
+    p = np.partition(v, ks)
+    return float(p[ks[1]]) - float(p[ks[0]])
 
 
 @dataclass(frozen=True)
@@ -85,7 +97,7 @@ def diagnose(gray: np.ndarray, tag_id: int, center_px: np.ndarray, size_px: floa
     box = _box(center_px, max(0.8 * size_px, 8.0), gray.shape[:2])
     x0, y0, x1, y1 = box
     patch = gray[y0:y1, x0:x1]
-    contrast = float(np.subtract(*np.percentile(patch, [95, 5]))) if patch.size >= 4 else 0.0
+    contrast = _spread(patch.ravel(), 0.05, 0.95) if patch.size >= 4 else 0.0
     blur = blur_sigma_px(gray, box, contrast)
     if found:
         reason = "ok"

@@ -155,14 +155,19 @@ class RoiDetector:
                 self._prev[tid] = d
             elif gray is not None:
                 self.diagnostics[tid] = diagnose(gray, tid, pred, size, float("nan"), False)
+        # found tags: one diagnosed per frame at most (each about every DIAG_EVERY frames), so
+        # that the ~0.1 ms it costs never lands on one frame for all tags
+        due = None
         for tid, d in self._prev.items():
             old = self._track.get(tid)
             vel = (d.center_px - old[0].center_px) / (old[2] + 1) if old is not None else np.zeros(2)
             self._track[tid] = (d, vel, 0)
-            if gray is not None and (tid not in self.diagnostics or not self.diagnostics[tid].found
-                                     or self._frames % DIAG_EVERY == 0):
-                self.diagnostics[tid] = diagnose(gray, tid, d.center_px, tag_size_px(d.corners_px),
-                                                 d.decision_margin, True)
+            if due is None and gray is not None and (tid not in self.diagnostics or not self.diagnostics[tid].found
+                                                     or (self._frames + tid) % DIAG_EVERY == 0):
+                due = tid
+        if due is not None:
+            d = self._prev[due]
+            self.diagnostics[due] = diagnose(gray, due, d.center_px, tag_size_px(d.corners_px), d.decision_margin, True)
         for tid in [t for t in self._track if t not in self._prev]:
             last, vel, age = self._track[tid]
             if age + 1 > TRACK_MAX_AGE:
