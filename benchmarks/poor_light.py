@@ -20,30 +20,20 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 from _common import machine_info, write_section
 
 from tracker.io.config import DetectorConfig, FusionConfig, SimOcclusion, default_sim_settings, poor_light
-from tracker.sim.evaluate import score_sim_tracking
+from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
 
 BEFORE = (dict(decode_sharpening=0.25, adaptive_margin=False, research=False), dict(mono_prior=False))
 AFTER = ({}, {})
-TARGET = np.array([0.0, 0.25, 0.2])  # the default cameras' look-at point
-
-
-def far_cameras(sim, distances=(2.7, 2.9, 3.1)):
-    cams = []
-    for c, dist in zip(sim.cameras, distances):
-        d = np.array(c.position_m) - TARGET
-        cams.append(c.model_copy(update={"position_m": tuple(TARGET + dist * d / np.linalg.norm(d))}))
-    return sim.model_copy(update={"cameras": cams})
 
 
 def scenes(frames: int):
     base = default_sim_settings(frames=120, seed=1)
     return [("poor light, fast arm", poor_light(default_sim_settings(frames=120, seed=1, move_frames=8, hold_frames=3)),
              frames, False),
-            ("poor light, 2.7-3.1 m", poor_light(far_cameras(base)), frames, True),
+            ("poor light, 2.7-3.1 m", poor_light(cameras_moved_to(base, (2.7, 2.9, 3.1))), frames, True),
             ("poor light, wrist occluded in cam0 and cam2 (one view left)",
              poor_light(default_sim_settings(frames=120, seed=1, occlusions=[
                  SimOcclusion(camera="cam0", tag_id=3), SimOcclusion(camera="cam2", tag_id=3)])), frames, False),

@@ -14,7 +14,7 @@ from tracker.detect.roi import RoiDetector
 from tracker.fuse.track_prior import with_link_prior
 from tracker.io.config import default_sim_settings, poor_light
 from tracker.sim.cache import cached_sim_frames
-from tracker.sim.evaluate import score_sim_tracking
+from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
 from tracker.sim.scene import SimWorld
 
 FRAMES = 20
@@ -35,6 +35,17 @@ def test_poor_light_scene_recall_and_accuracy():
     assert s.wrong_used == 0, r
     assert s.p96_mm() < 3.0, r
     assert r["reported_pct"] == 100.0, r
+
+
+def test_far_cameras_in_poor_light_report_the_wrist_wherever_two_cameras_can_see_it():
+    """Cameras at 2.7, 2.9 and 3.1 m, poor light: joint tags ~25 px. Before (sharpening
+    0.25, margin 20) no joint was reported at all (benchmarks/results.md poor_light)."""
+    sim = poor_light(cameras_moved_to(default_sim_settings(frames=120, seed=1), (2.7, 2.9, 3.1)))
+    s = score_sim_tracking(sim, 12, reference=True)
+    r = s.row()
+    assert r["reported_where_visible_pct"]["joint3"] >= 95.0, r
+    assert r["multi_view_pct"] >= r["reference_multi_view_pct"], r  # the second look finds more than a plain search
+    assert s.wrong_used == 0 and s.p96_mm() < 3.0, r
 
 
 def _frame_with_tag(tag_id: int = 2, camera: str = "cam1"):

@@ -17,6 +17,7 @@ from tracker.io.config import DetectorConfig, FusionConfig, SimSettings
 from tracker.sim.cache import cached_sim_frames
 from tracker.sim.scene import SimWorld
 
+LOOK_AT_M = np.array([0.0, 0.25, 0.2])  # the default simulated cameras' look-at point
 WRONG_PX = 5.0  # a detection whose centre is further than this from the tag's true image is wrong
 CHI2_3_MEDIAN = 2.366  # median of a chi-square with 3 degrees of freedom
 
@@ -61,6 +62,18 @@ class SimScore:
                 "mono_p96_mm": self.p96_mm("mono"), "nview_p96_mm": self.p96_mm("nview"),
                 "wrong_detections": self.wrong_detections, "wrong_used": self.wrong_used,
                 "nees_ratio": self.nees_ratio, **self.extra}
+
+
+def cameras_moved_to(sim: SimSettings, distances_m: tuple[float, ...], look_at_m: np.ndarray = LOOK_AT_M) -> SimSettings:
+    """The scene with its cameras moved along their lines of sight to these distances (m)
+    from look_at_m, one per camera in order."""
+    if len(distances_m) != len(sim.cameras):
+        raise ValueError(f"distances_m: one per camera ({len(sim.cameras)}), got {len(distances_m)}")
+    cams = []
+    for c, dist in zip(sim.cameras, distances_m):
+        d = np.array(c.position_m) - look_at_m
+        cams.append(c.model_copy(update={"position_m": tuple(look_at_m + dist * d / np.linalg.norm(d))}))
+    return sim.model_copy(update={"cameras": cams})
 
 
 def _correct_views(world: SimWorld, f: int, dets: dict[str, list[TagDetection]], truth: dict[int, np.ndarray]
