@@ -115,3 +115,39 @@ def test_link_prior_fixes_the_depth_of_a_one_view_estimate():
         nees.append(d @ np.linalg.solve(e.covariance_m2, d))
     assert np.percentile(errs, 96) < 5e-3  # from ~40 mm (2 sigma of the depth)
     assert 0.5 < np.median(nees) / 2.366 < 2.0  # honest covariance
+
+
+def test_camera_worker_status_carries_the_diagnostics():
+    """What /v1/cameras shows as `detection` comes from the worker's status."""
+    import time
+
+    from tracker.live.handoff import DropOldestQueue
+    from tracker.live.worker import CameraWorker, make_live_detector
+
+    img, _ = _frame_with_tag()
+
+    class Still:
+        name = "cam1"
+
+        def open(self):
+            pass
+
+        def read(self):
+            time.sleep(0.01)
+            return img, time.monotonic()
+
+        def close(self):
+            pass
+
+    w = CameraWorker(Still(), make_live_detector(DetectorSettings(), {1, 2, 3}, 0), DropOldestQueue(4))
+    w.start()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (w.status.detection and w.status.frames > 16):
+            time.sleep(0.05)
+    finally:
+        w.stop()
+        w.join(10)
+    det = w.status.detection
+    assert det is not None and set(det["tags"]) == {"1", "2", "3"}, det
+    assert all(t["reason"] == "ok" for t in det["tags"].values()), det
