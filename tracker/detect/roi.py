@@ -16,6 +16,7 @@ import threading
 import time
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from tracker.datatypes import TagDetection
@@ -141,7 +142,13 @@ class RoiDetector:
     def _second_look(self, image: np.ndarray, camera: str, frame: int) -> None:
         """Wanted tags tracked until lately but not found now: searched for again where their
         track predicts them; then the tracks and diagnostics are brought up to date."""
-        gray = image if image.ndim == 2 else None
+        grey: list[np.ndarray] = []  # converted from colour only if a diagnosis needs it
+
+        def gray() -> np.ndarray:
+            if not grey:
+                grey.append(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+            return grey[0]
+
         for tid, (last, vel, age) in list(self._track.items()):
             if tid in self._prev:
                 continue
@@ -153,8 +160,8 @@ class RoiDetector:
                                            max_offset_px=0.5 * size + 6.0 + float(np.linalg.norm(vel)))
             if d is not None:
                 self._prev[tid] = d
-            elif gray is not None:
-                self.diagnostics[tid] = diagnose(gray, tid, pred, size, float("nan"), False)
+            else:
+                self.diagnostics[tid] = diagnose(gray(), tid, pred, size, float("nan"), False)
         # found tags: one diagnosed per frame at most (each about every DIAG_EVERY frames), so
         # that the ~0.1 ms it costs never lands on one frame for all tags
         due = None
@@ -162,12 +169,12 @@ class RoiDetector:
             old = self._track.get(tid)
             vel = (d.center_px - old[0].center_px) / (old[2] + 1) if old is not None else np.zeros(2)
             self._track[tid] = (d, vel, 0)
-            if due is None and gray is not None and (tid not in self.diagnostics or not self.diagnostics[tid].found
-                                                     or (self._frames + tid) % DIAG_EVERY == 0):
+            if due is None and (tid not in self.diagnostics or not self.diagnostics[tid].found
+                                or (self._frames + tid) % DIAG_EVERY == 0):
                 due = tid
         if due is not None:
             d = self._prev[due]
-            self.diagnostics[due] = diagnose(gray, due, d.center_px, tag_size_px(d.corners_px), d.decision_margin, True)
+            self.diagnostics[due] = diagnose(gray(), due, d.center_px, tag_size_px(d.corners_px), d.decision_margin, True)
         for tid in [t for t in self._track if t not in self._prev]:
             last, vel, age = self._track[tid]
             if age + 1 > TRACK_MAX_AGE:
