@@ -81,3 +81,6 @@ class JointEstimate:
     quat_xyzw_w: np.ndarray | None = None
     rejected_views: tuple[str, ...] = ()
     pair_residuals_px: dict[tuple[str, str], float] | None = None
+    # nview: used camera -> (its centre residual px, the variance px^2 of its detection and
+    # alignment noise), what the running noise model (tracker/fuse/noise.py) learns from
+    view_noise_px: dict[str, tuple[float, float]] | None = None

@@ -39,8 +39,13 @@ class CalibrationCheck:
     """Pairwise agreement of the cameras over the last window_s seconds of frame sets."""
 
     def __init__(self, floor_px: float = 0.15, ratio: float = 4.0, rig_px: float = 1.0, window_s: float = 10.0,
-                 min_samples: int = 30, max_samples: int = 5000, refresh_s: float = 0.5):
+                 min_samples: int = 30, max_samples: int = 5000, refresh_s: float = 0.5, noise=None):
         self.floor_px = floor_px
+        # the rig's noise model (tracker/fuse/noise.py RunningNoise) or None. A pair of good
+        # cameras of residual scale s agrees to ~0.5 s (median RMS of a two-view point), so the
+        # floor is 1.5 s and rig_px at least 3 s, with s the median of the rig file's figures:
+        # not the learnt ones, which a miscalibrated camera inside the gate inflates
+        self.noise = noise
         self.ratio = ratio
         self.rig_px = rig_px
         self.window_s = window_s
@@ -95,9 +100,19 @@ class CalibrationCheck:
                 out[c] = min(out.get(c, np.inf), p.median_px)
         return out
 
+    def noise_px(self) -> float:
+        """The median of the rig file's residual scales (px), 0 without any."""
+        scales = list(self.noise.initial.scale_px.values()) if self.noise is not None else []
+        return float(np.median(scales)) if scales else 0.0
+
+    def residual_scales(self) -> dict[str, float]:
+        """camera -> its residual scale (px) in the noise model (empty without one)."""
+        return self.noise.scales_px() if self.noise is not None else {}
+
     def limit_px(self, pairs: dict[tuple[str, str], PairAgreement]) -> float:
-        """The residual up to which a pair agrees: floor_px, or ratio x the best pair's."""
-        return max(self.floor_px, self.ratio * min(p.median_px for p in pairs.values()))
+        """The residual up to which a pair agrees: floor_px, 1.5x the rig's median residual
+        scale, or ratio x the best pair's, whichever is largest."""
+        return max(self.floor_px, 1.5 * self.noise_px(), self.ratio * min(p.median_px for p in pairs.values()))
 
     def suspects(self) -> tuple[list[str], bool]:
         """(cameras that disagree with every other camera while some pair agrees, whether the
@@ -105,7 +120,7 @@ class CalibrationCheck:
         pairs = self.pairs()
         if not pairs:
             return [], False
-        if min(p.median_px for p in pairs.values()) > self.rig_px:
+        if min(p.median_px for p in pairs.values()) > max(self.rig_px, 3.0 * self.noise_px()):
             return [], True
         limit = self.limit_px(pairs)
         agree = {p for p, a in pairs.items() if a.median_px <= limit}

@@ -22,6 +22,8 @@ from tracker.geometry.camera import Camera
 from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
 from tracker.geometry.square_fit import fit_tag_squares, kabsch
+from tracker.fuse.noise import NoiseModel, tag_side_px
+from tracker.fuse.stat_gate import select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
@@ -36,6 +38,7 @@ from tracker.geometry.triangulation import (
 )
 
 METHODS = ("nview", "pairwise_centroid")
+GATES = ("chi2", "threshold")
 
 
 @dataclass(frozen=True)
@@ -49,11 +52,24 @@ class FusionSettings:
     min_ray_angle_deg: float = 2.0
     max_position_sigma_m: float = 0.05
     use_corners: bool = True
-    robust_f_scale_px: float = 1.0
+    robust_f_scale_px: float = 1.0  # the Huber threshold of gate "threshold" (px)
+    # gate "chi2": views judged by each camera's noise (tracker/fuse/noise.py, stat_gate.py),
+    # dropped only when the others agree significantly better without them (at this rate),
+    # Huber at robust_k sigma of each view; "threshold": every view within gate_px, as before
+    gate: str = "chi2"
+    false_rejection_rate: float = 1e-3
+    robust_k: float = 2.5
     allow_mono: bool = True
     # the pixel noise the covariances assume at least (the residuals raise it when they show
     # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
     pixel_sigma_px: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.gate not in GATES:
+            raise ValueError(f"fusion.gate: expected one of {GATES}, got {self.gate!r}")
+        if not 0 < self.false_rejection_rate < 1:
+            raise ValueError(f"fusion.false_rejection_rate: expected a probability in (0, 1), got "
+                             f"{self.false_rejection_rate}")
 
 
 @dataclass(frozen=True)
@@ -75,6 +91,11 @@ class _Views:
     def gates_px(self, gate_px: float) -> np.ndarray:
         """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
         return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
+
+    def noise_sigmas(self, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
+        """(V,) each view's centre noise and (V,) its per-corner noise for the square fit (px)."""
+        s_c, side = noise.camera_scales(self.names), tag_side_px(self.corners_uv)
+        return noise.center_sigma(s_c, side, self.sigma_px), noise.corner_sigma_eff(s_c, side, self.sigma_px)
 
     def rays(self) -> np.ndarray:
         """(V, 3) unit viewing rays of the tag centre."""
@@ -190,7 +211,7 @@ class _Gated:
 
 
 def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
-                cameras: dict[str, Camera]) -> list[JointEstimate | _Gated | None]:
+                cameras: dict[str, Camera], noise: NoiseModel) -> list[JointEstimate | _Gated | None]:
     """Gate every joint's views on its centre's DLT residuals (joints with the same number of
     views in one batch); too few views or rays too parallel end in the mono fallback (a
     JointEstimate or None), else the views go on to the fit."""
@@ -203,8 +224,13 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
             by_views.setdefault(len(v.names), []).append(i)
     for idx in by_views.values():
         vs = [joints[i][2] for i in idx]
-        inliers, X0 = select_views_batch(np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs]),
-                                         np.array([v.gates_px(settings.gate_px) for v in vs]))
+        Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
+        gates = np.array([v.gates_px(settings.gate_px) for v in vs])
+        if settings.gate == "chi2":
+            sig = np.array([v.noise_sigmas(noise)[0] for v in vs])
+            inliers, X0, _ = select_views_chi2(Ms, uvs, sig, gates, settings.false_rejection_rate)
+        else:
+            inliers, X0 = select_views_batch(Ms, uvs, gates)
         angles = max_ray_angles_deg(_unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
                                     inliers)
         for k, i in enumerate(idx):
@@ -223,7 +249,8 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
 
 
 def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings: FusionSettings,
-                  square: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None) -> JointEstimate | None:
+                  square: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None,
+                  noise: NoiseModel) -> JointEstimate | None:
     """The estimate from the square fit (R_world_tag, t, cov, rms), or, without corners or
     when that fit failed, from the centre alone."""
     u = g.views
@@ -236,10 +263,16 @@ def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings
         quat = _orientation_from_corners(u, local)
     if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
         return None
-    return JointEstimate(name, tag_id, X, u.names, float(rms), "nview", cov, quat, g.rejected)
+    # each used view's centre residual and the variance of its noise that is not its camera's
+    # own (detection at this tag size, alignment): what tracker/fuse/noise.py RunningNoise learns from
+    r = reprojection_residuals(u.Ms, u.centers_uv, X)
+    other = noise.corner_sigma(tag_side_px(u.corners_uv)) ** 2 / 4 + u.sigma_px**2
+    view_noise = {n: (float(a), float(b)) for n, a, b in zip(u.names, r, other)}
+    return JointEstimate(name, tag_id, X, u.names, float(rms), "nview", cov, quat, g.rejected,
+                         view_noise_px=view_noise)
 
 
-def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: FusionSettings) -> list:
+def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: FusionSettings, noise: NoiseModel) -> list:
     """Square fits of the gated joints, batched by number of views: (R, t, cov, rms) or
     None where a fit failed."""
     out: list = [None] * len(gated)
@@ -247,11 +280,16 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
     for i, g in enumerate(gated):
         by_views.setdefault(len(g.views.names), []).append(i)
     for idx in by_views.values():
+        floor, f_scale = settings.pixel_sigma_px, settings.robust_f_scale_px
+        extra = np.array([gated[i].views.sigma_px for i in idx])
+        if settings.gate == "chi2":  # each view weighted by its noise model: scale floor / sigma_v
+            sig = np.array([gated[i].views.noise_sigmas(noise)[1] for i in idx])
+            floor = float(sig.min())
+            extra, f_scale = np.sqrt(np.maximum(sig**2 - floor**2, 0.0)), settings.robust_k * floor
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),
                                              np.array([gated[i].views.corners_uv for i in idx]),
                                              np.array([locals_[i] for i in idx]),
-                                             f_scale_px=settings.robust_f_scale_px, sigma_floor_px=settings.pixel_sigma_px,
-                                             view_sigma_px=np.array([gated[i].views.sigma_px for i in idx]))
+                                             f_scale_px=f_scale, sigma_floor_px=floor, view_sigma_px=extra)
         for k, i in enumerate(idx):
             if ok[k]:
                 out[i] = (R[k], t[k], cov[k], float(rms[k]))
@@ -259,18 +297,20 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
 
 
 def fuse_nview_joints(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
-                      cameras: dict[str, Camera]) -> list[JointEstimate | None]:
+                      cameras: dict[str, Camera], noise: NoiseModel | None = None) -> list[JointEstimate | None]:
     """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
-    set, gated and fitted in batches; one result (or None) per joint, in order."""
-    gated = _nview_gate(joints, settings, cameras)
+    set, gated and fitted in batches; one result (or None) per joint, in order. noise: the
+    rig's noise model (default: from the cameras' calibration figures)."""
+    noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
+    gated = _nview_gate(joints, settings, cameras, noise)
     out: list[JointEstimate | None] = [None if isinstance(g, _Gated) else g for g in gated]
     pending = [i for i, g in enumerate(gated) if isinstance(g, _Gated)]
     if pending:
-        squares = (_fit_squares([gated[i] for i in pending], [joints[i][3] for i in pending], settings)
+        squares = (_fit_squares([gated[i] for i in pending], [joints[i][3] for i in pending], settings, noise)
                    if settings.use_corners else [None] * len(pending))
         for i, sq in zip(pending, squares):
             name, tag_id = joints[i][0], joints[i][1]
-            out[i] = _nview_finish(name, tag_id, gated[i], joints[i][3], settings, sq)
+            out[i] = _nview_finish(name, tag_id, gated[i], joints[i][3], settings, sq, noise)
     return out
 
 
@@ -279,8 +319,12 @@ def _check_method(method: str) -> None:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
 
 
+
+
+
 def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
-                method: str = "nview", settings: FusionSettings = FusionSettings()) -> list[JointEstimate | None]:
+                method: str = "nview", settings: FusionSettings = FusionSettings(),
+                noise: NoiseModel | None = None) -> list[JointEstimate | None]:
     """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
     every joint seen by at least one camera; one JointEstimate or None per joint, in order
     (nview gates and fits them in batches)."""
@@ -290,7 +334,7 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
     if method == "pairwise_centroid":
         out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
     else:
-        out = fuse_nview_joints(prepared, settings, cameras)
+        out = fuse_nview_joints(prepared, settings, cameras, noise)
     return _with_pair_residuals(out, views)
 
 

@@ -15,6 +15,7 @@ from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.detect.roi import RoiDetector
 from tracker.fuse.calib_check import CalibrationCheck
 from tracker.fuse.fusion import FusionSettings, fuse_joints
+from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.io.config import DetectorConfig, FusionConfig
 from tracker.io.poses import PosesFrame, poses_frame
 from tracker.io.rig import CameraRig
@@ -31,11 +32,14 @@ def fusion_settings(cfg: FusionConfig) -> FusionSettings:
     return FusionSettings(
         gate_px=cfg.gate_px, min_ray_angle_deg=cfg.min_ray_angle_deg, max_position_sigma_m=cfg.max_position_sigma_m,
         use_corners=cfg.use_corners, allow_mono=cfg.allow_mono, pixel_sigma_px=cfg.pixel_sigma_px,
+        gate=cfg.gate, false_rejection_rate=cfg.false_rejection_rate,
     )
 
 
-def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, settings: FusionSettings) -> list[JointEstimate]:
-    """Every joint of the scene that at least one camera saw, in scene order."""
+def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, settings: FusionSettings,
+                  noise: NoiseModel | None = None) -> list[JointEstimate]:
+    """Every joint of the scene that at least one camera saw, in scene order (noise: the rig's
+    noise model, default from its calibration figures)."""
     by_tag: dict[int, dict[str, TagDetection]] = {}
     for cam, dets in fs.detections.items():
         if cam not in rig.cameras:
@@ -46,7 +50,7 @@ def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, s
             if ids.count(d.tag_id) == 1:
                 by_tag.setdefault(d.tag_id, {})[cam] = d
     seen = [(j.name, j.tag_id, j.size_m, by_tag[j.tag_id]) for j in scene.joints if by_tag.get(j.tag_id)]
-    return [est for est in fuse_joints(seen, rig.cameras, method, settings) if est is not None]
+    return [est for est in fuse_joints(seen, rig.cameras, method, settings, noise) if est is not None]
 
 
 @dataclass
@@ -78,7 +82,9 @@ class Tracker:
         self.detectors = {name: RoiDetector(ds, wanted, retry_interval_s=0.0, discover_async=False) if wanted
                           else TagDetector(ds) for name in rig.names}
         self.times = StageTimes()
-        self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px)
+        # each camera's residual scale, from the rig file, then learnt from accepted views
+        self.noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, self.fusion.pixel_sigma_px))
+        self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px, noise=self.noise)
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
         self.arm_fitter = None  # the arm's joint angles (tracker/arm/), when the scene has an `arm` block
         if getattr(scene, "arm", None) is not None:
@@ -113,7 +119,7 @@ class Tracker:
         t0 = time.perf_counter()
         out = {}
         for m in self.methods:
-            est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion)
+            est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion, self.noise.model())
             arm, filled = None, []
             if self.arm_fitter is not None and m == self.methods[0]:
                 arm, filled = self.arm_fitter.fit(fs, est)
@@ -122,6 +128,7 @@ class Tracker:
                 out[m].arm = arm  # extra key: joint angles, end effector (tracker/arm/fit.py: arm_block)
             if m == self.methods[0]:
                 self.calibration_check.add(fs.timestamp, est)
+                self.noise.add_estimates(est)
         self.times.fuse_s += time.perf_counter() - t0
         self.times.frames += 1
         return out

@@ -89,6 +89,9 @@ class Camera:
     reprojection_error_px: float | None = None
     # its capture times are late by this (s) against the common clock (temporal calibration)
     time_offset_s: float = 0.0
+    # px per image axis: how far a good view of this camera is from the fused point's projection
+    # (calibration residue plus detection noise), tracker/fuse/noise.py; None = not known
+    residual_scale_px: float | None = None
 
     def __post_init__(self) -> None:
         R = _as_rotation(self.R, f"camera {self.name!r} R")
@@ -131,10 +134,11 @@ class Camera:
         return A
 
     def with_pose(self, R: np.ndarray, t: np.ndarray, reprojection_error_px: float | None = None) -> Camera:
-        return Camera(self.name, self.intrinsics, R, t, reprojection_error_px, self.time_offset_s)
+        return Camera(self.name, self.intrinsics, R, t, reprojection_error_px, self.time_offset_s, self.residual_scale_px)
 
     def with_time_offset(self, time_offset_s: float) -> Camera:
-        return Camera(self.name, self.intrinsics, self.R, self.t, self.reprojection_error_px, float(time_offset_s))
+        return Camera(self.name, self.intrinsics, self.R, self.t, self.reprojection_error_px, float(time_offset_s),
+                      self.residual_scale_px)
 
     def world_to_camera(self, points_w: np.ndarray) -> np.ndarray:
         """points_w: (N, 3) metres -> (N, 3) metres in the camera frame."""

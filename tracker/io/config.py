@@ -142,7 +142,14 @@ class FusionConfig(_Strict):
     max_position_sigma_m: float = Field(default=0.05, gt=0)
     use_corners: bool = True
     allow_mono: bool = True
-    pixel_sigma_px: float = Field(default=0.3, gt=0, description="pixel noise the covariances assume at least")
+    pixel_sigma_px: float = Field(default=0.3, gt=0, description="gate threshold: pixel noise the covariances assume "
+                                  "at least; gate chi2: a camera's residual scale when the rig file gives none")
+    gate: Literal["chi2", "threshold"] = Field(
+        default="chi2", description="chi2: each view judged against its camera's residual scale (rig file "
+        "residual_scale_px, then learnt while measuring) and dropped only when the others agree significantly better "
+        "without it; threshold: every view within gate_px (the older rule)")
+    false_rejection_rate: float = Field(default=1e-3, gt=0, lt=1, description="chi2 gate: the probability that a "
+                                        "good point loses a view")
     calibration_check_px: float = Field(default=0.15, gt=0, description="camera pairs whose tag centres, triangulated "
                                         "from the pair alone, reproject worse than this (median px) and than 4x the "
                                         "best pair disagree; a camera in no agreeing pair is calibration suspect")

@@ -163,6 +163,8 @@ def rig_to_dict(rig: CameraRig) -> dict:
             entry["reprojection_error_px"] = float(cam.reprojection_error_px)
         if cam.time_offset_s != 0.0:
             entry["time_offset_s"] = float(cam.time_offset_s)
+        if cam.residual_scale_px is not None:
+            entry["residual_scale_px"] = float(cam.residual_scale_px)
         cams[cam.name] = entry
     return {"cameras": cams}
 
@@ -199,6 +201,7 @@ def rig_from_dict(d: object, source: str) -> CameraRig:
                     np.array(c["t"], dtype=np.float64),
                     None if c.get("reprojection_error_px") is None else float(c["reprojection_error_px"]),
                     _time_offset(c, where),
+                    _residual_scale(c, where),
                 )
             )
         except (ValueError, TypeError) as exc:
@@ -214,6 +217,19 @@ def _time_offset(c: dict, where: str) -> float:
         raise CalibrationFileError(f"{where}: time_offset_s: expected seconds (a number), got {v!r}") from None
     if not np.isfinite(v) or abs(v) > 10.0:
         raise CalibrationFileError(f"{where}: time_offset_s: expected a finite offset under 10 s, got {v}")
+    return v
+
+
+def _residual_scale(c: dict, where: str) -> float | None:
+    v = c.get("residual_scale_px")
+    if v is None:
+        return None
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{where}: residual_scale_px: expected pixels (a number), got {v!r}") from None
+    if not np.isfinite(v) or not 0 < v <= 50:
+        raise CalibrationFileError(f"{where}: residual_scale_px: expected a positive number of pixels under 50, got {v}")
     return v
 
 

@@ -1,0 +1,93 @@
+"""The statistical view gate: which of a point's views agree, judged against each view's own
+noise (tracker/fuse/noise.py) instead of one pixel threshold.
+
+For a subset S of k views, the weighted DLT point X_S and its normalised residual sum
+chi2_S = sum_v |r_v|^2 / sigma_v^2 follow a chi-square law with 2k - 3 degrees of freedom
+when every view in S is good. The views kept are the largest subset whose chi2 passes the
+test at the false-rejection rate alpha (the lowest chi2 among subsets of that size): all V
+views whenever they pass, so a view is dropped only when the views agree significantly
+worse with it than without it. Where no subset of two or more views passes (two views that
+disagree: nothing says which is wrong; or a noise model far too optimistic), the fixed
+pixel gate of tracker/geometry/triangulation.py decides, as before.
+
+Shapes: B points, V views each, batched over all points and all subsets of one size.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from itertools import combinations
+
+import numpy as np
+from scipy.stats import chi2
+
+from tracker.geometry.triangulation import dehomogenise, select_views_batch
+
+DEFAULT_ALPHA = 1e-3  # the stated false-rejection rate: one good point in a thousand loses a view
+
+
+@lru_cache(maxsize=16)
+def chi2_limits(alpha: float, max_views: int = 16) -> np.ndarray:
+    """(max_views + 1,) the chi2 limit of a k-view subset (2k - 3 dof) at rate alpha; index k."""
+    if not 0 < alpha < 1:
+        raise ValueError(f"false_rejection_rate: expected a probability in (0, 1), got {alpha}")
+    out = np.full(max_views + 1, np.inf)
+    for k in range(2, max_views + 1):
+        out[k] = chi2.isf(alpha, 2 * k - 3)
+    out.setflags(write=False)
+    return out
+
+
+def weighted_dlt(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray) -> np.ndarray:
+    """N linear triangulations, each view's rows weighted by 1 / sigma.
+
+    Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels; sigma_px: (N, V) -> (N, 3) metres (NaN at
+    infinity). Rows are normalised first (as dlt_homogeneous), so that a row's residual is
+    close to a pixel residual times one factor for all views."""
+    N, V = uvs.shape[:2]
+    A = np.empty((N, 2 * V, 4))
+    A[:, 0::2] = uvs[:, :, 0:1] * Ms[:, :, 2] - Ms[:, :, 0]
+    A[:, 1::2] = uvs[:, :, 1:2] * Ms[:, :, 2] - Ms[:, :, 1]
+    A /= np.linalg.norm(A, axis=2, keepdims=True) * np.repeat(sigma_px, 2, axis=1)[..., None]
+    return dehomogenise(np.linalg.svd(A)[2][:, -1])
+
+
+def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fallback_gate_px: np.ndarray,
+                      alpha: float = DEFAULT_ALPHA, min_views: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ms: (B, V, 3, 4); uvs: (B, V, 2) ideal pixels; sigma_px: (B, V) each view's noise (px
+    per axis); fallback_gate_px: (B, V) the fixed gate for points where no subset passes.
+
+    Returns (inliers (B, V) bool, X (B, 3) metres, chi2 (B,) of the kept subset, NaN where
+    the fixed gate decided); no inliers and NaN where nothing passes either test."""
+    B, V = uvs.shape[:2]
+    if V > 16:
+        raise ValueError(f"select_views_chi2: at most 16 views, got {V}")
+    limits = chi2_limits(float(alpha))
+    inliers = np.zeros((B, V), dtype=bool)
+    X = np.full((B, 3), np.nan)
+    stat = np.full(B, np.nan)
+    todo = np.ones(B, dtype=bool)
+    for k in range(V, min_views - 1, -1):
+        S = np.array(list(combinations(range(V), k)))  # (n_sub, k)
+        Msub, usub, ssub = Ms[:, S], uvs[:, S], sigma_px[:, S]
+        Xs = weighted_dlt(Msub.reshape(-1, k, 3, 4), usub.reshape(-1, k, 2), ssub.reshape(-1, k)).reshape(B, len(S), 3)
+        h = np.einsum("bskij,bsj->bski", Msub[..., :3], Xs) + Msub[..., 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r2 = np.sum((h[..., :2] / h[..., 2:3] - usub) ** 2, axis=3)  # (B, n_sub, k)
+            c2 = np.sum(r2 / ssub**2, axis=2)
+            ok = np.all(h[..., 2] > 0, axis=2) & (c2 <= limits[k])
+        c2 = np.where(ok, c2, np.inf)
+        best = np.argmin(c2, axis=1)
+        take = todo & ok.any(axis=1)
+        b = np.flatnonzero(take)
+        inliers[b[:, None], S[best[b]]] = True
+        X[b] = Xs[b, best[b]]
+        stat[b] = c2[b, best[b]]
+        todo &= ~take
+        if not todo.any():
+            break
+    if todo.any():
+        b = np.flatnonzero(todo)
+        inl, Xf = select_views_batch(Ms[b], uvs[b], fallback_gate_px[b], min_views)
+        inliers[b], X[b] = inl, Xf
+    return inliers, X, stat
