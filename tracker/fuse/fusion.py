@@ -92,9 +92,14 @@ class _Views:
         """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
         return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
 
-    def noise_sigmas(self, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
-        """(V,) each view's centre noise and (V,) its per-corner noise for the square fit (px)."""
+    def noise_sigmas(self, noise: NoiseModel, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(V,) each view's centre noise and (V,) its per-corner noise for the square fit (px).
+        pooled: the cameras' scales replaced by their RMS (the fit's weights then differ by tag
+        size and alignment only: with 3-4 cameras the residuals cannot tell which camera's
+        calibration is off, and weights learnt per camera were measured to cost accuracy)."""
         s_c, side = noise.camera_scales(self.names), tag_side_px(self.corners_uv)
+        if pooled:
+            s_c = np.full_like(s_c, np.median(s_c))
         return noise.center_sigma(s_c, side, self.sigma_px), noise.corner_sigma_eff(s_c, side, self.sigma_px)
 
     def rays(self) -> np.ndarray:
@@ -283,7 +288,7 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
         floor, f_scale = settings.pixel_sigma_px, settings.robust_f_scale_px
         extra = np.array([gated[i].views.sigma_px for i in idx])
         if settings.gate == "chi2":  # each view weighted by its noise model: scale floor / sigma_v
-            sig = np.array([gated[i].views.noise_sigmas(noise)[1] for i in idx])
+            sig = np.array([gated[i].views.noise_sigmas(noise, pooled=True)[1] for i in idx])
             floor = float(sig.min())
             extra, f_scale = np.sqrt(np.maximum(sig**2 - floor**2, 0.0)), settings.robust_k * floor
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),

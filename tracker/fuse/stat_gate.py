@@ -24,6 +24,12 @@ from scipy.stats import chi2
 from tracker.geometry.triangulation import dehomogenise, select_views_batch
 
 DEFAULT_ALPHA = 1e-3  # the stated false-rejection rate: one good point in a thousand loses a view
+# Real rigs' residuals are heavy-tailed (calibration error that varies over the image, motion
+# between free-running exposures): on caliscope-4cam chi2/dof has p90 6.9 where a Gaussian of
+# the learnt scale gives 2.1, and a test on that scale dropped 15% of views and doubled the
+# board-distance error. The test's null is therefore a Gaussian TAIL times each view's scale:
+# a genuine outlier (5 px, a wrong decode, a 1 degree bump: 10 sigma and more) still fails it.
+DEFAULT_TAIL = 3.0
 
 
 @lru_cache(maxsize=16)
@@ -53,9 +59,11 @@ def weighted_dlt(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray) -> np.nd
 
 
 def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fallback_gate_px: np.ndarray,
-                      alpha: float = DEFAULT_ALPHA, min_views: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      alpha: float = DEFAULT_ALPHA, min_views: int = 2, tail: float = DEFAULT_TAIL
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms: (B, V, 3, 4); uvs: (B, V, 2) ideal pixels; sigma_px: (B, V) each view's noise (px
-    per axis); fallback_gate_px: (B, V) the fixed gate for points where no subset passes.
+    per axis); fallback_gate_px: (B, V) the fixed gate for points where no subset passes;
+    tail: the test is on residuals / (tail x sigma) (see DEFAULT_TAIL).
 
     Returns (inliers (B, V) bool, X (B, 3) metres, chi2 (B,) of the kept subset, NaN where
     the fixed gate decided); no inliers and NaN where nothing passes either test."""
@@ -69,7 +77,7 @@ def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fal
     todo = np.ones(B, dtype=bool)
     for k in range(V, min_views - 1, -1):
         S = np.array(list(combinations(range(V), k)))  # (n_sub, k)
-        Msub, usub, ssub = Ms[:, S], uvs[:, S], sigma_px[:, S]
+        Msub, usub, ssub = Ms[:, S], uvs[:, S], tail * sigma_px[:, S]
         Xs = weighted_dlt(Msub.reshape(-1, k, 3, 4), usub.reshape(-1, k, 2), ssub.reshape(-1, k)).reshape(B, len(S), 3)
         h = np.einsum("bskij,bsj->bski", Msub[..., :3], Xs) + Msub[..., 3]
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -71,6 +71,17 @@ class SimWorldTag(WorldTagSpec):
     pass
 
 
+class SimRealism(_Strict):
+    """The realistic mode: what a real rig adds to the ideal renders (tracker/sim/realism.py)."""
+
+    calibration_error_px: float = Field(default=0.5, ge=0, le=5, description="the rig given to the tracker "
+                                        "(realistic_rig) reprojects the working volume this far off (RMS px): "
+                                        "rotation ~0.05-0.1 deg, focal 0.3-0.5%, principal point, distortion residue")
+    tag_bow_m: tuple[float, float] = Field(default=(0.0002, 0.0005), description="each joint tag's bow, drawn "
+                                           "uniformly in this range (m): printed paper is not flat")
+    seed: int = 0
+
+
 class SimSettings(_Strict):
     """The simulated rig and session (`armtrack sim`, the `sim` camera source, the demo)."""
 
@@ -93,6 +104,8 @@ class SimSettings(_Strict):
     occlusions: list[SimOcclusion] = Field(default_factory=list)
     board: BoardSpec | None = Field(default_factory=lambda: BoardSpec(type="chessboard", squares_x=12, squares_y=9, square_m=0.03))
     calib_views: int = Field(default=20, ge=0)
+    realism: SimRealism | None = Field(default=None, description="the realistic mode (calibration errors, bowed "
+                                       "tags); None: ideal")
 
     @model_validator(mode="after")
     def _check(self):
@@ -285,6 +298,6 @@ def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings
 
 __all__ = [
     "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "LiveConfig", "ServerConfig",
-    "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
+    "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimRealism", "SimSettings", "SimWorldTag", "SyncConfig",
     "default_sim_settings", "load_config",
 ]

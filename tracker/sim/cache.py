@@ -32,7 +32,7 @@ log = logging.getLogger("armtrack.sim.cache")
 
 CACHE_FORMAT = 1
 KEEP_ENTRIES = 3  # ~330 MB each for the default demo (3 cameras x 120 frames of 1280 x 720)
-_RENDERER_SOURCES = ("render.py", "scene.py", "dataset.py")  # of tracker/sim/; the tags' bitmaps too
+_RENDERER_SOURCES = ("render.py", "scene.py", "dataset.py", "realism.py")  # of tracker/sim/; the tags' bitmaps too
 _MANIFEST = "manifest.json"
 
 

@@ -30,6 +30,10 @@ class TexturedQuad:
     T_world_quad: np.ndarray
     size_m: tuple[float, float]
     layer: int = 0  # drawn in layer order first, then far to near within a layer
+    # printed paper is not flat: a cylindrical bow about the quad's y axis, its face raised by
+    # bow_m (m, along +z) at x = 0 and by 0 at x = +-bow_half_m (the tag's corners), z ~ 1 - (x / half)^2
+    bow_m: float = 0.0
+    bow_half_m: float = 1.0
 
     def texel_to_local(self) -> np.ndarray:
         """(3, 3): texel (u, v, 1) (OpenCV pixel centres) -> quad-local (x, y, 1) metres."""
@@ -98,8 +102,14 @@ def render_ideal(
         rw, rh = (x1c - x0c) * ss, (y1c - y0c) * ss
         tex = q.texture if facing else np.full_like(q.texture, 128)
         tex_f = (black_dn + (white_dn - black_dn) * (tex.astype(np.float32) / 255.0)).astype(np.float32)
-        patch = cv2.warpPerspective(tex_f, Hss, (rw, rh), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        mask = cv2.warpPerspective(np.ones(tex.shape, np.float32), Hss, (rw, rh), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if q.bow_m:
+            mx, my = _bowed_maps(q, Hss, R_cw, t_cw, rw, rh)
+            patch = cv2.remap(tex_f, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mask = cv2.remap(np.ones(tex.shape, np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0)
+        else:
+            patch = cv2.warpPerspective(tex_f, Hss, (rw, rh), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mask = cv2.warpPerspective(np.ones(tex.shape, np.float32), Hss, (rw, rh), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         dw, dh = x1c - x0c, y1c - y0c
         patch = cv2.resize(patch, (dw, dh), interpolation=cv2.INTER_AREA)
         alpha = cv2.resize(mask, (dw, dh), interpolation=cv2.INTER_AREA)
@@ -108,6 +118,25 @@ def render_ideal(
         roi *= 1.0 - alpha
         roi += patch
     return img
+
+
+def _bowed_maps(q: TexturedQuad, Hss: np.ndarray, R_cw: np.ndarray, t_cw: np.ndarray, rw: int, rh: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Texel coordinates (float32 maps for cv2.remap) of each supersampled pixel of a bowed
+    quad: where its ray meets the plane, moved to where it meets the raised surface (first
+    order in bow / distance: the bow is under a millimetre at metres)."""
+    xs, ys = np.meshgrid(np.arange(rw, dtype=np.float64), np.arange(rh, dtype=np.float64))
+    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    T_tex = q.texel_to_local()
+    local = T_tex @ np.linalg.inv(Hss) @ pix  # texel -> plane point (x, y, 1), per pixel
+    local = local[:2] / local[2]
+    T = q.T_world_quad
+    c_q = T[:3, :3].T @ (-R_cw.T @ t_cw - T[:3, 3])  # camera centre in the quad frame
+    z = q.bow_m * (1.0 - (local[0] / q.bow_half_m) ** 2)
+    lam = z / c_q[2]  # p = p0 + lam (c - p0): the ray's point at height z
+    hit = local + lam * (c_q[:2, None] - local)
+    tex = np.linalg.inv(T_tex) @ np.vstack([hit, np.ones(hit.shape[1])])
+    return (tex[0].reshape(rh, rw).astype(np.float32), tex[1].reshape(rh, rw).astype(np.float32))
 
 
 def distortion_maps(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

@@ -37,12 +37,13 @@ def true_rig(sim: SimSettings) -> CameraRig:
 
 
 def tag_quad(tag_id: int, size_m: float, T_world_tag: np.ndarray, family: str = "tag36h11",
-             border_cells: int = PLATE_BORDER_CELLS, layer: int = 0) -> TexturedQuad:
+             border_cells: int = PLATE_BORDER_CELLS, layer: int = 0, bow_m: float = 0.0) -> TexturedQuad:
+    """bow_m: the printed tag's bow (m), its centre raised off the plane of its corners."""
     cells = tag_bitmap(tag_id, family, border_cells)
     tex = np.kron(cells, np.ones((TEXELS_PER_CELL, TEXELS_PER_CELL), np.uint8))
     n = cells.shape[0]
     plate_m = size_m * n / black_cells(family)
-    return TexturedQuad(tex, T_world_tag, (plate_m, plate_m), layer)
+    return TexturedQuad(tex, T_world_tag, (plate_m, plate_m), layer, bow_m, size_m / 2)
 
 
 def plain_quad(width_m: float, height_m: float, T_world_quad: np.ndarray, grey: int = 128, layer: int = 0) -> TexturedQuad:
@@ -185,6 +186,9 @@ class SimWorld:
         self.trajectory = Trajectory(sim)
         self.holds = self.trajectory.holds(sim.frames)
         self.cameras = {c.name: c for c in sim.cameras}
+        from tracker.sim.realism import tag_bows
+
+        self.bows = tag_bows(sim)  # joint tag id -> bow (m); empty in the ideal mode
         self.static_quads = [
             tag_quad(t.id, t.size_m, np.array(t.T_world_tag), sim.tag_family) for t in sim.world_tags
         ]
@@ -257,7 +261,8 @@ class SimWorld:
         quads = list(self.static_quads)
         for j in self.sim.joints:
             # layer 1: mounted on the links' front faces, so never behind a link
-            quads.append(tag_quad(j.tag_id, j.size_m, tr.T_world_tags[j.tag_id], self.sim.tag_family, layer=1))
+            quads.append(tag_quad(j.tag_id, j.size_m, tr.T_world_tags[j.tag_id], self.sim.tag_family, layer=1,
+                                  bow_m=self.bows.get(j.tag_id, 0.0)))
         # arm links: grey bars behind the tags (tags are mounted on the links' front faces)
         Ts = [tr.T_world_tags[j.tag_id] for j in self.sim.joints]
         for a, b in zip(Ts[:-1], Ts[1:]):

@@ -1,0 +1,33 @@
+"""Fusion on real cameras: caliscope's four-camera rig (real ChArUco corners, calibration RMS
+0.19-0.66 px) scored by the board's geometry; nview (noise model + chi2 gate) no worse than
+plain DLT, and its covariances against the actual errors."""
+
+import numpy as np
+import pytest
+
+from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations
+
+
+@pytest.fixture(scope="module")
+def caliscope(shared_data):
+    d = shared_data / "caliscope-4cam"
+    if not d.is_dir():
+        pytest.skip(f"caliscope-4cam not found at {d}")
+    return read_caliscope(d)
+
+
+def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
+    rig, obs, board = caliscope
+    dlt, _, _ = triangulate_observations(rig, obs, "dlt")
+    nv, covs, scales = triangulate_observations(rig, obs, "nview")
+    e_dlt, _ = board_distance_errors(dlt, board)
+    e_nv, z = board_distance_errors(nv, board, covs)
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
+    print(f"caliscope board distances over {len(e_nv)} pairs: DLT {rms(e_dlt):.3f} mm RMS, nview {rms(e_nv):.3f} mm "
+          f"(scales {scales}), median |z| {np.median(np.abs(z)):.2f}")
+    assert len(e_dlt) == 3146 and len(e_nv) >= 0.99 * len(e_dlt)
+    assert rms(e_dlt) == pytest.approx(0.86, abs=0.01)  # the data set's own reference figure
+    assert rms(e_nv) <= rms(e_dlt)  # measured 0.735 vs 0.857 mm
+    assert np.percentile(np.abs(e_nv), 96) <= np.percentile(np.abs(e_dlt), 96)
+    # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.93)
+    assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2
