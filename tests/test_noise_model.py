@@ -95,19 +95,31 @@ def _outlier(sets, kind: str, rig_cams, seed=0):
             if len(seen) < 3:
                 continue
             c = seen[rng.integers(len(seen))]
-            shift = {"5px": 5.0, "wrong_place": rng.uniform(40, 150)}[kind]
             a = rng.uniform(0, 2 * np.pi)
-            dv = shift * np.array([np.cos(a), np.sin(a)])
-            dets[c] = [TagDetection(d.camera, d.frame, d.tag_id, d.corners_px + dv, d.center_px + dv, d.decision_margin)
-                       if d.tag_id == tid else d for d in dets[c]]
+            dets[c] = [_spoilt(d, kind, a, rng) if d.tag_id == tid else d for d in dets[c]]
         out.append(FrameSet(fs.frame, fs.timestamp, dets))
     return out
 
 
+def _spoilt(d: TagDetection, kind: str, angle: float, rng) -> TagDetection:
+    """5px_corner: one corner 5 px off (the centre is the diagonals' crossing, as the detector's
+    homography centre is); 5px_tag: the whole tag 5 px off; wrong_place: 40-150 px off."""
+    dv = np.array([np.cos(angle), np.sin(angle)])
+    corners = d.corners_px.copy()
+    if kind == "5px_corner":
+        corners[rng.integers(4)] += 5.0 * dv
+        h = [np.append(p, 1.0) for p in corners]
+        x = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+        return TagDetection(d.camera, d.frame, d.tag_id, corners, x[:2] / x[2], d.decision_margin)
+    shift = 5.0 if kind == "5px_tag" else rng.uniform(40, 150)
+    return TagDetection(d.camera, d.frame, d.tag_id, corners + shift * dv, d.center_px + shift * dv, d.decision_margin)
+
+
 def _bumped(rig: CameraRig, name: str, deg: float) -> CameraRig:
+    """The camera turned by deg about its own centre (a knock), the rest as calibrated."""
     cam = rig[name]
     R = rotvec_to_matrix(np.radians(deg) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])) @ cam.R
-    return CameraRig({**rig.cameras, name: Camera(name, cam.intrinsics, R, cam.t, cam.reprojection_error_px)})
+    return CameraRig({**rig.cameras, name: Camera(name, cam.intrinsics, R, -R @ cam.center_w, cam.reprojection_error_px)})
 
 
 def test_realistic_rig_has_real_calibration_sized_errors(realistic):
@@ -130,21 +142,18 @@ def test_realistic_nview_never_worse_than_dlt_and_covariance_honest(realistic, c
           f"{1e3 * np.median(nv):.3f} p96 {1e3 * np.percentile(nv, 96):.3f} mm; median z {np.median(z):.2f}")
     assert len(nv) >= 0.95 * len(dlt)
     assert np.median(nv) <= np.median(dlt) and np.percentile(nv, 96) <= np.percentile(dlt, 96)
-    # a 3-d normalised error has median sqrt(chi2_3 median) = 1.538. The issue asks for a factor
-    # of 2; measured 0.58 (3 cameras) and 0.83 (4): the covariance is conservative by up to 2.7x
-    # here (not met), so the bound held is a factor of 3 low, 2 high
-    assert 1.538 / 3 < np.median(z) < 1.538 * 2
+    # a 3-d normalised error has median sqrt(chi2_3 median) = 1.538: within a factor of 2
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2
 
 
-NOT_MET = pytest.mark.xfail(strict=True, reason="not met yet (measured 3 cams: 5 px 8.40 vs DLT 8.39 mm p96, bumped "
-                             "1 deg 4.49 vs 4.65; 4 cams: 5 px 5.85 vs 5.79, bumped 1.97 vs 1.97): the chi2 gate with "
-                             "its tail factor 3 lets these views in, the square fit absorbs them")
+NOT_MET = pytest.mark.xfail(strict=True, reason="not met: with three views, a whole tag 5 px off along an epipolar "
+                             "line leaves two pairs that agree, and the gate cannot tell which (measured p96 9.3 mm, "
+                             "DLT 8.9 mm; with four cameras 0.42 vs 5.3 mm)")
+KINDS = ["5px_corner", "5px_tag", "wrong_place", "bumped"]
 
 
-@pytest.mark.parametrize("cams, kind", [pytest.param(3, "5px", marks=NOT_MET), (3, "wrong_place"),
-                                        pytest.param(3, "bumped", marks=NOT_MET),
-                                        pytest.param(4, "5px", marks=NOT_MET), (4, "wrong_place"),
-                                        pytest.param(4, "bumped", marks=NOT_MET)])
+@pytest.mark.parametrize("cams, kind", [pytest.param(c, k, marks=NOT_MET) if (c, k) == (3, "5px_tag") else (c, k)
+                                        for c in (3, 4) for k in KINDS])
 def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, kind):
     world, rig, sets = realistic
     names = rig.names[:cams]
@@ -159,4 +168,29 @@ def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, ki
           f"{1e3 * np.percentile(nv, 96):.2f} mm, median z {np.median(z):.2f}")
     assert np.percentile(nv, 96) <= 0.8 * np.percentile(dlt, 96)
     assert np.median(nv) <= np.median(dlt)
-    assert 1.538 / 3 < np.median(z) < 1.538 * 2
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2
+
+
+def test_ideal_nominal_scene_keeps_its_accuracy_with_honest_covariances(nominal_dataset, tmp_path):
+    """The ideal renders (true rig): p96 within 10% of the threshold gate's 0.111 mm
+    (measured before this change on the same data set), covariances now honest (the older
+    0.3 px floor made them 4x too large: median normalised error 0.25)."""
+    from tracker.io.poses import read_poses
+    from tracker.offline.accuracy import read_gt
+
+    from tracker.offline.track import track_dataset
+
+    summary, _ = track_dataset(nominal_dataset, nominal_dataset / "rig_true.yaml", tmp_path / "p.jsonl", ["nview"],
+                               progress=False)
+    gt = read_gt(nominal_dataset / "gt.csv")
+    errs, z = [], []
+    for p in read_poses(summary.outputs["nview"]):
+        for j in p.joints:
+            d = np.array(j.position_m) - gt[(p.frame, j.name)]
+            errs.append(np.linalg.norm(d))
+            z.append(float(np.sqrt(d @ np.linalg.solve(np.array(j.covariance_m2), d))))
+    p96 = np.percentile(errs, 96) * 1e3
+    print(f"ideal nominal: nview p96 {p96:.4f} mm, median z {np.median(z):.2f}")
+    assert len(errs) == 180
+    assert p96 <= 1.1 * 0.111
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2

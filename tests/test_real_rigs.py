@@ -27,7 +27,7 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
           f"(scales {scales}), median |z| {np.median(np.abs(z)):.2f}")
     assert len(e_dlt) == 3146 and len(e_nv) >= 0.99 * len(e_dlt)
     assert rms(e_dlt) == pytest.approx(0.86, abs=0.01)  # the data set's own reference figure
-    assert rms(e_nv) <= rms(e_dlt)  # measured 0.735 vs 0.857 mm
+    assert rms(e_nv) <= rms(e_dlt)  # measured 0.747 vs 0.857 mm (the threshold gate: 0.747 too)
     assert np.percentile(np.abs(e_nv), 96) <= np.percentile(np.abs(e_dlt), 96)
-    # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.93)
+    # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.63)
     assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2

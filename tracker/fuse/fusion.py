@@ -23,7 +23,7 @@ from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
 from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
-from tracker.fuse.stat_gate import select_views_chi2
+from tracker.fuse.stat_gate import DEFAULT_TAIL, select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
@@ -58,7 +58,8 @@ class FusionSettings:
     # Huber at robust_k sigma of each view; "threshold": every view within gate_px, as before
     gate: str = "chi2"
     false_rejection_rate: float = 1e-3
-    robust_k: float = 2.5
+    gate_tail: float = DEFAULT_TAIL  # the chi2 test is on residuals / (gate_tail x sigma): stat_gate.py
+    robust_k: float = 3.5  # chi2 gate: Huber at this many sigma of each corner (measured: 2.5 and 5 cost accuracy)
     allow_mono: bool = True
     # the pixel noise the covariances assume at least (the residuals raise it when they show
     # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
@@ -233,7 +234,8 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
         gates = np.array([v.gates_px(settings.gate_px) for v in vs])
         if settings.gate == "chi2":
             sig = np.array([v.noise_sigmas(noise)[0] for v in vs])
-            inliers, X0, _ = select_views_chi2(Ms, uvs, sig, gates, settings.false_rejection_rate)
+            inliers, X0, _ = select_views_chi2(Ms, uvs, sig, gates, settings.false_rejection_rate,
+                                               tail=settings.gate_tail)
         else:
             inliers, X0 = select_views_batch(Ms, uvs, gates)
         angles = max_ray_angles_deg(_unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),

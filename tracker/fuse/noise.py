@@ -18,9 +18,13 @@ standard deviation (px, per image axis)
   that make the centre (4 for a tag, 1 for a board corner).
 - sigma_align: what bringing a view to another instant added (tracker/align/timeline.py).
 
-The square fit uses the same model per corner: the common part s_c counts n_corners times
-per corner (the four corners of a view move together under a calibration error), so the
-position covariance of a view is that of its centre, not four times better.
+The square fit uses the same model per corner, sigma^2 = s_c^2 + sigma_corner(L)^2 +
+sigma_align^2, the corners taken as independent. A calibration error moves a view's four
+corners together, which would make a view's centre as uncertain as one corner; but counted
+so (s_c four times per corner) the covariances of the realistic simulator came out 2.6x too
+large (its calibration errors are largely common to all cameras near the world tags, which
+the residuals cannot tell apart from noise), and the outlier corner's weight too high
+(measured, tests/test_noise_model.py: p96 1.66 -> 0.63 mm with a corner 5 px off, 3 cameras).
 """
 
 from __future__ import annotations
@@ -83,10 +87,10 @@ class NoiseModel:
         """sigma_v (px per axis) of a centre made of n_corners corners; arrays broadcast."""
         return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 / n_corners + np.asarray(align_px) ** 2)
 
-    def corner_sigma_eff(self, s_c: np.ndarray, side_px: np.ndarray, align_px: np.ndarray, n_corners: int = 4) -> np.ndarray:
-        """Per-corner sigma (px) for the square fit: corners treated as independent with
-        this noise give the view's centre the noise of center_sigma (see the module doc)."""
-        return np.sqrt(n_corners * s_c**2 + self.corner_sigma(side_px) ** 2 + np.asarray(align_px) ** 2)
+    def corner_sigma_eff(self, s_c: np.ndarray, side_px: np.ndarray, align_px: np.ndarray) -> np.ndarray:
+        """Per-corner sigma (px) for the square fit and its covariance: s_c per corner, as if
+        the corners' shares of it were independent (see the module doc for why)."""
+        return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 + np.asarray(align_px) ** 2)
 
 
 def tag_side_px(corners_uv: np.ndarray) -> np.ndarray:

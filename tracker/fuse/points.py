@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracker.fuse.stat_gate import DEFAULT_ALPHA, select_views_chi2
-from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous
+from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, select_views_batch
 
 
 def dlt_points(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
@@ -28,7 +28,7 @@ def _residuals_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> tuple
 
 
 def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.ndarray, used: np.ndarray,
-                  robust_k: float = 2.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                  robust_k: float = 3.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Huber fit of B points (iteratively reweighted Gauss-Newton) on residuals / sigma.
 
     Ms (B, V, 3, 4); uvs (B, V, 2); X0 (B, 3) metres; sigma_px (B, V); used (B, V) bool.
@@ -60,14 +60,20 @@ def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.
 
 
 def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px: float = 3.0,
-                 alpha: float = DEFAULT_ALPHA, robust_k: float = 2.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 alpha: float = DEFAULT_ALPHA, robust_k: float = 3.5, gate: str = "chi2"
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; sigma_px (B, V) each view's noise ->
-    (X (B, 3) metres, cov (B, 3, 3) m^2, used (B, V) bool); NaN where no two views agree."""
+    (X (B, 3) metres, cov (B, 3, 3) m^2, used (B, V) bool); NaN where no two views agree.
+    gate "threshold": every view within gate_px instead of the chi2 test (the older rule)."""
     B, V = uvs.shape[:2]
-    used, X0, _ = select_views_chi2(Ms, uvs, sigma_px, np.full((B, V), gate_px), alpha)
+    if gate == "threshold":
+        used, X0 = select_views_batch(Ms, uvs, np.full((B, V), gate_px))
+    else:
+        used, X0, _ = select_views_chi2(Ms, uvs, sigma_px, np.full((B, V), gate_px), alpha)
     X = np.full((B, 3), np.nan)
     cov = np.full((B, 3, 3), np.nan)
     ok = used.sum(axis=1) >= 2
-    if ok.any():
-        X[ok], cov[ok] = refine_points(Ms[ok], uvs[ok], X0[ok], sigma_px[ok], used[ok], robust_k)
+    if ok.any():  # the fit's weights pooled over the views, as fusion's square fit (fusion.py noise_sigmas)
+        pooled = np.broadcast_to(np.median(sigma_px[ok], axis=1, keepdims=True), sigma_px[ok].shape)
+        X[ok], cov[ok] = refine_points(Ms[ok], uvs[ok], X0[ok], pooled, used[ok], robust_k)
     return X, cov, used

@@ -89,9 +89,12 @@ def fit_tag_squares(
                                 np.ascontiguousarray(np.broadcast_to(local, (B, 4, 3)), dtype=np.float64),
                                 scale, R, t, ok, loss == "huber",
                                 float(f_scale_px), int(max_iter))
-    rf = r.reshape(B, -1)
-    dof = max(rf.shape[1] - 6, 1)
-    sigma2 = np.maximum(np.sum(rf * rf, axis=1) / dof, sigma_floor_px**2)
+    d2 = np.sum(r * r, axis=2)  # (B, N) squared corner distances, scaled
+    if loss == "huber":  # the noise the residuals show, with a Huber-downweighted corner counted as such
+        d = np.sqrt(d2)
+        d2 = np.where(d > f_scale_px, f_scale_px * d, d2)
+    dof = max(2 * r.shape[1] - 6, 1)
+    sigma2 = np.maximum(np.sum(d2, axis=1) / dof, sigma_floor_px**2)
     r_px = r / scale[..., None]
     rms = np.sqrt(np.mean(np.sum(r_px * r_px, axis=2), axis=1))
     cov = np.full((B, 6, 6), np.inf)

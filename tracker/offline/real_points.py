@@ -53,7 +53,7 @@ def read_caliscope(folder: str | Path) -> tuple[CameraRig, dict[Key, dict[str, n
 
 
 def triangulate_observations(rig: CameraRig, obs: Mapping[Key, Mapping[str, np.ndarray]], method: str,
-                             noise: NoiseModel | None = None, learn: bool = True
+                             noise: NoiseModel | None = None, learn: bool = True, gate: str = "chi2"
                              ) -> tuple[dict[Key, np.ndarray], dict[Key, np.ndarray], dict[str, float]]:
     """Every point seen by two or more cameras: method "dlt" (all views) or "nview".
 
@@ -81,7 +81,7 @@ def triangulate_observations(rig: CameraRig, obs: Mapping[Key, Mapping[str, np.n
                 X, C = dlt_points(Ms, uvs), None
             else:
                 sig = np.array([model.camera_scales(ns) for ns in names])
-                X, C, used = nview_points(Ms, uvs, sig)
+                X, C, used = nview_points(Ms, uvs, sig, gate=gate)
                 if learner is not None:
                     h = np.einsum("bvij,bj->bvi", Ms[..., :3], np.nan_to_num(X)) + Ms[..., 3]
                     r = np.linalg.norm(h[..., :2] / h[..., 2:3] - uvs, axis=2)
