@@ -31,3 +31,50 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
     assert np.percentile(np.abs(e_nv), 96) <= np.percentile(np.abs(e_dlt), 96)
     # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.63)
     assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2
+
+
+def test_real_chessboard_stereo_corners_match_the_board(shared_data, tmp_path):
+    """OpenCV's stereo sample photos: calibrate both cameras and the pair from the images,
+    triangulate every corner of every pair (13 x 54), and hold the distances between the
+    corners of each view to the board's (square units)."""
+    import shutil
+
+    from calibration.boards import Board
+    from calibration.dataset import intrinsics_from_folder
+    from calibration.stereo import calibrate_stereo
+    from tracker.geometry.camera import Camera
+    from tracker.io.rig import CameraRig
+    from tracker.io.scene import BoardSpec
+
+    src = shared_data / "opencv-chessboards"
+    if not src.is_dir():
+        pytest.skip(f"opencv-chessboards not found at {src}")
+    board = Board(BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0))
+    res = {}
+    for side in ("left", "right"):
+        d = tmp_path / side
+        d.mkdir()
+        for p in sorted(src.glob(f"{side}*.jpg")):
+            shutil.copy(p, d / p.name.replace(side, ""))
+        res[side] = intrinsics_from_folder(d, board)
+    st = calibrate_stereo(res["left"].views, res["right"].views, res["left"].intrinsics, res["right"].intrinsics)
+    assert st.pairs == 13 and abs(st.rms_px - 0.447) < 0.05  # the data README's reference
+    rig = CameraRig.from_cameras([Camera("left", res["left"].intrinsics, np.eye(3), np.zeros(3), res["left"].rms_px),
+                                  Camera("right", res["right"].intrinsics, st.R, st.t, res["right"].rms_px)])
+    right = {v.name: v for v in res["right"].views}
+    obs, pts_board = {}, {}
+    for k, v in enumerate(res["left"].views):
+        for i, (pl, pr, ob) in enumerate(zip(v.image_px, right[v.name].image_px, v.object_m)):
+            obs[(k, i)] = {"left": pl, "right": pr}
+            pts_board[(k, i)] = ob
+    dlt, _, _ = triangulate_observations(rig, obs, "dlt")
+    nv, covs, _ = triangulate_observations(rig, obs, "nview")
+    e_dlt, _ = board_distance_errors(dlt, pts_board)
+    e_nv, z = board_distance_errors(nv, pts_board, covs)
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    print(f"chessboards: {len(dlt)} corners, {len(e_nv)} distances: DLT {rms(e_dlt):.4f}, nview {rms(e_nv):.4f} squares "
+          f"RMS; nview median |z| {np.median(np.abs(z)):.2f}")
+    assert len(dlt) == 13 * 54 and len(nv) == len(dlt)
+    assert rms(e_dlt) < 0.03  # measured 0.0259 squares (2.6% of a square; distances up to 9.4 squares)
+    assert rms(e_nv) <= rms(e_dlt) * 1.001
+    assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2
