@@ -114,6 +114,9 @@ class CameraInfo(BaseModel):
         "RMS residual of tag centres triangulated from that pair alone, pixels (tenths of a pixel: it agrees)")
     calibration_suspect: bool = Field(default=False, description="it disagrees with every other camera while other "
                                       "cameras agree: moved, or its calibration is wrong")
+    residual_scale_px: float | None = Field(
+        default=None, description="the noise model's residual scale of this camera, pixels per image axis: from the "
+        "rig file (residual_scale_px, else reprojection_error_px / sqrt 2), then learnt from its accepted views")
 
 
 class Health(BaseModel):
@@ -295,6 +298,7 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
         check = pipeline.tracker.calibration_check
         agreement = check.camera_medians()
         suspects = set(check.suspects()[0])
+        scales = check.residual_scales()
         out = []
         for name, st in pipeline.camera_status().items():
             cam = pipeline.tracker.rig[name]
@@ -304,7 +308,7 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
                 frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
                 reprojection_error_px=cam.reprojection_error_px,
                 pair_agreement_px=round(agreement[name], 4) if name in agreement else None,
-                calibration_suspect=name in suspects))
+                calibration_suspect=name in suspects, residual_scale_px=scales.get(name)))
         return out
 
     @app.get("/v1/health", response_model=Health, dependencies=auth)

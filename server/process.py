@@ -48,6 +48,7 @@ def pipeline_snapshot(pipeline) -> dict:
         "fuse_ms": s.fuse_ms, "last_set_time": s.set_times[-1] if s.set_times else None,
         "dropped_frames": pipeline.dropped_frames, "running": pipeline.running,
         "pair_agreement": check.camera_medians(), "suspects": [bad, whole_rig], "warnings": check.warnings(),
+        "residual_scales": check.residual_scales(),
     }
 
 
@@ -168,6 +169,9 @@ class _RemoteCheck:
 
     def warnings(self) -> list[str]:
         return self._r.snapshot.get("warnings", [])
+
+    def residual_scales(self) -> dict[str, float]:
+        return self._r.snapshot.get("residual_scales", {})
 
 
 class RemotePipeline:

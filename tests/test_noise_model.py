@@ -194,3 +194,30 @@ def test_ideal_nominal_scene_keeps_its_accuracy_with_honest_covariances(nominal_
     assert len(errs) == 180
     assert p96 <= 1.1 * 0.111
     assert 1.538 / 2 < np.median(z) < 1.538 * 2
+
+
+def test_rig_file_residual_scale_key(tmp_path):
+    """The optional per-camera rig key residual_scale_px: written, read back, preferred by the
+    noise model over the calibration RMS, and a bad value is an error naming the field."""
+    from tracker.io.rig import CalibrationFileError, read_rig, rig_to_dict, write_rig
+
+    rig = SimWorld(default_sim_settings(frames=1)).rig
+    cams = dict(rig.cameras)
+    c0 = cams["cam0"]
+    cams["cam0"] = Camera("cam0", c0.intrinsics, c0.R, c0.t, 0.5, 0.0, 0.27)
+    cams["cam1"] = cams["cam1"].with_pose(cams["cam1"].R, cams["cam1"].t, 0.4)
+    path = tmp_path / "rig.yaml"
+    write_rig(path, CameraRig(cams))
+    back = read_rig(path)
+    assert back["cam0"].residual_scale_px == 0.27 and back["cam1"].residual_scale_px is None
+    model = NoiseModel.from_cameras(back.cameras, pixel_sigma_px=0.3)
+    assert model.camera_scales(["cam0", "cam1", "cam2"]) == pytest.approx([0.27, 0.4 / np.sqrt(2), 0.15])
+    d = rig_to_dict(back)
+    d["cameras"]["cam2"]["residual_scale_px"] = -1
+    import yaml
+
+    path.write_text(yaml.safe_dump(d))
+    with pytest.raises(CalibrationFileError, match=r"cameras\.cam2: residual_scale_px: expected a positive number"):
+        read_rig(path)
+    with pytest.raises(ValueError, match="fusion.gate: expected one of"):
+        FusionSettings(gate="strict")

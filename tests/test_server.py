@@ -79,6 +79,7 @@ def test_rest_matches_truth(live):
     assert all(25 < c["fps"] < 35 for c in cams)
     # the true rig: every camera agrees with the others to noise level, nothing is suspect
     assert all(not c["calibration_suspect"] and c["pair_agreement_px"] < 0.15 for c in cams), cams
+    assert all(0 < c["residual_scale_px"] < 0.6 for c in cams), cams  # the noise model, prior or learnt
     assert httpx.get(live.base + "/v1/health").json()["warnings"] == []
     s = httpx.get(live.base + "/v1/stats").json()
     assert 25 < s["fps"] < 35 and s["latency_ms"]["p50_ms"] > 0

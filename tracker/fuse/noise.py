@@ -108,8 +108,10 @@ class RunningNoise:
     max_ratio] of the rig file's figure where there is one, so that a drifting camera is
     down-weighted but cannot talk the gate into accepting anything. Thread-safe."""
 
-    def __init__(self, initial: NoiseModel, window: int = 600, min_views: int = 30, max_ratio: float = 4.0):
+    def __init__(self, initial: NoiseModel, window: int = 600, min_views: int = 30, max_ratio: float = 4.0,
+                 cameras: tuple[str, ...] = ()):
         self.initial = initial
+        self.cameras = tuple(cameras)  # shown by scales_px even before a figure (the prior)
         self.window = window
         self.min_views = min_views
         self.max_ratio = max_ratio
@@ -162,5 +164,6 @@ class RunningNoise:
                     self.add(name, r, len(vn), other)
 
     def scales_px(self) -> dict[str, float]:
-        """camera -> current residual scale (px), for every camera with a figure."""
-        return {k: round(float(v), 4) for k, v in self._model.scale_px.items()}
+        """camera -> current residual scale (px): every camera given, and any with a figure."""
+        names = list(dict.fromkeys([*self.cameras, *self._model.scale_px]))
+        return {n: round(float(s), 4) for n, s in zip(names, self._model.camera_scales(names))}

@@ -83,7 +83,7 @@ class Tracker:
                           else TagDetector(ds) for name in rig.names}
         self.times = StageTimes()
         # each camera's residual scale, from the rig file, then learnt from accepted views
-        self.noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, self.fusion.pixel_sigma_px))
+        self.noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, self.fusion.pixel_sigma_px), cameras=tuple(rig.names))
         self.calibration_check = CalibrationCheck(floor_px=fusion.calibration_check_px, noise=self.noise)
         self._pool = ThreadPoolExecutor(max_workers=max(len(rig), 1), thread_name_prefix="detect")
         self.arm_fitter = None  # the arm's joint angles (tracker/arm/), when the scene has an `arm` block
