@@ -8,18 +8,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracker.datatypes import FrameSet, TagDetection
+from tracker.datatypes import FrameSet
 from tracker.detect.detector import TagDetector
 from tracker.fuse.fusion import FusionSettings
 from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.fuse.pipeline import fuse_frameset
 from tracker.fuse.points import dlt_points
 from tracker.geometry.camera import Camera
-from tracker.geometry.transforms import rotvec_to_matrix
 from tracker.io.config import SimCameraSpec, SimRealism, default_sim_settings
 from tracker.io.rig import CameraRig
 from tracker.sim.cache import cached_sim_frames, cache_root
-from tracker.sim.realism import realistic_rig, reprojection_rms_px, working_volume
+from tracker.sim.realism import knocked, realistic_rig, reprojection_rms_px, spoilt_views, working_volume
 from tracker.sim.scene import SimWorld
 
 N_SETS = 24
@@ -84,44 +83,6 @@ def _nview(world, rig, sets, cams, settings=FusionSettings()):
     return np.array(errs), np.array(z)
 
 
-def _outlier(sets, kind: str, rig_cams, seed=0):
-    """One view of every joint in every set made a genuine outlier."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for fs in sets:
-        dets = {c: list(v) for c, v in fs.detections.items() if c in rig_cams}
-        for tid in {d.tag_id for v in dets.values() for d in v}:
-            seen = [c for c in dets if any(d.tag_id == tid for d in dets[c])]
-            if len(seen) < 3:
-                continue
-            c = seen[rng.integers(len(seen))]
-            a = rng.uniform(0, 2 * np.pi)
-            dets[c] = [_spoilt(d, kind, a, rng) if d.tag_id == tid else d for d in dets[c]]
-        out.append(FrameSet(fs.frame, fs.timestamp, dets))
-    return out
-
-
-def _spoilt(d: TagDetection, kind: str, angle: float, rng) -> TagDetection:
-    """5px_corner: one corner 5 px off (the centre is the diagonals' crossing, as the detector's
-    homography centre is); 5px_tag: the whole tag 5 px off; wrong_place: 40-150 px off."""
-    dv = np.array([np.cos(angle), np.sin(angle)])
-    corners = d.corners_px.copy()
-    if kind == "5px_corner":
-        corners[rng.integers(4)] += 5.0 * dv
-        h = [np.append(p, 1.0) for p in corners]
-        x = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
-        return TagDetection(d.camera, d.frame, d.tag_id, corners, x[:2] / x[2], d.decision_margin)
-    shift = 5.0 if kind == "5px_tag" else rng.uniform(40, 150)
-    return TagDetection(d.camera, d.frame, d.tag_id, corners + shift * dv, d.center_px + shift * dv, d.decision_margin)
-
-
-def _bumped(rig: CameraRig, name: str, deg: float) -> CameraRig:
-    """The camera turned by deg about its own centre (a knock), the rest as calibrated."""
-    cam = rig[name]
-    R = rotvec_to_matrix(np.radians(deg) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])) @ cam.R
-    return CameraRig({**rig.cameras, name: Camera(name, cam.intrinsics, R, -R @ cam.center_w, cam.reprojection_error_px)})
-
-
 def test_realistic_rig_has_real_calibration_sized_errors(realistic):
     world, rig, _ = realistic
     vol = working_volume(world.sim)
@@ -158,10 +119,10 @@ def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, ki
     world, rig, sets = realistic
     names = rig.names[:cams]
     if kind == "bumped":
-        rig = _bumped(rig, names[-1], 1.0)
+        rig = knocked(rig, names[-1], 1.0)
         bad = sets
     else:
-        bad = _outlier(sets, kind, names, seed=cams)
+        bad = spoilt_views(sets, kind, names, seed=cams)
     dlt = _dlt_errors(world, rig, bad, names)
     nv, z = _nview(world, rig, bad, names)
     print(f"{cams} cams {kind}: dlt p96 {1e3 * np.percentile(dlt, 96):.2f} mm, nview p96 "

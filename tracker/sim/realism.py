@@ -16,6 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from tracker.datatypes import FrameSet, TagDetection
 from tracker.geometry.camera import Camera, Intrinsics
 from tracker.geometry.transforms import rotvec_to_matrix
 from tracker.io.config import SimSettings
@@ -92,3 +93,51 @@ def realistic_rig(sim: SimSettings, true: CameraRig) -> CameraRig:
         c = _perturbed(cam, anchors, np.random.default_rng([sim.realism.seed, 31, k]), (lo + hi) / 2)
         out.append(c.with_pose(c.R, c.t, round(reprojection_rms_px(cam, c, vol), 4)))
     return CameraRig.from_cameras(out)
+
+
+# ---------------------------------------------------------------------------- genuine outliers
+OUTLIERS = ("5px_corner", "5px_tag", "wrong_place")
+
+
+def spoilt_detection(d: TagDetection, kind: str, angle_rad: float, rng: np.random.Generator) -> TagDetection:
+    """One detection made a genuine outlier: 5px_corner, one corner 5 px off (the centre is then
+    the diagonals' crossing, as the detector's homography centre is); 5px_tag, the whole tag 5 px
+    off; wrong_place, the tag decoded 40-150 px from where it is. Direction angle_rad."""
+    if kind not in OUTLIERS:
+        raise ValueError(f"outlier kind: expected one of {OUTLIERS}, got {kind!r}")
+    dv = np.array([np.cos(angle_rad), np.sin(angle_rad)])
+    corners = d.corners_px.copy()
+    if kind == "5px_corner":
+        corners[rng.integers(4)] += 5.0 * dv
+        h = [np.append(p, 1.0) for p in corners]
+        x = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+        return TagDetection(d.camera, d.frame, d.tag_id, corners, x[:2] / x[2], d.decision_margin)
+    shift = 5.0 if kind == "5px_tag" else rng.uniform(40, 150)
+    return TagDetection(d.camera, d.frame, d.tag_id, corners + shift * dv, d.center_px + shift * dv, d.decision_margin)
+
+
+def spoilt_views(sets: list[FrameSet], kind: str, cameras: list[str], seed: int = 0) -> list[FrameSet]:
+    """The frame sets (only `cameras`) with one view, drawn at random, of every tag seen by
+    three or more of them made a genuine outlier (spoilt_detection)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for fs in sets:
+        dets = {c: list(v) for c, v in fs.detections.items() if c in cameras}
+        for tid in sorted({d.tag_id for v in dets.values() for d in v}):
+            seen = [c for c in dets if any(d.tag_id == tid for d in dets[c])]
+            if len(seen) < 3:
+                continue
+            c = seen[rng.integers(len(seen))]
+            a = rng.uniform(0, 2 * np.pi)
+            dets[c] = [spoilt_detection(d, kind, a, rng) if d.tag_id == tid else d for d in dets[c]]
+        out.append(FrameSet(fs.frame, fs.timestamp, dets))
+    return out
+
+
+def knocked(rig: CameraRig, name: str, deg: float) -> CameraRig:
+    """The rig with camera `name` turned by deg about its own centre (knocked after calibration)."""
+    cam = rig[name]
+    axis = np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])
+    R = rotvec_to_matrix(np.radians(deg) * axis) @ cam.R
+    return CameraRig({**rig.cameras, name: Camera(name, cam.intrinsics, R, -R @ cam.center_w, cam.reprojection_error_px,
+                                                  cam.time_offset_s, cam.residual_scale_px)})
