@@ -59,7 +59,9 @@ class FusionSettings:
     gate: str = "chi2"
     false_rejection_rate: float = 1e-3
     gate_tail: float = DEFAULT_TAIL  # the chi2 test is on residuals / (gate_tail x sigma): stat_gate.py
-    robust_k: float = 3.5  # chi2 gate: Huber at this many sigma of each corner (measured: 2.5 and 5 cost accuracy)
+    # Huber at robust_k sigma of each corner, chosen on the realistic simulator (2.5 cost the
+    # 4-camera accuracy, 5 the rejection of a corner 5 px off)
+    robust_k: float = 4.5
     allow_mono: bool = True
     # the pixel noise the covariances assume at least (the residuals raise it when they show
     # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
@@ -186,7 +188,7 @@ def _usable_pairs(v: _Views, settings: FusionSettings) -> list[tuple[int, int]]:
 
 
 def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
-                           cameras: dict[str, Camera]) -> JointEstimate | None:
+                           cameras: dict[str, Camera], noise: NoiseModel | None = None) -> JointEstimate | None:
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
     if len(v.names) < 2:
         return _mono(name, tag_id, v, cameras, local, settings, ())
@@ -198,7 +200,12 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
     u = v.take(used)
     if np.any(depths(u.Ms, X) <= 0):
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    cov, _ = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px, u.sigma_px)
+    floor, extra = settings.pixel_sigma_px, u.sigma_px
+    if settings.gate == "chi2" and noise is not None:  # the covariance of the noise model's centre noise
+        sig = u.noise_sigmas(noise, pooled=True)[0]
+        floor = float(sig.min())
+        extra = np.sqrt(np.maximum(sig**2 - floor**2, 0.0))
+    cov, _ = point_covariance(u.Ms, u.centers_uv, X, floor, extra)
     rms = float(np.sqrt(np.mean(reprojection_residuals(u.Ms, u.centers_uv, X) ** 2)))
     if not _confident(cov, settings):
         return None
@@ -339,7 +346,9 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
     views = undistorted_joint_views([dets for _, _, _, dets in joints], cameras)
     prepared = [(name, tag_id, v, tag_corners_local(size)) for (name, tag_id, size, _), v in zip(joints, views)]
     if method == "pairwise_centroid":
-        out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras) for name, tag_id, v, local in prepared]
+        noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
+        out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras, noise)
+               for name, tag_id, v, local in prepared]
     else:
         out = fuse_nview_joints(prepared, settings, cameras, noise)
     return _with_pair_residuals(out, views)

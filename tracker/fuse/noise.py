@@ -108,7 +108,7 @@ class RunningNoise:
     max_ratio] of the rig file's figure where there is one, so that a drifting camera is
     down-weighted but cannot talk the gate into accepting anything. Thread-safe."""
 
-    def __init__(self, initial: NoiseModel, window: int = 600, min_views: int = 30, max_ratio: float = 4.0,
+    def __init__(self, initial: NoiseModel, window: int = 600, min_views: int = 20, max_ratio: float = 4.0,
                  cameras: tuple[str, ...] = ()):
         self.initial = initial
         self.cameras = tuple(cameras)  # shown by scales_px even before a figure (the prior)

@@ -28,7 +28,7 @@ def _residuals_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> tuple
 
 
 def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.ndarray, used: np.ndarray,
-                  robust_k: float = 3.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                  robust_k: float = 4.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Huber fit of B points (iteratively reweighted Gauss-Newton) on residuals / sigma.
 
     Ms (B, V, 3, 4); uvs (B, V, 2); X0 (B, 3) metres; sigma_px (B, V); used (B, V) bool.
@@ -60,7 +60,7 @@ def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.
 
 
 def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px: float = 3.0,
-                 alpha: float = DEFAULT_ALPHA, robust_k: float = 3.5, gate: str = "chi2"
+                 alpha: float = DEFAULT_ALPHA, robust_k: float = 4.5, gate: str = "chi2"
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; sigma_px (B, V) each view's noise ->
     (X (B, 3) metres, cov (B, 3, 3) m^2, used (B, V) bool); NaN where no two views agree.

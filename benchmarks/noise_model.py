@@ -1,0 +1,198 @@
+"""The noise model and the statistical gate (tracker/fuse/noise.py, stat_gate.py) against the
+older threshold gate, plain DLT and the paper's method: the ideal and the realistic simulator
+(four cameras at 1.7 m, and three of them), genuine outliers, and real cameras (caliscope's
+four-camera rig, OpenCV's stereo chessboards). Writes the `noise_model` section of
+benchmarks/results.md.
+
+    python benchmarks/noise_model.py [--sets 24]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_info, md_table, write_section  # noqa: E402
+
+from tracker.datatypes import FrameSet  # noqa: E402
+from tracker.detect.detector import TagDetector  # noqa: E402
+from tracker.fuse.fusion import FusionSettings  # noqa: E402
+from tracker.fuse.noise import NoiseModel, RunningNoise  # noqa: E402
+from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
+from tracker.fuse.points import dlt_points  # noqa: E402
+from tracker.io.config import SimCameraSpec, SimRealism, default_sim_settings  # noqa: E402
+from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
+from tracker.sim.cache import cache_root, cached_sim_frames  # noqa: E402
+from tracker.sim.realism import knocked, realistic_rig, spoilt_views  # noqa: E402
+from tracker.sim.scene import SimWorld  # noqa: E402
+
+SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
+TARGET = np.array([0.0, 0.25, 0.2])
+GATES = {"nview (threshold gate, before)": FusionSettings(gate="threshold"), "nview (chi2 gate, now)": FusionSettings()}
+
+
+def four_cameras() -> list[SimCameraSpec]:
+    az, el = np.radians([-145, -108, -72, -35]), np.radians([35, 45, 30, 40])
+    return [SimCameraSpec(name=f"cam{k}", position_m=tuple(TARGET + 1.7 * np.array(
+        [np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])), look_at_m=tuple(TARGET))
+        for k, (a, e) in enumerate(zip(az, el))]
+
+
+def scene(realistic: bool, n: int):
+    """(world, rig given to the tracker, frame sets of detections)."""
+    extra = dict(noise_sigma_dn=4.0, blur_sigma_px=0.9, realism=SimRealism(calibration_error_px=0.5)) if realistic else {}
+    sim = default_sim_settings(frames=n, seed=6, cameras=four_cameras(), **extra)
+    world = SimWorld(sim)
+    frames = cached_sim_frames(sim, n, cache_dir=cache_root() / "tests", progress=True)
+    det = TagDetector()
+    sets = [FrameSet(f, f / sim.fps, {c: det.detect(np.asarray(frames[c][f]), c, f) for c in world.rig.names})
+            for f in range(n)]
+    det.close()
+    return world, realistic_rig(sim, world.rig), sets
+
+
+def dlt_errors(world, rig, sets, cams) -> np.ndarray:
+    out = []
+    for fs in sets:
+        truth = world.true_centers(fs.frame)
+        by: dict = {}
+        for c in cams:
+            for d in fs.detections.get(c, []):
+                by.setdefault(d.tag_id, {})[c] = d
+        for tid, dets in by.items():
+            if tid in truth and len(dets) >= 2:
+                ns = sorted(dets)
+                Ms = np.array([[rig[c].projection_matrix for c in ns]])
+                uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
+                out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
+    return np.array(out)
+
+
+def fused_errors(world, rig, sets, cams, method: str, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:
+    """(errors m, normalised errors) of a method run as the Tracker runs it (noise learnt)."""
+    sub = rig.subset(cams)
+    noise = RunningNoise(NoiseModel.from_cameras(sub.cameras, settings.pixel_sigma_px))
+    errs, z = [], []
+    for fs in sets:
+        truth = world.true_centers(fs.frame)
+        fs2 = FrameSet(fs.frame, fs.timestamp, {c: fs.detections[c] for c in cams if c in fs.detections})
+        est = fuse_frameset(fs2, sub, world.scene_spec(), method, settings, noise.model())
+        # the noise is learnt from nview's accepted views (as the Tracker does, whatever the method)
+        noise.add_estimates(est if method == "nview" else
+                            fuse_frameset(fs2, sub, world.scene_spec(), "nview", settings, noise.model()))
+        for e in est:
+            d = e.position_w - truth[e.tag_id]
+            errs.append(np.linalg.norm(d))
+            z.append(float(np.sqrt(d @ np.linalg.solve(e.covariance_m2, d))) if e.covariance_m2 is not None else np.nan)
+    return np.array(errs), np.array(z)
+
+
+def _row(label, e, z=None, extra=()):
+    zs = f"{np.nanmedian(z):.2f}" if z is not None and len(z) else "-"
+    return [*extra, label, len(e), f"{1e3 * np.median(e):.3f}", f"{1e3 * np.percentile(e, 96):.3f}", zs]
+
+
+def method_rows(world, rig, sets, cams, extra) -> list:
+    rows = [_row("plain DLT (centres, all views)", dlt_errors(world, rig, sets, cams), None, extra)]
+    rows.append(_row("pairwise_centroid (paper)", *fused_errors(world, rig, sets, cams, "pairwise_centroid",
+                                                               FusionSettings()), extra))
+    for label, s in GATES.items():
+        rows.append(_row(label, *fused_errors(world, rig, sets, cams, "nview", s), extra))
+    return rows
+
+
+def scene_rows(n: int) -> str:
+    """Ideal vs realistic, 3 and 4 cameras, every method (the table accuracy.py shows too)."""
+    rows = []
+    for realistic in (False, True):
+        world, rig, sets = scene(realistic, n)
+        for k in (3, 4):
+            rows += method_rows(world, rig, sets, rig.names[:k], ("realistic" if realistic else "ideal", k))
+    return md_table(["scene", "cameras", "method", "n", "median mm", "p96 mm", "median z"], rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sets", type=int, default=24)
+    a = ap.parse_args()
+    t0 = time.time()
+    out = [f"## Noise model and statistical gate (benchmarks/noise_model.py)\n\nMachine: {machine_info()} "
+           "(shared with three other engineers' jobs while it ran: times are not comparable, errors are)\n",
+           f"Four cameras at 1.7 m (and the first three of them), {a.sets} frame sets of the three-joint arm. "
+           "Ideal: true rig, noise 2 DN, blur 0.6 px. Realistic (sim.realism): the rig given to the tracker 0.5 px "
+           "RMS off over the working volume, joint tags bowed 0.2-0.5 mm, noise 4 DN, blur 0.9 px. 'median z': the "
+           "median of each error normalised by its reported covariance, sqrt(e' C^-1 e); honest = 1.54 "
+           "(3-d Gaussian), within a factor of 2 = 0.77-3.1.\n",
+           "### Ideal vs realistic, every method\n\n" + scene_rows(a.sets) + "\n"]
+    world, rig, sets = scene(True, a.sets)
+    rows = []
+    for k in (3, 4):
+        cams = rig.names[:k]
+        for kind in ("5px_corner", "5px_tag", "wrong_place", "knocked 1 deg"):
+            r, s = (knocked(rig, cams[-1], 1.0), sets) if kind.startswith("knocked") else \
+                (rig, spoilt_views(sets, kind, cams, seed=k))
+            rows += method_rows(world, r, s, cams, (kind, k))
+    out.append("### Realistic, one genuine outlier view per joint and frame set (a camera knocked: every set)\n\n" +
+               md_table(["outlier", "cameras", "method", "n", "median mm", "p96 mm", "median z"], rows) + "\n")
+    rows = []
+    d = SHARED / "caliscope-4cam"
+    if d.is_dir():
+        crig, obs, board = read_caliscope(d)
+        for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
+                            ("nview chi2 gate", "nview", "chi2")):
+            pts, covs, _ = triangulate_observations(crig, obs, m, gate=g)
+            e, z = board_distance_errors(pts, board, covs if m == "nview" else None)
+            rows.append(["caliscope-4cam (mm)", label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.3f}",
+                         f"{1e3 * np.percentile(np.abs(e), 96):.3f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])
+    d = SHARED / "opencv-chessboards"
+    if d.is_dir():
+        from calibration.boards import Board
+        from calibration.dataset import intrinsics_from_folder
+        from calibration.stereo import calibrate_stereo
+        from tracker.geometry.camera import Camera
+        from tracker.io.rig import CameraRig
+        from tracker.io.scene import BoardSpec
+
+        board = Board(BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0))
+        with tempfile.TemporaryDirectory() as tmp:
+            res = {}
+            for side in ("left", "right"):
+                f = Path(tmp) / side
+                f.mkdir()
+                for p in sorted(d.glob(f"{side}*.jpg")):
+                    shutil.copy(p, f / p.name.replace(side, ""))
+                res[side] = intrinsics_from_folder(f, board)
+        st = calibrate_stereo(res["left"].views, res["right"].views, res["left"].intrinsics, res["right"].intrinsics)
+        srig = CameraRig.from_cameras([Camera("left", res["left"].intrinsics, np.eye(3), np.zeros(3), res["left"].rms_px),
+                                       Camera("right", res["right"].intrinsics, st.R, st.t, res["right"].rms_px)])
+        right = {v.name: v for v in res["right"].views}
+        obs, pts_b = {}, {}
+        for k, v in enumerate(res["left"].views):
+            for i, (pl, pr, ob) in enumerate(zip(v.image_px, right[v.name].image_px, v.object_m)):
+                obs[(k, i)], pts_b[(k, i)] = {"left": pl, "right": pr}, ob
+        for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
+                            ("nview chi2 gate", "nview", "chi2")):
+            pts, covs, _ = triangulate_observations(srig, obs, m, gate=g)
+            e, z = board_distance_errors(pts, pts_b, covs if m == "nview" else None)
+            rows.append(["opencv-chessboards (squares x 1000)", label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.2f}",
+                         f"{1e3 * np.percentile(np.abs(e), 96):.2f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])
+    if rows:
+        out.append("### Real cameras: distances between board corners against the board\n\n'median z' here: median "
+                   "|error / predicted std| of each distance, honest = 0.674.\n\n" +
+                   md_table(["data (unit)", "method", "distances", "RMS", "p96 abs", "median z"], rows) + "\n")
+    out.append(f"Total {time.time() - t0:.0f} s.\n")
+    body = "\n".join(out)
+    print(body)
+    write_section("noise_model", body)
+
+
+if __name__ == "__main__":
+    main()
