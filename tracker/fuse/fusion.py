@@ -221,6 +221,10 @@ class _Gated:
     views: _Views
     rejected: tuple[str, ...]
     X0: np.ndarray  # (3,) metres, the DLT point of the centres
+    # gate chi2, per used view: the square fit's corner noise (px) and the variance (px^2) of
+    # the centre's noise that is not its camera's own (detection, alignment)
+    corner_sigma_px: np.ndarray | None = None
+    other_var_px2: np.ndarray | None = None
 
 
 def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
@@ -238,11 +242,21 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
     for idx in by_views.values():
         vs = [joints[i][2] for i in idx]
         Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
-        gates = np.array([v.gates_px(settings.gate_px) for v in vs])
-        if settings.gate == "chi2":
-            sig = np.array([v.noise_sigmas(noise)[0] for v in vs])
-            inliers, X0, _ = select_views_chi2(Ms, uvs, sig, gates, settings.false_rejection_rate,
+        align = np.array([v.sigma_px for v in vs])
+        gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # _Views.gates_px, batched
+        corner_sig = other = None
+        if settings.gate == "chi2":  # every view's noise at once (noise.py): (B, V) arrays
+            s_c = np.array([noise.camera_scales(v.names) for v in vs])
+            side = tag_side_px(np.array([v.corners_uv for v in vs]))
+            det2 = noise.corner_sigma(side) ** 2
+            other = det2 / 4 + align**2
+            inliers, X0, _ = select_views_chi2(Ms, uvs, np.sqrt(s_c**2 + other), gates, settings.false_rejection_rate,
                                                tail=settings.gate_tail)
+            # the fit's weights: the kept views' scales pooled (see _Views.noise_sigmas)
+            kept = inliers | ~inliers.any(axis=1, keepdims=True)
+            sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
+            pooled = (sv[rows, (n - 1) // 2] + sv[rows, n // 2])[:, None] / 2  # the median of the kept
+            corner_sig = np.sqrt(pooled**2 + det2 + align**2)
         else:
             inliers, X0 = select_views_batch(Ms, uvs, gates)
         angles = max_ray_angles_deg(_unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
@@ -258,7 +272,8 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
             if angles[k] < settings.min_ray_angle_deg:
                 out[i] = _mono(name, tag_id, u, cameras, local, settings, rejected)
             else:
-                out[i] = _Gated(u, rejected, X0[k])
+                out[i] = _Gated(u, rejected, X0[k], None if corner_sig is None else corner_sig[k, keep],
+                                None if other is None else other[k, keep])
     return out
 
 
@@ -279,9 +294,10 @@ def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings
         return None
     # each used view's centre residual and the variance of its noise that is not its camera's
     # own (detection at this tag size, alignment): what tracker/fuse/noise.py RunningNoise learns from
-    r = reprojection_residuals(u.Ms, u.centers_uv, X)
-    other = noise.corner_sigma(tag_side_px(u.corners_uv)) ** 2 / 4 + u.sigma_px**2
-    view_noise = {n: (float(a), float(b)) for n, a, b in zip(u.names, r, other)}
+    view_noise = None
+    if g.other_var_px2 is not None:
+        r = reprojection_residuals(u.Ms, u.centers_uv, X)
+        view_noise = dict(zip(u.names, zip(r.tolist(), g.other_var_px2.tolist())))
     return JointEstimate(name, tag_id, X, u.names, float(rms), "nview", cov, quat, g.rejected,
                          view_noise_px=view_noise)
 
@@ -297,7 +313,7 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
         floor, f_scale = settings.pixel_sigma_px, settings.robust_f_scale_px
         extra = np.array([gated[i].views.sigma_px for i in idx])
         if settings.gate == "chi2":  # each view weighted by its noise model: scale floor / sigma_v
-            sig = np.array([gated[i].views.noise_sigmas(noise, pooled=True)[1] for i in idx])
+            sig = np.array([gated[i].corner_sigma_px for i in idx])
             floor = float(sig.min())
             extra, f_scale = np.sqrt(np.maximum(sig**2 - floor**2, 0.0)), settings.robust_k * floor
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),

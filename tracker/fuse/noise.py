@@ -95,8 +95,8 @@ class NoiseModel:
 
 def tag_side_px(corners_uv: np.ndarray) -> np.ndarray:
     """corners_uv (..., 4, 2) -> (...,) the mean edge length of each tag's image, px."""
-    d = np.linalg.norm(corners_uv - np.roll(corners_uv, 1, axis=-2), axis=-1)
-    return d.mean(axis=-1)
+    d = corners_uv - corners_uv[..., [3, 0, 1, 2], :]
+    return np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2).mean(axis=-1)
 
 
 class RunningNoise:
@@ -119,6 +119,7 @@ class RunningNoise:
         self._lock = threading.Lock()
         self._model = initial
         self._since = 0
+        self._every = 10
 
     def model(self) -> NoiseModel:
         return self._model
@@ -126,22 +127,27 @@ class RunningNoise:
     def add(self, name: str, residual_px: float, n_views: int, other_var_px2: float, n_params: int = 3) -> None:
         """One accepted view: its centre residual (px), how many views the fit had, and the
         variance (px^2) of the model's parts that are not s_c (detection, alignment)."""
-        if not np.isfinite(residual_px) or n_views < 2:
-            return
-        # r^2 ~ sigma^2 (1 - h) chi2(2), whose median is 2 ln2 sigma^2 (1 - h); h = n_params / 2V
-        keep = max(1.0 - n_params / (2.0 * n_views), 0.1)
-        u = residual_px**2 / (2.0 * LN2 * keep) - other_var_px2
+        self._add([(name, residual_px, n_views, other_var_px2)], n_params)
+
+    def _add(self, views, n_params: int = 3) -> None:
         with self._lock:
-            d = self._res.get(name)
-            if d is None:
-                d = self._res[name] = deque(maxlen=self.window)
-            d.append(u)
-            self._since += 1
-            if self._since >= 10:  # the medians are refreshed every 10 views, not per view
+            for name, residual_px, n_views, other_var_px2 in views:
+                if not np.isfinite(residual_px) or n_views < 2:
+                    continue
+                # r^2 ~ sigma^2 (1 - h) chi2(2), whose median is 2 ln2 sigma^2 (1 - h); h = n_params / 2V
+                keep = max(1.0 - n_params / (2.0 * n_views), 0.1)
+                d = self._res.get(name)
+                if d is None:
+                    d = self._res[name] = deque(maxlen=self.window)
+                d.append(residual_px**2 / (2.0 * LN2 * keep) - other_var_px2)
+                self._since += 1
+            # the medians are refreshed every 10 views while a camera is still learning, then every 30
+            if self._since >= self._every:
                 self._refresh()
 
     def _refresh(self) -> None:
         self._since = 0
+        self._every = 30 if all(len(d) >= self.min_views for d in self._res.values()) else 10
         scales = dict(self.initial.scale_px)
         for name, d in self._res.items():
             if len(d) < self.min_views:
@@ -157,11 +163,10 @@ class RunningNoise:
 
     def add_estimates(self, estimates) -> None:
         """The accepted views of one frame set's estimates (JointEstimate.view_noise_px)."""
-        for e in estimates:
-            vn = e.view_noise_px
-            if vn:
-                for name, (r, other) in vn.items():
-                    self.add(name, r, len(vn), other)
+        views = [(name, r, len(e.view_noise_px), other) for e in estimates if e.view_noise_px
+                 for name, (r, other) in e.view_noise_px.items()]
+        if views:
+            self._add(views)
 
     def scales_px(self) -> dict[str, float]:
         """camera -> current residual scale (px): every camera given, and any with a figure."""
