@@ -78,22 +78,24 @@ def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fal
     stat = np.full(B, np.nan)
     todo = np.ones(B, dtype=bool)
     for k in range(V, min_views - 1, -1):
+        rows = np.flatnonzero(todo)  # only the points still undecided: most pass with all views
         S = np.array(list(combinations(range(V), k)))  # (n_sub, k)
-        Msub, usub, ssub = Ms[:, S], uvs[:, S], tail * sigma_px[:, S]
-        Xs = weighted_dlt(Msub.reshape(-1, k, 3, 4), usub.reshape(-1, k, 2), ssub.reshape(-1, k)).reshape(B, len(S), 3)
+        Msub, usub, ssub = Ms[rows][:, S], uvs[rows][:, S], tail * sigma_px[rows][:, S]
+        n = len(rows)
+        Xs = weighted_dlt(Msub.reshape(-1, k, 3, 4), usub.reshape(-1, k, 2), ssub.reshape(-1, k)).reshape(n, len(S), 3)
         h = np.einsum("bskij,bsj->bski", Msub[..., :3], Xs) + Msub[..., 3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            r2 = np.sum((h[..., :2] / h[..., 2:3] - usub) ** 2, axis=3)  # (B, n_sub, k)
+            r2 = np.sum((h[..., :2] / h[..., 2:3] - usub) ** 2, axis=3)  # (n, n_sub, k)
             c2 = np.sum(r2 / ssub**2, axis=2)
             ok = np.all(h[..., 2] > 0, axis=2) & (c2 <= limits[k])
         c2 = np.where(ok, c2, np.inf)
         best = np.argmin(c2, axis=1)
-        take = todo & ok.any(axis=1)
-        b = np.flatnonzero(take)
-        inliers[b[:, None], S[best[b]]] = True
-        X[b] = Xs[b, best[b]]
-        stat[b] = c2[b, best[b]]
-        todo &= ~take
+        t = np.flatnonzero(ok.any(axis=1))  # positions in rows
+        b = rows[t]
+        inliers[b[:, None], S[best[t]]] = True
+        X[b] = Xs[t, best[t]]
+        stat[b] = c2[t, best[t]]
+        todo[b] = False
         if not todo.any():
             break
     if todo.any():
