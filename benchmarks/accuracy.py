@@ -214,6 +214,15 @@ def main() -> None:
                     "default decode_sharpening 0.25 (coverage 0%); decode_sharpening 1.0 recovers them. For soft "
                     "optics raise detector.decode_sharpening.\n")
 
+    # --- 6b. the realistic simulator mode beside the ideal one (benchmarks/noise_model.py adds
+    # genuine outliers and real cameras)
+    from noise_model import scene_rows
+
+    sections.append("### Ideal vs realistic simulator mode (four cameras at 1.7 m, and three of them)\n\n"
+                    "Realistic: sim.realism (rig given to the tracker 0.5 px RMS off, tags bowed 0.2-0.5 mm), noise 4 DN, "
+                    "blur 0.9 px. 'median z': median error normalised by the reported covariance (honest 1.54).\n\n" +
+                    scene_rows(n) + "\n")
+
     # --- 7. end to end: calibrate from the simulated boards and world tags, then track
     from calibration.dataset import calibrate_dataset
     from tracker.io.poses import read_poses
