@@ -1,0 +1,184 @@
+"""The noise model and the statistical gate against truth: the simulator's realistic mode
+(calibration errors of 0.5 px RMS, bowed tags, noisier images) with 3 and 4 cameras, with
+and without a genuine outlier view; covariances against the actual errors. Frames are
+rendered once and kept in the sim cache (its own folder: the demo's entries stay)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracker.datatypes import FrameSet
+from tracker.detect.detector import TagDetector
+from tracker.fuse.fusion import FusionSettings
+from tracker.fuse.noise import NoiseModel, RunningNoise
+from tracker.fuse.pipeline import fuse_frameset
+from tracker.fuse.points import dlt_points
+from tracker.geometry.camera import Camera
+from tracker.io.config import SimCameraSpec, SimRealism, default_sim_settings
+from tracker.io.rig import CameraRig
+from tracker.sim.cache import cached_sim_frames, cache_root
+from tracker.sim.realism import knocked, realistic_rig, reprojection_rms_px, spoilt_views, working_volume
+from tracker.sim.scene import SimWorld
+
+N_SETS = 24
+TARGET = np.array([0.0, 0.25, 0.2])
+
+
+def four_cameras() -> list[SimCameraSpec]:
+    az = np.radians([-145, -108, -72, -35])
+    el = np.radians([35, 45, 30, 40])
+    return [SimCameraSpec(name=f"cam{k}", position_m=tuple(TARGET + 1.7 * np.array([np.cos(a) * np.cos(e),
+                          np.sin(a) * np.cos(e), np.sin(e)])), look_at_m=tuple(TARGET)) for k, (a, e) in
+            enumerate(zip(az, el))]
+
+
+@pytest.fixture(scope="module")
+def realistic():
+    """(world, rig given to the tracker, detections per frame set) of the realistic 4-camera scene."""
+    sim = default_sim_settings(frames=N_SETS, seed=6, cameras=four_cameras(), noise_sigma_dn=4.0, blur_sigma_px=0.9,
+                               realism=SimRealism(calibration_error_px=0.5))
+    world = SimWorld(sim)
+    frames = cached_sim_frames(sim, N_SETS, cache_dir=cache_root() / "tests", progress=False)
+    det = TagDetector()
+    sets = [FrameSet(f, f / sim.fps, {c: det.detect(np.asarray(frames[c][f]), c, f) for c in world.rig.names})
+            for f in range(N_SETS)]
+    det.close()
+    return world, realistic_rig(sim, world.rig), sets
+
+
+def _dlt_errors(world, rig, sets, cams):
+    out = []
+    for fs in sets:
+        truth = world.true_centers(fs.frame)
+        by = {}
+        for c in cams:
+            for d in fs.detections[c]:
+                by.setdefault(d.tag_id, {})[c] = d
+        for tid, dets in by.items():
+            if tid not in truth or len(dets) < 2:
+                continue
+            ns = sorted(dets)
+            Ms = np.array([[rig[c].projection_matrix for c in ns]])
+            uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
+            out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
+    return np.array(out)
+
+
+def _nview(world, rig, sets, cams, settings=FusionSettings()):
+    """nview through the noise model as the Tracker runs it (learnt while measuring):
+    (errors m, normalised errors |e| / sqrt(e' C^-1 e) per estimate)."""
+    noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, settings.pixel_sigma_px))
+    sub = rig.subset(cams)
+    errs, z = [], []
+    for fs in sets:
+        truth = world.true_centers(fs.frame)
+        fs2 = FrameSet(fs.frame, fs.timestamp, {c: fs.detections[c] for c in cams})
+        est = fuse_frameset(fs2, sub, world.scene_spec(), "nview", settings, noise.model())
+        noise.add_estimates(est)
+        for e in est:
+            d = e.position_w - truth[e.tag_id]
+            errs.append(np.linalg.norm(d))
+            z.append(float(np.sqrt(d @ np.linalg.solve(e.covariance_m2, d))))
+    return np.array(errs), np.array(z)
+
+
+def test_realistic_rig_has_real_calibration_sized_errors(realistic):
+    world, rig, _ = realistic
+    vol = working_volume(world.sim)
+    for cam in world.rig:
+        given = rig[cam.name]
+        assert reprojection_rms_px(cam, given, vol) == pytest.approx(0.5, abs=0.02)
+        assert abs(given.K[0, 0] / cam.K[0, 0] - 1) < 0.02
+    assert 0.2e-3 <= min(abs(b) for b in world.bows.values()) and max(abs(b) for b in world.bows.values()) <= 0.5e-3
+
+
+@pytest.mark.parametrize("cams", [3, 4])
+def test_realistic_nview_never_worse_than_dlt_and_covariance_honest(realistic, cams):
+    world, rig, sets = realistic
+    names = rig.names[:cams]
+    dlt = _dlt_errors(world, rig, sets, names)
+    nv, z = _nview(world, rig, sets, names)
+    print(f"{cams} cams: dlt median {1e3 * np.median(dlt):.3f} p96 {1e3 * np.percentile(dlt, 96):.3f} mm; nview median "
+          f"{1e3 * np.median(nv):.3f} p96 {1e3 * np.percentile(nv, 96):.3f} mm; median z {np.median(z):.2f}")
+    assert len(nv) >= 0.95 * len(dlt)
+    assert np.median(nv) <= np.median(dlt) and np.percentile(nv, 96) <= np.percentile(dlt, 96)
+    # a 3-d normalised error has median sqrt(chi2_3 median) = 1.538: within a factor of 2
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2
+
+
+NOT_MET = pytest.mark.xfail(strict=True, reason="not met: with three views, a whole tag 5 px off along an epipolar "
+                             "line leaves two pairs that agree, and the gate cannot tell which (measured p96 9.3 mm, "
+                             "DLT 8.9 mm; with four cameras 0.42 vs 5.3 mm)")
+KINDS = ["5px_corner", "5px_tag", "wrong_place", "bumped"]
+
+
+@pytest.mark.parametrize("cams, kind", [pytest.param(c, k, marks=NOT_MET) if (c, k) == (3, "5px_tag") else (c, k)
+                                        for c in (3, 4) for k in KINDS])
+def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, kind):
+    world, rig, sets = realistic
+    names = rig.names[:cams]
+    if kind == "bumped":
+        rig = knocked(rig, names[-1], 1.0)
+        bad = sets
+    else:
+        bad = spoilt_views(sets, kind, names, seed=cams)
+    dlt = _dlt_errors(world, rig, bad, names)
+    nv, z = _nview(world, rig, bad, names)
+    print(f"{cams} cams {kind}: dlt p96 {1e3 * np.percentile(dlt, 96):.2f} mm, nview p96 "
+          f"{1e3 * np.percentile(nv, 96):.2f} mm, median z {np.median(z):.2f}")
+    assert np.percentile(nv, 96) <= 0.8 * np.percentile(dlt, 96)
+    assert np.median(nv) <= np.median(dlt)
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2
+
+
+def test_ideal_nominal_scene_keeps_its_accuracy_with_honest_covariances(nominal_dataset, tmp_path):
+    """The ideal renders (true rig): p96 within 10% of the threshold gate's 0.111 mm
+    (measured before this change on the same data set), covariances now honest (the older
+    0.3 px floor made them 4x too large: median normalised error 0.25)."""
+    from tracker.io.poses import read_poses
+    from tracker.offline.accuracy import read_gt
+
+    from tracker.offline.track import track_dataset
+
+    summary, _ = track_dataset(nominal_dataset, nominal_dataset / "rig_true.yaml", tmp_path / "p.jsonl", ["nview"],
+                               progress=False)
+    gt = read_gt(nominal_dataset / "gt.csv")
+    errs, z = [], []
+    for p in read_poses(summary.outputs["nview"]):
+        for j in p.joints:
+            d = np.array(j.position_m) - gt[(p.frame, j.name)]
+            errs.append(np.linalg.norm(d))
+            z.append(float(np.sqrt(d @ np.linalg.solve(np.array(j.covariance_m2), d))))
+    p96 = np.percentile(errs, 96) * 1e3
+    print(f"ideal nominal: nview p96 {p96:.4f} mm, median z {np.median(z):.2f}")
+    assert len(errs) == 180
+    assert p96 <= 1.1 * 0.111
+    assert 1.538 / 2 < np.median(z) < 1.538 * 2
+
+
+def test_rig_file_residual_scale_key(tmp_path):
+    """The optional per-camera rig key residual_scale_px: written, read back, preferred by the
+    noise model over the calibration RMS, and a bad value is an error naming the field."""
+    from tracker.io.rig import CalibrationFileError, read_rig, rig_to_dict, write_rig
+
+    rig = SimWorld(default_sim_settings(frames=1)).rig
+    cams = dict(rig.cameras)
+    c0 = cams["cam0"]
+    cams["cam0"] = Camera("cam0", c0.intrinsics, c0.R, c0.t, 0.5, 0.0, 0.27)
+    cams["cam1"] = cams["cam1"].with_pose(cams["cam1"].R, cams["cam1"].t, 0.4)
+    path = tmp_path / "rig.yaml"
+    write_rig(path, CameraRig(cams))
+    back = read_rig(path)
+    assert back["cam0"].residual_scale_px == 0.27 and back["cam1"].residual_scale_px is None
+    model = NoiseModel.from_cameras(back.cameras, pixel_sigma_px=0.3)
+    assert model.camera_scales(["cam0", "cam1", "cam2"]) == pytest.approx([0.27, 0.4 / np.sqrt(2), 0.15])
+    d = rig_to_dict(back)
+    d["cameras"]["cam2"]["residual_scale_px"] = -1
+    import yaml
+
+    path.write_text(yaml.safe_dump(d))
+    with pytest.raises(CalibrationFileError, match=r"cameras\.cam2: residual_scale_px: expected a positive number"):
+        read_rig(path)
+    with pytest.raises(ValueError, match="fusion.gate: expected one of"):
+        FusionSettings(gate="strict")
