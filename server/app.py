@@ -100,7 +100,8 @@ class JointHistory(BaseModel):
 
 class CameraInfo(BaseModel):
     name: str
-    state: str = Field(description="starting | running | stalled | retrying | failed | stopped")
+    state: str = Field(description="starting | running | stalled | retrying | failed | down (camera host gone) | "
+                       "stopped")
     fps: float = Field(description="frames per second delivered")
     last_frame_time: float | None = Field(description="capture time of the newest frame, monotonic seconds")
     last_frame_age_s: float | None
@@ -114,6 +115,15 @@ class CameraInfo(BaseModel):
         "RMS residual of tag centres triangulated from that pair alone, pixels (tenths of a pixel: it agrees)")
     calibration_suspect: bool = Field(default=False, description="it disagrees with every other camera while other "
                                       "cameras agree: moved, or its calibration is wrong")
+    host: str | None = Field(default=None, description="a camera of an `armtrack camera` host: the Zenoh key its "
+                             "detections come from (state 'down': the host is gone)")
+    clock_offset_s: float | None = Field(default=None, description="the host's clock minus this node's, seconds, from "
+                                         "query round trips (min-RTT filter); taken off its capture times")
+    clock_uncertainty_s: float | None = Field(default=None, description="the true offset is within this of "
+                                              "clock_offset_s (half the kept round trip), seconds")
+    lost_frames: int = Field(default=0, description="frames the host sent that never arrived")
+    late_frames: int = Field(default=0, description="frames that arrived after every instant they could serve, "
+                             "counted and not fused")
 
 
 class Health(BaseModel):
@@ -304,7 +314,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
                 frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
                 reprojection_error_px=cam.reprojection_error_px,
                 pair_agreement_px=round(agreement[name], 4) if name in agreement else None,
-                calibration_suspect=name in suspects))
+                calibration_suspect=name in suspects, host=st.host, clock_offset_s=st.clock_offset_s,
+                clock_uncertainty_s=st.clock_uncertainty_s, lost_frames=st.lost_frames, late_frames=st.late_frames))
         return out
 
     @app.get("/v1/health", response_model=Health, dependencies=auth)

@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output folder")
     r.set_defaults(func=cmd_report)
 
+    from tracker.net.cli import register as register_camera  # imports nothing heavy until run
+
+    register_camera(sub)
     for register in _extra_commands():
         register(sub)
     return p

@@ -54,6 +54,7 @@ class _Camera:
         self.recent_times: deque[float] = deque(maxlen=JITTER_WINDOW)
         self.jitter_s = 0.0
         self.period_s = 0.0
+        self.late = 0  # its frames that arrived after every instant they could serve
         self._n = 0
 
     def add(self, f: CameraFrame) -> float | None:
@@ -121,6 +122,7 @@ class TimeAligner:
             return
         if t < self.last_emitted_t - 2 * (self.max_gap_s or self.timeout_s):
             self.late_frames += 1
+            cam.late += 1
         if self.rate_hz is not None:
             # the fixed-rate clock: every instant up to this frame's time becomes pending
             k0 = np.floor(max(self.last_emitted_t, t - 1.0) * self.rate_hz) + 1

@@ -3,6 +3,7 @@ configs/*.yaml; an error names the file, the field path and what was expected.""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -149,9 +150,25 @@ class FusionConfig(_Strict):
 
 
 class CameraSourceConfig(_Strict):
-    source: str = Field(description="image folder, video file, device index ('0'), URL (rtsp://, http://), or 'sim'")
+    source: str = Field(description="image folder, video file, device index ('0'), URL (rtsp://, http://), 'sim', "
+                        "or zenoh://<rig>/<camera>: a camera of an `armtrack camera` host, over Zenoh")
     width: int | None = None
     height: int | None = None
+
+    @model_validator(mode="after")
+    def _check_zenoh(self):
+        if self.source.startswith("zenoh:") and zenoh_source(self.source) is None:
+            raise ValueError(f"source: expected zenoh://<rig>/<camera> (letters, digits, _ and -), got {self.source!r}")
+        return self
+
+
+_ZENOH_SOURCE = re.compile(r"^zenoh://([A-Za-z0-9_-]+)/([A-Za-z0-9_-]+)$")
+
+
+def zenoh_source(source: str) -> tuple[str, str] | None:
+    """(rig, camera) of a zenoh://<rig>/<camera> source, None for any other source."""
+    m = _ZENOH_SOURCE.match(source)
+    return (m.group(1), m.group(2)) if m else None
 
 
 class ServerConfig(_Strict):
@@ -186,6 +203,51 @@ class LiveConfig(_Strict):
         "(no interpreter lock shared with fusion and the server); thread: all in this process")
 
 
+class ZenohTlsConfig(_Strict):
+    """Zenoh's TLS link settings (transport/link/tls in Zenoh's config); use tls/ endpoints with them."""
+
+    root_ca_certificate: str | None = Field(default=None, description="CA certificate (PEM) the peers are checked against")
+    listen_certificate: str | None = Field(default=None, description="this node's certificate (PEM) when it listens")
+    listen_private_key: str | None = Field(default=None, description="its private key (PEM)")
+    connect_certificate: str | None = Field(default=None, description="client certificate (PEM), mutual TLS")
+    connect_private_key: str | None = Field(default=None, description="client private key (PEM), mutual TLS")
+    enable_mtls: bool = Field(default=False, description="require and check client certificates")
+    verify_name_on_connect: bool = Field(default=True, description="check the server certificate's name")
+
+
+class ZenohConfig(_Strict):
+    """Cameras on other computers (`armtrack camera` hosts) and poses published over Zenoh
+    (tracker/net/). Default: peers on localhost only, no multicast discovery: the fusion
+    node listens on tcp/127.0.0.1:7447 and camera hosts connect there."""
+
+    rig: str = Field(default="rig", pattern=r"^[A-Za-z0-9_-]+$", description="the rig's name in the key expressions "
+                     "armtrack/<rig>/camera/<camera>/... and armtrack/<rig>/poses")
+    mode: Literal["peer", "client"] = Field(default="peer", description="Zenoh session mode (client: through a router)")
+    listen: list[str] | None = Field(default=None, description="Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447; "
+                                     "default: the fusion node tcp/127.0.0.1:7447, camera hosts none")
+    connect: list[str] | None = Field(default=None, description="Zenoh endpoints to connect to; default: camera hosts "
+                                      "tcp/127.0.0.1:7447, the fusion node none")
+    multicast_scouting: bool = Field(default=False, description="find peers by UDP multicast on the local network")
+    lease_s: float = Field(default=3.0, gt=0, description="a silent peer is taken as gone after this, seconds "
+                           "(Zenoh's transport lease)")
+    clock: Literal["estimate", "host"] = Field(default="estimate", description="estimate: each host's clock offset "
+                                               "measured by query round trips (min-RTT filter) and taken off its "
+                                               "capture times; host: capture times used as sent (clocks already "
+                                               "synchronised, e.g. PTP, or one machine)")
+    clock_interval_s: float = Field(default=0.5, gt=0, description="seconds between clock round trips per camera")
+    publish_poses: bool = Field(default=True, description="the fusion node publishes each frame set's poses on "
+                                "armtrack/<rig>/poses (the poses schema, the WebSocket's JSON)")
+    state_interval_s: float = Field(default=0.5, gt=0, description="camera hosts publish their cameras' state this often")
+    preview_max_hz: float = Field(default=2.0, ge=0, description="camera hosts answer preview queries (downscaled "
+                                  "JPEG) at most this often per camera; 0: no previews")
+    preview_width_px: int = Field(default=320, ge=16, description="width of preview images, pixels")
+    tls: ZenohTlsConfig | None = Field(default=None, description="TLS for tls/ endpoints")
+    access_control: dict | None = Field(default=None, description="Zenoh's access_control block, passed as it is "
+                                        "(enabled, default_permission, rules, subjects, policies)")
+    json5: dict[str, object] = Field(default_factory=dict, description="any other Zenoh config keys, path -> value "
+                                     "(e.g. 'transport/shared_memory/enabled': false), applied last")
+
+
 class ArmtrackConfig(_Strict):
     """The config of `armtrack track --config` and `armtrack serve --config`.
 
@@ -202,6 +264,7 @@ class ArmtrackConfig(_Strict):
     sync: SyncConfig = Field(default_factory=SyncConfig)
     live: LiveConfig = Field(default_factory=LiveConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     sim: SimSettings | None = None
 
     @model_validator(mode="after")
@@ -278,6 +341,7 @@ def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings
 
 __all__ = [
     "ArmtrackConfig", "BoardSpec", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "LiveConfig", "ServerConfig",
-    "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig",
+    "SimArmSpec", "SimCameraSpec", "SimOcclusion", "SimSettings", "SimWorldTag", "SyncConfig", "ZenohConfig",
+    "ZenohTlsConfig",
     "default_sim_settings", "load_config",
 ]

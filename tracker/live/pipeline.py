@@ -110,12 +110,16 @@ class LivePipeline:
         self.workers: dict[str, CameraWorker | CameraProcess] = {}
         for i, s in enumerate(sources):
             size = tracker.rig[s.name].image_size
-            if camera_workers == "process":
+            make_worker = getattr(s, "make_worker", None)  # a camera of another computer (tracker/net/remote.py)
+            if make_worker is not None:
+                self.workers[s.name] = make_worker(self.queue, size)
+            elif camera_workers == "process":
                 self.workers[s.name] = CameraProcess(s, detector, wanted, i * 3, self.queue, size, keep_images)
             else:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
                                                     keep_images)
         self.sim = None  # the simulated cameras (trigger, simulated cables) when the sources are simulated
+        self.closers: list[Callable[[], None]] = []  # called by stop(), after the cameras (e.g. a Zenoh session)
         names = [s.name for s in sources]
         self.aligner = TimeAligner(names, [j.tag_id for j in tracker.scene.joints], sync.mode,
                                    {n: tracker.rig[n].time_offset_s for n in names}, sync.reference_camera,
@@ -150,6 +154,11 @@ class LivePipeline:
         self.tracker.close()
         if self.sim is not None:
             self.sim.close()
+        for close in self.closers:
+            try:
+                close()
+            except Exception:  # noqa: BLE001 - one failing close must not leave the others open
+                log.exception("closing %r failed", close)
 
     @property
     def running(self) -> bool:
@@ -163,6 +172,7 @@ class LivePipeline:
             st = w.status
             if st.state == "running" and st.last_frame_time is not None and now - st.last_frame_time > self.stall_after_s:
                 st.state = "stalled"
+            st.late_frames = self.aligner.cameras[st.name].late if st.name in self.aligner.cameras else 0
         return {n: w.status for n, w in self.workers.items()}
 
     @property

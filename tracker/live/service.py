@@ -10,7 +10,7 @@ import numpy as np
 
 from tracker.errors import ConfigError, DataError
 from tracker.fuse.pipeline import Tracker
-from tracker.io.config import ArmtrackConfig
+from tracker.io.config import ArmtrackConfig, zenoh_source
 from tracker.io.rig import CameraRig, read_rig
 from tracker.io.timestamps import read_timestamps
 from tracker.live.pipeline import LivePipeline
@@ -138,14 +138,20 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
         for n in wanted:
             cams.pop(n, None)
     epoch = time.monotonic()  # recorded cameras play their frame k together (FileLiveSource)
+    remote = {n: zenoh_source(c.source) for n, c in cams.items() if zenoh_source(c.source)}
     for name, c in cams.items():
-        if c.source.isdigit() or "://" in c.source:
-            sources.append(OpenCVLiveSource(name, c.source, c.width, c.height))
-        else:
-            sources.append(FileLiveSource(name, cfg.resolve(c.source), cfg.fps or 30.0, epoch=epoch))
-    if not sources:
+        if name not in remote:
+            sources.append(local_source(cfg, name, c, epoch))
+    if not sources and not remote:
         raise ConfigError("config: no camera sources")
     rig = load_rig_for(cfg, world)
+    node = None
+    if remote or "zenoh" in cfg.model_fields_set:
+        from tracker.net.fusion import ZenohNode  # only where Zenoh is configured
+
+        node = ZenohNode(cfg.zenoh)
+        for name, (rig_name, host_camera) in remote.items():
+            sources.append(node.remote_source(name, rig_name, host_camera))
     unknown = [s.name for s in sources if s.name not in rig.cameras]
     if unknown:
         raise ConfigError(f"config: cameras {unknown} are not in the rig (it has {rig.names})")
@@ -154,4 +160,13 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
     pipe = LivePipeline(tracker, sources, tracker.detector_settings, cfg.sync,
                         keep_images=keep_images, camera_workers=cfg.live.camera_workers)
     pipe.sim = sim
+    if node is not None:
+        node.attach(pipe)
     return pipe, world
+
+
+def local_source(cfg: ArmtrackConfig, name: str, c, epoch: float) -> LiveSource:
+    """A camera of this computer: device index or URL (OpenCV), else an image folder or video."""
+    if c.source.isdigit() or "://" in c.source:
+        return OpenCVLiveSource(name, c.source, c.width, c.height)
+    return FileLiveSource(name, cfg.resolve(c.source), cfg.fps or 30.0, epoch=epoch)

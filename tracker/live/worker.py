@@ -63,6 +63,12 @@ class CameraStatus:
     last_error: str | None = None
     fps: float = 0.0
     detect_ms: float = 0.0
+    # cameras of `armtrack camera` hosts (tracker/net/remote.py); None / 0 for local cameras
+    host: str | None = None  # the Zenoh key expression its detections come from
+    clock_offset_s: float | None = None  # the host's clock minus this node's
+    clock_uncertainty_s: float | None = None  # the true offset is within this of clock_offset_s
+    lost_frames: int = 0  # frames the host sent that never arrived (gaps in its frame counter)
+    late_frames: int = 0  # frames that arrived after every instant they could serve (not fused)
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,7 @@ class CameraFrame:
     image: np.ndarray | None = None  # kept only when a sink wants images
     source_index: int | None = None  # the source's own frame number, where it has one
     ready_time: float | None = None  # monotonic seconds when the detections were done
+    image_size: tuple[int, int] | None = None  # (width, height) px of the frame
 
 
 class CameraWorker(threading.Thread):
@@ -151,7 +158,8 @@ class CameraWorker(threading.Thread):
                 if len(self._times) >= 2:
                     st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
                 self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
-                                         getattr(self.source, "last_index", None), time.monotonic()))
+                                         getattr(self.source, "last_index", None), time.monotonic(),
+                                         (img.shape[1], img.shape[0])))
                 seq += 1
                 delay = self._backoff[0]
             except Exception as exc:  # noqa: BLE001 - any camera fault: report, back off, retry
