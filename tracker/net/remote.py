@@ -42,6 +42,7 @@ class RemoteCamera:
         if clock_mode == "host":
             self.status.clock_offset_s = 0.0
         self.host_alive = False
+        self.alive_at: float | None = None  # monotonic s when the host's liveliness token last appeared
         self.host_state: dict = {}
         self.frames_without_clock = 0  # arrived before the first clock round trip: not placed in time, dropped
         self._last_seq: int | None = None
@@ -119,8 +120,10 @@ class RemoteCamera:
                 self.status.failures += 1
                 self._last_seq = None  # a restarted host counts its frames from 0 again
                 self.clock = ClockFilter()  # a restarted host is another clock
-            elif self.status.state == "down":
-                self.status.state = "starting"
+            else:
+                self.alive_at = time.monotonic()
+                if self.status.state == "down":
+                    self.status.state = "starting"
 
     def _on_state(self, sample) -> None:
         try:
