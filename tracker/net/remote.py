@@ -45,6 +45,7 @@ class RemoteCamera:
         self.alive_at: float | None = None  # monotonic s when the host's liveliness token last appeared
         self.host_state: dict = {}
         self.frames_without_clock = 0  # arrived before the first clock round trip: not placed in time, dropped
+        self.out_of_order = 0  # arrived with a capture time not after the last one's: dropped
         self._last_seq: int | None = None
         self._last_capture = float("-inf")
         self._times: deque[float] = deque(maxlen=30)
@@ -164,6 +165,7 @@ class RemoteCamera:
                 self._last_seq = w.seq
             t_cap = w.capture_time_s - offset
             if t_cap <= self._last_capture:
+                self.out_of_order += 1
                 st.last_error = f"timestamp {t_cap:.6f} s not after {self._last_capture:.6f} s; frame dropped"
                 return None
             self._last_capture = t_cap
