@@ -1,5 +1,8 @@
 # docker compose -f docker/compose.yaml up            three USB cameras, config in ./config
 # docker compose -f docker/compose.yaml --profile sim up armtrack-sim   the simulated rig
+# docker compose -f docker/compose.yaml --profile zenoh up   one fusion node + three camera hosts over Zenoh
+#   (config in ./config: fusion.yaml with zenoh://cell/camN sources and zenoh.listen tcp/0.0.0.0:7447;
+#    camera.yaml with the cameras and zenoh.connect tcp/armtrack-fusion:7447)
 services:
   armtrack:
     build:
@@ -36,6 +39,47 @@ services:
       ARMTRACK_TOKEN: "${ARMTRACK_TOKEN:-}"
     ports:
       - "127.0.0.1:8001:8000"
+
+  armtrack-fusion:
+    profiles: ["zenoh"]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: armtrack:latest
+    command: ["armtrack", "serve", "--config", "/config/fusion.yaml"]
+    environment:
+      ARMTRACK_HOST: 0.0.0.0
+      ARMTRACK_TOKEN: "${ARMTRACK_TOKEN:?set ARMTRACK_TOKEN, the API is exposed beyond loopback}"
+    ports:
+      - "127.0.0.1:8002:8000"
+    volumes:
+      - ./config:/config:ro
+    restart: unless-stopped
+
+  camera0: &camera-host
+    profiles: ["zenoh"]
+    image: armtrack:latest
+    depends_on: [armtrack-fusion]
+    command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam0"]
+    devices:
+      - /dev/video0:/dev/video0
+    group_add:
+      - video
+    volumes:
+      - ./config:/config:ro
+    restart: unless-stopped
+
+  camera1:
+    <<: *camera-host
+    command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam1"]
+    devices:
+      - /dev/video1:/dev/video1
+
+  camera2:
+    <<: *camera-host
+    command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam2"]
+    devices:
+      - /dev/video2:/dev/video2
 
 volumes:
   recordings:

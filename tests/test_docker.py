@@ -44,7 +44,15 @@ def test_compose_file():
     assert "recordings" in c["volumes"]
     assert c["services"]["armtrack-sim"]["profiles"] == ["sim"]
     for s in c["services"].values():
-        assert all(p.startswith("127.0.0.1:") for p in s["ports"])  # published on loopback only
+        assert all(p.startswith("127.0.0.1:") for p in s.get("ports", []))  # published on loopback only
+    # the zenoh profile: one fusion node, three camera hosts of one config, each with its device
+    zen = {n: s for n, s in c["services"].items() if s.get("profiles") == ["zenoh"]}
+    assert sorted(zen) == ["armtrack-fusion", "camera0", "camera1", "camera2"]
+    assert zen["armtrack-fusion"]["command"][:2] == ["armtrack", "serve"]
+    for i in range(3):
+        cam = zen[f"camera{i}"]
+        assert cam["command"] == ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", f"cam{i}"]
+        assert [d.split(":")[0] for d in cam["devices"]] == [f"/dev/video{i}"] and "ports" not in cam
 
 
 @pytest.mark.skipif(not (shutil.which("docker-compose") or shutil.which("docker")), reason="no docker client")

@@ -17,7 +17,7 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 
@@ -154,8 +154,11 @@ class CameraHost:
         if not names:
             raise ConfigError("config: 'cameras' names no camera for this host")
         rig = read_rig(cfg.resolve(cfg.rig)) if cfg.rig else None
+        scene = cfg.scene_spec()
         settings = detector_settings(cfg.detector)
-        wanted = {j.tag_id for j in cfg.scene_spec().joints} if roi_tracking else set()
+        if settings.family != scene.tag_family:  # the scene's tag family wins, as in the Tracker
+            settings = replace(settings, family=scene.tag_family)
+        wanted = {j.tag_id for j in scene.joints} if roi_tracking else set()
         epoch = time.monotonic() if epoch is None else epoch
         self.hostname = socket.gethostname()
         self.session = open_session(cfg.zenoh, "camera")
