@@ -115,3 +115,52 @@ def test_access_control_allow_list_passes_one_camera_and_not_the_other():
     finally:
         host.close()
         fusion.close()
+
+
+def test_remote_camera_places_frames_on_this_clock_and_counts_gaps():
+    """A host whose clock is 100 s ahead: its capture times come out 100 s earlier on this
+    node's clock; a gap in its frame counter is counted as lost, a repeated time dropped."""
+    from tracker.live.handoff import DropOldestQueue
+    from tracker.net.remote import RemoteCamera
+
+    out = DropOldestQueue(10)
+    cam = RemoteCamera(None, "cam0", "cell", "cam0", out, expected_size=(1280, 720))
+    cam.clock.add(ClockSample(10.0, 110.0005, 10.001))  # offset 100.0 +- 0.0005 s
+    dets = _dets(2, np.random.default_rng(5))
+    f = cam.add_message(encode_frame("cam0", 0, 150.0, 150.02, 3, (1280, 720), dets), 50.03)
+    assert f.capture_time == pytest.approx(50.0, abs=1e-9) and f.ready_time == pytest.approx(50.02, abs=1e-9)
+    assert f.camera == "cam0" and f.source_index == 3 and cam.status.state == "running"
+    cam.add_message(encode_frame("cam0", 4, 150.1, None, None, (1280, 720), dets), 50.2)
+    assert cam.status.lost_frames == 3 and cam.status.frames == 2
+    assert cam.add_message(encode_frame("cam0", 5, 150.1, None, None, (1280, 720), dets), 50.3) is None
+    assert cam.out_of_order == 1
+    assert cam.add_message(encode_frame("cam0", 6, 150.2, None, None, (640, 480), dets), 50.4) is None
+    assert "640x480 px" in cam.status.last_error
+    assert [out.get(0.1).seq for _ in range(2)] == [0, 4]
+
+
+def test_late_frame_is_counted_and_joins_no_emitted_instant():
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    al = TimeAligner(["a", "b"], [1], timeout_s=0.05)
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    emitted = []
+    for k in range(10):
+        for c in ("a", "b"):
+            if c == "b" and k in (3, 4, 5, 6):
+                continue  # b's frames 3..6 are held up in the network
+            al.add(CameraFrame(c, k * 0.1, k, det(c, k)), now=k * 0.1, live={"a", "b"})
+        emitted += al.ready({"a", "b"}, now=k * 0.1 + 0.2)
+    al.add(CameraFrame("b", 0.35, 99, det("b", 99)), now=1.0, live={"a", "b"})  # arrives long after its instants
+    emitted += al.ready({"a", "b"}, now=1.5)
+    assert al.cameras["b"].late == 0  # 0.35 s is not after b's newest (0.9 s): refused as out of order
+    al2 = TimeAligner(["a", "b"], [1], timeout_s=0.05)
+    for k in range(10):
+        al2.add(CameraFrame("a", k * 0.1, k, det("a", k)), now=k * 0.1, live={"a", "b"})
+        al2.ready({"a", "b"}, now=k * 0.1 + 0.2)
+    al2.add(CameraFrame("b", 0.2, 0, det("b", 0)), now=1.2, live={"a", "b"})  # b's first frame, far too late
+    assert al2.cameras["b"].late == 1 and al2.late_frames == 1
+    late = al2.ready({"a", "b"}, now=1.3)
+    assert all(abs(s.frame_set.timestamp - 0.2) > 1e-9 for s in late)  # instant 0.2 s was emitted without it
+    assert all(all(d.frame != 99 for dets in s.frame_set.detections.values() for d in dets) for s in emitted)

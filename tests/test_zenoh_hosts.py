@@ -4,6 +4,7 @@ killed and restarted, and (in a network namespace, where permitted) 10% packet l
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -35,7 +37,7 @@ def write_configs(ds: Path, out: Path, port: int, host_ip: str = "127.0.0.1", fu
     common = {"rig": str(ds / "rig_true.yaml"), "scene_file": str(ds / "scene.json"), "fps": FPS}
     host = {**common, "cameras": {c: {"source": str(ds / "frames" / c)} for c in CAMS},
             "live": {"camera_workers": "thread"},
-            "zenoh": {"rig": "cell", "connect": [f"tcp/{fusion_ip}:{port}"], "lease_s": 2.0}}
+            "zenoh": {"rig": "cell", "connect": [f"tcp/{fusion_ip}:{port}"], "lease_s": 2.0, "preview_max_hz": 1.0}}
     fusion = {**common, "cameras": {c: {"source": f"zenoh://cell/{c}" if c in remote else str(ds / "frames" / c)}
                                     for c in CAMS},
               "live": {"camera_workers": "thread"},
@@ -146,6 +148,19 @@ def test_remote_cameras_fuse_the_same_numbers_as_local_ones(zenoh_rig):
             compared += 1
     detector.close()
     assert compared >= 16 and worst <= 1e-9 and worst_err_diff <= 1e-9, (compared, worst, worst_err_diff)
+    # the info query answers the host's intrinsics; previews are downscaled and rate-limited
+    session = pipe.workers["cam1"].session
+    info = [json.loads(r.ok.payload.to_bytes()) for r in session.get("armtrack/cell/camera/cam1/info", timeout=10)]
+    assert info and np.allclose(info[0]["camera_matrix"], tracker.rig["cam1"].intrinsics.K)
+    assert (info[0]["width_px"], info[0]["height_px"]) == tracker.rig["cam1"].image_size
+
+    def preview():
+        return [r for r in session.get("armtrack/cell/camera/cam1/preview", timeout=10)]
+    first = wait_until(lambda: [r for r in preview() if r.ok is not None], 10)
+    img = cv2.imdecode(np.frombuffer(first[0].ok.payload.to_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape[1] == 320 and abs(img.shape[0] - 320 * 720 / 1280) <= 1
+    again = preview()
+    assert again and again[0].ok is None and b"rate-limited" in again[0].err.payload.to_bytes()
     # the clock round trips ran (one machine: a bound well under 5 ms)
     for st in pipe.camera_status().values():
         assert st.host and st.host.endswith("/detections") and st.clock_uncertainty_s is not None
