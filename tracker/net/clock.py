@@ -11,8 +11,11 @@ is t - offset on the fusion node's.
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 from dataclasses import dataclass
+
+HOST_CLOCK = struct.Struct("<d")  # the clock query's answer: the host's capture clock now, float64 seconds
 
 
 @dataclass(frozen=True)

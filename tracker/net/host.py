@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import socket
-import struct
 import threading
 import time
 from dataclasses import asdict, replace
@@ -24,13 +23,12 @@ import numpy as np
 from tracker.errors import ConfigError
 from tracker.io.config import ArmtrackConfig, zenoh_source
 from tracker.live.worker import CameraFrame, CameraWorker, LiveSource, make_live_detector
+from tracker.net.clock import HOST_CLOCK
 from tracker.net.encoding import encode_frame
 from tracker.net.keys import camera_key
 from tracker.net.session import open_session
 
 log = logging.getLogger("armtrack.net")
-
-CLOCK = struct.Struct("<d")
 
 
 def preview_jpeg(img: np.ndarray, width_px: int, quality: int = 70) -> bytes:
@@ -90,7 +88,7 @@ class HostedCamera:
 
     @staticmethod
     def _on_clock(query) -> None:
-        query.reply(query.key_expr, CLOCK.pack(time.monotonic()))
+        query.reply(query.key_expr, HOST_CLOCK.pack(time.monotonic()))
 
     def _on_info(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.info).encode())

@@ -19,9 +19,8 @@ from collections import deque
 
 from tracker.errors import DataError
 from tracker.live.worker import CameraFrame, CameraStatus
-from tracker.net.clock import ClockFilter, ClockSample
+from tracker.net.clock import HOST_CLOCK, ClockFilter, ClockSample
 from tracker.net.encoding import decode_frame
-from tracker.net.host import CLOCK
 from tracker.net.keys import camera_key
 
 log = logging.getLogger("armtrack.net")
@@ -94,7 +93,7 @@ class RemoteCamera:
             t2 = time.monotonic()
             if reply.ok is None:
                 continue
-            host_s = CLOCK.unpack(reply.ok.payload.to_bytes())[0]
+            host_s = HOST_CLOCK.unpack(reply.ok.payload.to_bytes())[0]
             est = self.clock.add(ClockSample(t0, host_s, t2))
             if self.clock_mode == "estimate":
                 self.status.clock_offset_s = round(est.offset_s, 7)
