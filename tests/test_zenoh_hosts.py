@@ -22,6 +22,7 @@ import yaml
 from tests.live_helpers import free_port, wait_until
 from tracker.fuse.pipeline import fuse_frameset
 from tracker.io.config import load_config
+from tracker.io.poses import to_json_bytes
 from tracker.live.service import build_pipeline
 from tracker.live.sources import open_file_source
 from tracker.live.worker import make_live_detector
@@ -148,8 +149,19 @@ def test_remote_cameras_fuse_the_same_numbers_as_local_ones(zenoh_rig):
             compared += 1
     detector.close()
     assert compared >= 16 and worst <= 1e-9 and worst_err_diff <= 1e-9, (compared, worst, worst_err_diff)
-    # the info query answers the host's intrinsics; previews are downscaled and rate-limited
+    # the poses on armtrack/cell/poses are the WebSocket's bytes (to_json_bytes) of the same frame sets
     session = pipe.workers["cam1"].session
+    on_zenoh: dict[int, bytes] = {}
+    sub = session.declare_subscriber("armtrack/cell/poses",
+                                     lambda smp: on_zenoh.setdefault(json.loads(smp.payload.to_bytes())["frame"],
+                                                                     smp.payload.to_bytes()))
+    wait_until(lambda: len(on_zenoh) >= 5, 30)
+    sub.undeclare()
+    # the Zenoh sink runs before the test's: wait for the newest sets to reach it too
+    wait_until(lambda: set(on_zenoh) <= {p.frame for _, p in list(col.sets)}, 10)
+    by_frame = {p.frame: to_json_bytes(p) for _, p in list(col.sets)}
+    assert all(by_frame[f] == b for f, b in on_zenoh.items())
+    # the info query answers the host's intrinsics; previews are downscaled and rate-limited
     info = [json.loads(r.ok.payload.to_bytes()) for r in session.get("armtrack/cell/camera/cam1/info", timeout=10)]
     assert info and np.allclose(info[0]["camera_matrix"], tracker.rig["cam1"].intrinsics.K)
     assert (info[0]["width_px"], info[0]["height_px"]) == tracker.rig["cam1"].image_size
