@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+# this file is named zenoh.py: its folder must not shadow the zenoh package (here and in spawned hosts)
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._common import machine_info, md_table, write_section  # noqa: E402
@@ -107,8 +109,9 @@ def latency_run(ds: Path, tmp: Path, seconds: float, fps: float = 30.0) -> dict:
 
 
 # ---------------------------------------------------------------------------- 3: capacity
-def replay_host(name: str, messages: list, size, fps: float, t0: float, t_end: float, port: int) -> None:
-    """A simulated camera host: pre-computed detections published at fps from t0."""
+def replay_host(name: str, messages: list, size, fps: float, t0: float, stop, port: int) -> None:
+    """A simulated camera host: pre-computed detections published at fps, frame k at
+    t0 + k / fps (a host that starts late skips to the current frame, as a camera does)."""
     from tracker.io.config import ZenohConfig
     from tracker.net.encoding import encode_frame
     from tracker.net.keys import camera_key
@@ -117,17 +120,17 @@ def replay_host(name: str, messages: list, size, fps: float, t0: float, t_end: f
     s = open_session(ZenohConfig(rig="bench", connect=[f"tcp/127.0.0.1:{port}"]), "camera")
     pub = s.declare_publisher(camera_key("bench", name, "detections"))
     tok = s.liveliness().declare_token(camera_key("bench", name, "alive"))
-    k = 0
-    while True:
+    k = seq = 0
+    while not stop.is_set():
+        k = max(k, int((time.monotonic() - t0) * fps))
         t = t0 + k / fps
-        if t > t_end:
-            break
         d = t - time.monotonic()
         if d > 0:
             time.sleep(d)
         src, dets = messages[k % len(messages)]
-        pub.put(encode_frame(name, k, t, time.monotonic(), src, size, dets))
+        pub.put(encode_frame(name, seq, t, time.monotonic(), src, size, dets))
         k += 1
+        seq += 1  # per frame sent, as a camera worker counts: a skipped frame is not a lost one
     tok.undeclare()
     s.close()
 
@@ -150,16 +153,17 @@ def capacity_run(ds: Path, detections: dict, n_hosts: int, fps: float, seconds: 
     node.attach(pipe)
     pipe.start()
     ctx = mp.get_context("spawn")
-    t0 = time.monotonic() + 3.0 + 0.15 * n_hosts  # the hosts start together on a shared clock
-    warm, t_end = t0 + 1.5, t0 + 1.5 + seconds
+    t0 = time.monotonic() + 2.0  # the hosts' frames are triggered together on this shared clock
+    stop = ctx.Event()
     procs = [ctx.Process(target=replay_host, args=(n, detections[CAMS[i % 3]], base[CAMS[i % 3]].image_size, fps,
-                                                   t0, t_end + 0.5, port), daemon=True)
+                                                   t0, stop, port), daemon=True)
              for i, n in enumerate(names)]
     for p in procs:
         p.start()
     try:
-        while time.monotonic() < warm:
-            time.sleep(0.05)
+        wait_for(lambda: all(st.state == "running" for st in pipe.camera_status().values()), 120)
+        time.sleep(1.5)  # warm-up
+        t_end = time.monotonic() + seconds
         pipe.stats.recent.clear()
         pipe.stats.window_s = seconds
         n0, m0 = pipe.stats.frame_sets, pipe.stats.sets_with_missing
@@ -173,6 +177,7 @@ def capacity_run(ds: Path, detections: dict, n_hosts: int, fps: float, seconds: 
                 "p99_ms": lat.get("p99_ms", np.nan), "fuse_ms": pipe.stats.fuse_ms, "lost": lost,
                 "dropped": pipe.dropped_frames}
     finally:
+        stop.set()
         for p in procs:
             p.join(5)
             if p.is_alive():
@@ -197,6 +202,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=8.0, help="measured seconds per run")
     ap.add_argument("--frames", type=int, default=30, help="frames of the simulated recording")
+    ap.add_argument("--latency-fps", type=float, default=10.0, help="camera rate of the latency comparison (six "
+                    "cameras detect at once there: keep it below what the machine detects)")
     a = ap.parse_args()
     from tracker.io.config import default_sim_settings
     from tracker.sim.dataset import write_dataset
@@ -206,7 +213,7 @@ def main() -> int:
         tmp = Path(tmp_s)
         ds = tmp / "ds"
         write_dataset(default_sim_settings(frames=a.frames, seed=2), ds, with_calib=False, progress=False)
-        lat = latency_run(ds, tmp, a.seconds)
+        lat = latency_run(ds, tmp, a.seconds, a.latency_fps)
         print(json.dumps(lat, indent=1, default=str))
         dets = precompute_detections(ds)
         cap = []
@@ -229,7 +236,7 @@ Machine: {machine_info()}. **Shared machine**: three other engineers' jobs ran a
 busy 2-core box gave, not a quiet one. {a.seconds:.0f} s measured per run after warm-up.
 
 Latency capture -> fused, both fusion nodes running side by side on the same simulated recording
-(3 cameras 1280x720, 30 fps, triggered, ROI tracking): local camera processes (pipes) against
+(3 cameras 1280x720, {a.latency_fps:.0f} fps, triggered, ROI tracking; six detecting cameras in all): local camera processes (pipes) against
 three `armtrack camera` host processes publishing over Zenoh on loopback (clock offsets estimated).
 
 {md_table(["cameras", "sets/s", "p50 ms", "p99 ms", "capture -> detections ready p50 ms"], lat_rows)}

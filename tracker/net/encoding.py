@@ -1,7 +1,7 @@
 """One camera frame's detections as bytes on the wire, and back.
 
 Binary, little-endian, fixed layout (struct), because it is the hot path: a frame of three
-tags is 299 bytes here against ~1.1 kB as JSON (benchmarks/results.md, zenoh rows), and
+tags is 299 bytes here against ~960 bytes as JSON (benchmarks/results.md, "Cameras over Zenoh"), and
 decoding is a few struct reads instead of a JSON parse per tag. Corners and centres stay
 float64 so that a remote camera's detections are the very numbers a local camera process
 hands the pipeline (fused positions equal to the last bit).
