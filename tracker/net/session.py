@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 
 import zenoh
 
@@ -48,6 +49,11 @@ def zenoh_settings(cfg: ZenohConfig, role: str) -> dict[str, object]:
     return out
 
 
+def zenoh_error(exc: Exception) -> str:
+    """Zenoh's message without the paths of its Rust source files."""
+    return re.sub(r" at /\S+\.rs:\d+\.?", "", str(exc))
+
+
 def zenoh_config(cfg: ZenohConfig, role: str) -> zenoh.Config:
     """The zenoh.Config of zenoh_settings; a key or value Zenoh refuses is a ConfigError
     naming it."""
@@ -56,8 +62,7 @@ def zenoh_config(cfg: ZenohConfig, role: str) -> zenoh.Config:
         try:
             zc.insert_json5(key, json.dumps(value))
         except Exception as exc:  # noqa: BLE001 - zenoh raises ZError with its own message
-            why = str(exc).split(" at /")[0]  # Zenoh appends its source file's path
-            raise ConfigError(f"zenoh: Zenoh does not accept {key} = {json.dumps(value)}: {why}") from None
+            raise ConfigError(f"zenoh: Zenoh does not accept {key} = {json.dumps(value)}: {zenoh_error(exc)}") from None
     return zc
 
 
@@ -67,4 +72,4 @@ def open_session(cfg: ZenohConfig, role: str) -> zenoh.Session:
     except ConfigError:
         raise
     except Exception as exc:  # noqa: BLE001 - e.g. the listen port is taken
-        raise ConfigError(f"zenoh: cannot open a session ({exc}); check zenoh.listen / zenoh.connect") from None
+        raise ConfigError(f"zenoh: cannot open a session ({zenoh_error(exc)}); check zenoh.listen / zenoh.connect") from None
