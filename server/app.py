@@ -115,6 +115,9 @@ class CameraInfo(BaseModel):
         "RMS residual of tag centres triangulated from that pair alone, pixels (tenths of a pixel: it agrees)")
     calibration_suspect: bool = Field(default=False, description="it disagrees with every other camera while other "
                                       "cameras agree: moved, or its calibration is wrong")
+    detection: dict | None = Field(default=None, description="second looks for missed tags (searches, recovered, "
+                                   "far_rejections) and, per wanted tag, size_px, margin, contrast_dn, blur_px and "
+                                   "reason: ok | too small | too dark | too blurred | not found")
     host: str | None = Field(default=None, description="a camera of an `armtrack camera` host: the Zenoh key its "
                              "detections come from (state 'down': the host is gone)")
     clock_offset_s: float | None = Field(default=None, description="the host's clock minus this node's, seconds, from "
@@ -314,8 +317,9 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
                 frames=st.frames, failures=st.failures, last_error=st.last_error, detect_ms=round(st.detect_ms, 3),
                 reprojection_error_px=cam.reprojection_error_px,
                 pair_agreement_px=round(agreement[name], 4) if name in agreement else None,
-                calibration_suspect=name in suspects, host=st.host, clock_offset_s=st.clock_offset_s,
-                clock_uncertainty_s=st.clock_uncertainty_s, lost_frames=st.lost_frames, late_frames=st.late_frames))
+                calibration_suspect=name in suspects, detection=st.detection, host=st.host,
+                clock_offset_s=st.clock_offset_s, clock_uncertainty_s=st.clock_uncertainty_s,
+                lost_frames=st.lost_frames, late_frames=st.late_frames))
         return out
 
     @app.get("/v1/health", response_model=Health, dependencies=auth)

@@ -63,12 +63,18 @@ class CameraStatus:
     last_error: str | None = None
     fps: float = 0.0
     detect_ms: float = 0.0
+    # the detector's second looks and per-tag diagnostics (tracker/detect/research.py): size,
+    # margin, contrast, blur and why a wanted tag is missed; refreshed every STATUS_EVERY frames
+    detection: dict | None = None
     # cameras of `armtrack camera` hosts (tracker/net/remote.py); None / 0 for local cameras
     host: str | None = None  # the Zenoh key expression its detections come from
     clock_offset_s: float | None = None  # the host's clock minus this node's
     clock_uncertainty_s: float | None = None  # the true offset is within this of clock_offset_s
     lost_frames: int = 0  # frames the host sent that never arrived (gaps in its frame counter)
     late_frames: int = 0  # frames that arrived after every instant they could serve (not fused)
+
+
+STATUS_EVERY = 15
 
 
 @dataclass(frozen=True)
@@ -154,6 +160,8 @@ class CameraWorker(threading.Thread):
                 st.state = "running"
                 st.last_frame_time = t_cap
                 st.detect_ms = 0.9 * st.detect_ms + 0.1 * dt * 1e3 if st.frames > 1 else dt * 1e3
+                if st.frames % STATUS_EVERY == 1 and hasattr(self.detector, "status"):
+                    st.detection = self.detector.status()
                 self._times.append(time.monotonic())
                 if len(self._times) >= 2:
                     st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)

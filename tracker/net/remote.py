@@ -133,6 +133,7 @@ class RemoteCamera:
         self.host_state = st
         with self._lock:
             self.status.detect_ms = float(st.get("detect_ms", 0.0))
+            self.status.detection = st.get("detection")  # the host detector's diagnostics
             if st.get("state") in ("retrying", "failed") and self.status.state != "down":
                 self.status.state = st["state"]
                 self.status.last_error = st.get("last_error")
