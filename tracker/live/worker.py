@@ -66,6 +66,12 @@ class CameraStatus:
     # the detector's second looks and per-tag diagnostics (tracker/detect/research.py): size,
     # margin, contrast, blur and why a wanted tag is missed; refreshed every STATUS_EVERY frames
     detection: dict | None = None
+    # cameras of `armtrack camera` hosts (tracker/net/remote.py); None / 0 for local cameras
+    host: str | None = None  # the Zenoh key expression its detections come from
+    clock_offset_s: float | None = None  # the host's clock minus this node's
+    clock_uncertainty_s: float | None = None  # the true offset is within this of clock_offset_s
+    lost_frames: int = 0  # frames the host sent that never arrived (gaps in its frame counter)
+    late_frames: int = 0  # frames that arrived after every instant they could serve (not fused)
 
 
 STATUS_EVERY = 15
@@ -80,6 +86,7 @@ class CameraFrame:
     image: np.ndarray | None = None  # kept only when a sink wants images
     source_index: int | None = None  # the source's own frame number, where it has one
     ready_time: float | None = None  # monotonic seconds when the detections were done
+    image_size: tuple[int, int] | None = None  # (width, height) px of the frame
 
 
 class CameraWorker(threading.Thread):
@@ -159,7 +166,8 @@ class CameraWorker(threading.Thread):
                 if len(self._times) >= 2:
                     st.fps = (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
                 self.out.put(CameraFrame(self.source.name, t_cap, seq, dets, img if self.keep_images else None,
-                                         getattr(self.source, "last_index", None), time.monotonic()))
+                                         getattr(self.source, "last_index", None), time.monotonic(),
+                                         (img.shape[1], img.shape[0])))
                 seq += 1
                 delay = self._backoff[0]
             except Exception as exc:  # noqa: BLE001 - any camera fault: report, back off, retry
