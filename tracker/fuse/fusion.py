@@ -23,6 +23,7 @@ from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
 from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
+from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
 from tracker.fuse.stat_gate import DEFAULT_TAIL, select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
@@ -75,80 +76,7 @@ class FusionSettings:
                              f"{self.false_rejection_rate}")
 
 
-@dataclass(frozen=True)
-class _Views:
-    """One tag in the cameras that saw it (sorted by name), distortion removed."""
-
-    names: tuple[str, ...]
-    Ms: np.ndarray  # (V, 3, 4)
-    centers_uv: np.ndarray  # (V, 2) ideal pixels
-    corners_uv: np.ndarray  # (V, 4, 2) ideal pixels
-    sigma_px: np.ndarray  # (V,) pixel noise the time alignment added to each view
-    ray_mats: np.ndarray  # (V, 3, 3) ideal pixel -> world ray direction (Camera.pixel_to_ray)
-
-    def take(self, idx) -> _Views:
-        idx = list(idx)
-        return _Views(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx],
-                      self.sigma_px[idx], self.ray_mats[idx])
-
-    def gates_px(self, gate_px: float) -> np.ndarray:
-        """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
-        return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
-
-    def noise_sigmas(self, noise: NoiseModel, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(V,) each view's centre noise and (V,) its per-corner noise for the square fit (px).
-        pooled: the cameras' scales replaced by their RMS (the fit's weights then differ by tag
-        size and alignment only: with 3-4 cameras the residuals cannot tell which camera's
-        calibration is off, and weights learnt per camera were measured to cost accuracy)."""
-        s_c, side = noise.camera_scales(self.names), tag_side_px(self.corners_uv)
-        if pooled:
-            s_c = np.full_like(s_c, np.median(s_c))
-        return noise.center_sigma(s_c, side, self.sigma_px), noise.corner_sigma_eff(s_c, side, self.sigma_px)
-
-    def rays(self) -> np.ndarray:
-        """(V, 3) unit viewing rays of the tag centre."""
-        return _unit_rays(self.ray_mats, self.centers_uv)
-
-
-def _unit_rays(ray_mats: np.ndarray, centers_uv: np.ndarray) -> np.ndarray:
-    """ray_mats (..., 3, 3), centers_uv (..., 2) ideal pixels -> (..., 3) unit rays."""
-    h = np.concatenate([centers_uv, np.ones(centers_uv.shape[:-1] + (1,))], axis=-1)
-    d = np.einsum("...ij,...j->...i", ray_mats, h)
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def undistorted_joint_views(dets_per_joint: list[dict[str, TagDetection]], cameras: dict[str, Camera]) -> list[_Views]:
-    """Every joint's tag in every camera that saw it, distortion removed: one undistortion
-    call per camera for all the tags it saw (centre and corners: 5 points a tag)."""
-    by_cam: dict[str, list[tuple[int, TagDetection]]] = {}
-    for j, dets in enumerate(dets_per_joint):
-        for n, d in dets.items():
-            by_cam.setdefault(n, []).append((j, d))
-    ideal: dict[tuple[int, str], np.ndarray] = {}
-    for n, items in by_cam.items():
-        raw = np.empty((len(items), 5, 2))
-        for k, (_, d) in enumerate(items):
-            raw[k, 0] = d.center_px
-            raw[k, 1:] = d.corners_px
-        pts = cameras[n].undistort_pixels(raw.reshape(-1, 2)).reshape(-1, 5, 2)
-        for k, (j, _) in enumerate(items):
-            ideal[(j, n)] = pts[k]
-    out = []
-    for j, dets in enumerate(dets_per_joint):
-        names = tuple(sorted(dets))
-        pts = np.array([ideal[(j, n)] for n in names]).reshape(-1, 5, 2)
-        out.append(_Views(names, np.array([cameras[n].projection_matrix for n in names]).reshape(-1, 3, 4),
-                          pts[:, 0], pts[:, 1:], np.array([dets[n].alignment_sigma_px for n in names], dtype=np.float64),
-                          np.array([cameras[n].pixel_to_ray for n in names]).reshape(-1, 3, 3)))
-    return out
-
-
-def undistorted_views(dets: dict[str, TagDetection], cameras: dict[str, Camera]) -> _Views:
-    """One tag's centre and corners in every camera that saw it (sorted by name)."""
-    return undistorted_joint_views([dets], cameras)[0]
-
-
-def _orientation_from_corners(v: _Views, local: np.ndarray) -> np.ndarray | None:
+def _orientation_from_corners(v: JointViews, local: np.ndarray) -> np.ndarray | None:
     X = triangulate_points_dlt(v.Ms, v.corners_uv)
     if not np.all(np.isfinite(X)):
         return None
@@ -162,7 +90,7 @@ def _confident(cov: np.ndarray, settings: FusionSettings) -> bool:
     return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0))) <= settings.max_position_sigma_m
 
 
-def _mono(name: str, tag_id: int, v: _Views, cameras: dict[str, Camera], local: np.ndarray,
+def _mono(name: str, tag_id: int, v: JointViews, cameras: dict[str, Camera], local: np.ndarray,
           settings: FusionSettings, rejected: tuple[str, ...]) -> JointEstimate | None:
     """One view left: the camera whose tag looks largest (best depth from size)."""
     if not settings.allow_mono or len(v.names) == 0:
@@ -181,13 +109,13 @@ def _mono(name: str, tag_id: int, v: _Views, cameras: dict[str, Camera], local: 
                          rejected + others)
 
 
-def _usable_pairs(v: _Views, settings: FusionSettings) -> list[tuple[int, int]]:
+def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, int]]:
     rays = v.rays()
     return [(i, j) for i, j in combinations(range(len(v.names)), 2)
             if max_ray_angle_deg(rays[[i, j]]) >= settings.min_ray_angle_deg]
 
 
-def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray, settings: FusionSettings,
+def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndarray, settings: FusionSettings,
                            cameras: dict[str, Camera], noise: NoiseModel | None = None) -> JointEstimate | None:
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
     if len(v.names) < 2:
@@ -218,7 +146,7 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: _Views, local: np.ndarray,
 class _Gated:
     """A joint whose views passed the gate and the ray-angle check: ready for the fit."""
 
-    views: _Views
+    views: JointViews
     rejected: tuple[str, ...]
     X0: np.ndarray  # (3,) metres, the DLT point of the centres
     # gate chi2, per used view: the square fit's corner noise (px) and the variance (px^2) of
@@ -227,7 +155,7 @@ class _Gated:
     other_var_px2: np.ndarray | None = None
 
 
-def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
+def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
                 cameras: dict[str, Camera], noise: NoiseModel) -> list[JointEstimate | _Gated | None]:
     """Gate every joint's views on its centre's DLT residuals (joints with the same number of
     views in one batch); too few views or rays too parallel end in the mono fallback (a
@@ -243,7 +171,7 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
         vs = [joints[i][2] for i in idx]
         Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
         align = np.array([v.sigma_px for v in vs])
-        gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # _Views.gates_px, batched
+        gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # JointViews.gates_px, batched
         corner_sig = other = None
         if settings.gate == "chi2":  # every view's noise at once (noise.py): (B, V) arrays
             s_c = np.array([noise.camera_scales(v.names) for v in vs])
@@ -252,14 +180,14 @@ def _nview_gate(joints: list[tuple[str, int, _Views, np.ndarray]], settings: Fus
             other = det2 / 4 + align**2
             inliers, X0, _ = select_views_chi2(Ms, uvs, np.sqrt(s_c**2 + other), gates, settings.false_rejection_rate,
                                                tail=settings.gate_tail)
-            # the fit's weights: the kept views' scales pooled (see _Views.noise_sigmas)
+            # the fit's weights: the kept views' scales pooled (see JointViews.noise_sigmas)
             kept = inliers | ~inliers.any(axis=1, keepdims=True)
             sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
             pooled = (sv[rows, (n - 1) // 2] + sv[rows, n // 2])[:, None] / 2  # the median of the kept
             corner_sig = np.sqrt(pooled**2 + det2 + align**2)
         else:
             inliers, X0 = select_views_batch(Ms, uvs, gates)
-        angles = max_ray_angles_deg(_unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
+        angles = max_ray_angles_deg(unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
                                     inliers)
         for k, i in enumerate(idx):
             name, tag_id, v, local = joints[i]
@@ -326,7 +254,7 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
     return out
 
 
-def fuse_nview_joints(joints: list[tuple[str, int, _Views, np.ndarray]], settings: FusionSettings,
+def fuse_nview_joints(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
                       cameras: dict[str, Camera], noise: NoiseModel | None = None) -> list[JointEstimate | None]:
     """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
     set, gated and fitted in batches; one result (or None) per joint, in order. noise: the
@@ -370,7 +298,7 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
     return _with_pair_residuals(out, views)
 
 
-def _with_pair_residuals(estimates: list[JointEstimate | None], views: list[_Views]) -> list[JointEstimate | None]:
+def _with_pair_residuals(estimates: list[JointEstimate | None], views: list[JointViews]) -> list[JointEstimate | None]:
     """The estimates, each with the epipolar consistency of every pair of cameras that saw
     its tag: the RMS reprojection residual (px) of the centre triangulated from that pair
     alone (all pairs of all joints in one call). A pair of well-calibrated cameras agrees to
