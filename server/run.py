@@ -13,6 +13,7 @@ import threading
 import time
 
 from tracker.errors import ConfigError
+from tracker.live.signals import stop_on_signals
 
 log = logging.getLogger("armtrack.server")
 
@@ -208,17 +209,16 @@ def _serve_from_process(settings, pipeline, stop: threading.Event, banner, durat
                         rerun_info=None, frame_sets: int | None = None) -> None:
     """The server in a process of its own (server/process.py); this process tracks until
     SIGINT/SIGTERM, the duration, or the server's end."""
-    import signal
-
     from server.process import ServerProcess
 
     srv = ServerProcess(settings, pipeline, log_level=logging.getLogger().getEffectiveLevel(), rerun=rerun_info)
     srv.launch()  # the server starts while the cameras do
-    done = threading.Event()
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, lambda signum, frame: done.set())
+    with stop_on_signals() as done:
+        _track_until_stopped(settings, pipeline, srv, stop, done, banner, duration_s, frame_sets)
+
+
+def _track_until_stopped(settings, pipeline, srv, stop: threading.Event, done: threading.Event, banner,
+                         duration_s: float | None, frame_sets: int | None) -> None:
     try:
         pipeline.start()
         try:
@@ -239,5 +239,3 @@ def _serve_from_process(settings, pipeline, stop: threading.Event, banner, durat
         srv.stop()
         pipeline.stop()
         log.info("tracking stopped")
-        for sig, handler in old.items():
-            signal.signal(sig, handler)

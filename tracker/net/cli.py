@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
+
+from tracker.live.signals import stop_on_signals
 
 log = logging.getLogger("armtrack.net")
 
@@ -16,11 +17,13 @@ def run_camera_host(cfg, cameras: list[str] | None, duration_s: float | None = N
     from tracker.net.host import CameraHost
 
     host = CameraHost(cfg, cameras, epoch=epoch, roi_tracking=roi_tracking)
-    done = threading.Event()
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, lambda signum, frame: done.set())
+    with stop_on_signals() as done:
+        _publish_until_stopped(cfg, host, done, duration_s)
+    print("camera host stopped", flush=True)
+    return 0
+
+
+def _publish_until_stopped(cfg, host, done: threading.Event, duration_s: float | None) -> None:
     try:
         host.start()
         for name in host.cameras:
@@ -30,10 +33,6 @@ def run_camera_host(cfg, cameras: list[str] | None, duration_s: float | None = N
             done.wait(0.2)
     finally:
         host.stop()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-    print("camera host stopped", flush=True)
-    return 0
 
 
 def cmd_camera(a: argparse.Namespace) -> int:
