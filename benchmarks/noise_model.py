@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -155,29 +154,13 @@ def main() -> None:
     d = SHARED / "opencv-chessboards"
     if d.is_dir():
         from calibration.boards import Board
-        from calibration.dataset import intrinsics_from_folder
-        from calibration.stereo import calibrate_stereo
-        from tracker.geometry.camera import Camera
-        from tracker.io.rig import CameraRig
+        from calibration.stereo import stereo_from_photos
         from tracker.io.scene import BoardSpec
 
         board = Board(BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0))
         with tempfile.TemporaryDirectory() as tmp:
-            res = {}
-            for side in ("left", "right"):
-                f = Path(tmp) / side
-                f.mkdir()
-                for p in sorted(d.glob(f"{side}*.jpg")):
-                    shutil.copy(p, f / p.name.replace(side, ""))
-                res[side] = intrinsics_from_folder(f, board)
-        st = calibrate_stereo(res["left"].views, res["right"].views, res["left"].intrinsics, res["right"].intrinsics)
-        srig = CameraRig.from_cameras([Camera("left", res["left"].intrinsics, np.eye(3), np.zeros(3), res["left"].rms_px),
-                                       Camera("right", res["right"].intrinsics, st.R, st.t, res["right"].rms_px)])
-        right = {v.name: v for v in res["right"].views}
-        obs, pts_b = {}, {}
-        for k, v in enumerate(res["left"].views):
-            for i, (pl, pr, ob) in enumerate(zip(v.image_px, right[v.name].image_px, v.object_m)):
-                obs[(k, i)], pts_b[(k, i)] = {"left": pl, "right": pr}, ob
+            sp = stereo_from_photos(d, board, Path(tmp))
+        srig, obs, pts_b = sp.rig, sp.observations, sp.board_points
         for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
                             ("nview chi2 gate", "nview", "chi2")):
             pts, covs, _ = triangulate_observations(srig, obs, m, gate=g)

@@ -37,36 +37,17 @@ def test_real_chessboard_stereo_corners_match_the_board(shared_data, tmp_path):
     """OpenCV's stereo sample photos: calibrate both cameras and the pair from the images,
     triangulate every corner of every pair (13 x 54), and hold the distances between the
     corners of each view to the board's (square units)."""
-    import shutil
-
     from calibration.boards import Board
-    from calibration.dataset import intrinsics_from_folder
-    from calibration.stereo import calibrate_stereo
-    from tracker.geometry.camera import Camera
-    from tracker.io.rig import CameraRig
+    from calibration.stereo import stereo_from_photos
     from tracker.io.scene import BoardSpec
 
     src = shared_data / "opencv-chessboards"
     if not src.is_dir():
         pytest.skip(f"opencv-chessboards not found at {src}")
     board = Board(BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0))
-    res = {}
-    for side in ("left", "right"):
-        d = tmp_path / side
-        d.mkdir()
-        for p in sorted(src.glob(f"{side}*.jpg")):
-            shutil.copy(p, d / p.name.replace(side, ""))
-        res[side] = intrinsics_from_folder(d, board)
-    st = calibrate_stereo(res["left"].views, res["right"].views, res["left"].intrinsics, res["right"].intrinsics)
+    sp = stereo_from_photos(src, board, tmp_path)
+    st, rig, obs, pts_board = sp.stereo, sp.rig, sp.observations, sp.board_points
     assert st.pairs == 13 and abs(st.rms_px - 0.447) < 0.05  # the data README's reference
-    rig = CameraRig.from_cameras([Camera("left", res["left"].intrinsics, np.eye(3), np.zeros(3), res["left"].rms_px),
-                                  Camera("right", res["right"].intrinsics, st.R, st.t, res["right"].rms_px)])
-    right = {v.name: v for v in res["right"].views}
-    obs, pts_board = {}, {}
-    for k, v in enumerate(res["left"].views):
-        for i, (pl, pr, ob) in enumerate(zip(v.image_px, right[v.name].image_px, v.object_m)):
-            obs[(k, i)] = {"left": pl, "right": pr}
-            pts_board[(k, i)] = ob
     dlt, _, _ = triangulate_observations(rig, obs, "dlt")
     nv, covs, _ = triangulate_observations(rig, obs, "nview")
     e_dlt, _ = board_distance_errors(dlt, pts_board)
