@@ -22,57 +22,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.datatypes import FrameSet  # noqa: E402
-from tracker.detect.detector import TagDetector  # noqa: E402
 from tracker.fuse.fusion import FusionSettings  # noqa: E402
 from tracker.fuse.noise import NoiseModel, RunningNoise  # noqa: E402
 from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
-from tracker.fuse.points import dlt_points  # noqa: E402
-from tracker.io.config import SimCameraSpec, SimRealism, default_sim_settings  # noqa: E402
 from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
-from tracker.sim.cache import cache_root, cached_sim_frames  # noqa: E402
-from tracker.sim.realism import knocked, realistic_rig, spoilt_views  # noqa: E402
-from tracker.sim.scene import SimWorld  # noqa: E402
+from tracker.sim.realism import knocked, spoilt_views  # noqa: E402
+from tracker.sim.evaluate import dlt_center_errors, four_camera_scene  # noqa: E402
 
 SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
-TARGET = np.array([0.0, 0.25, 0.2])
 GATES = {"nview (threshold gate, before)": FusionSettings(gate="threshold"), "nview (chi2 gate, now)": FusionSettings()}
-
-
-def four_cameras() -> list[SimCameraSpec]:
-    az, el = np.radians([-145, -108, -72, -35]), np.radians([35, 45, 30, 40])
-    return [SimCameraSpec(name=f"cam{k}", position_m=tuple(TARGET + 1.7 * np.array(
-        [np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])), look_at_m=tuple(TARGET))
-        for k, (a, e) in enumerate(zip(az, el))]
-
-
-def scene(realistic: bool, n: int):
-    """(world, rig given to the tracker, frame sets of detections)."""
-    extra = dict(noise_sigma_dn=4.0, blur_sigma_px=0.9, realism=SimRealism(calibration_error_px=0.5)) if realistic else {}
-    sim = default_sim_settings(frames=n, seed=6, cameras=four_cameras(), **extra)
-    world = SimWorld(sim)
-    frames = cached_sim_frames(sim, n, cache_dir=cache_root() / "tests", progress=True)
-    det = TagDetector()
-    sets = [FrameSet(f, f / sim.fps, {c: det.detect(np.asarray(frames[c][f]), c, f) for c in world.rig.names})
-            for f in range(n)]
-    det.close()
-    return world, realistic_rig(sim, world.rig), sets
-
-
-def dlt_errors(world, rig, sets, cams) -> np.ndarray:
-    out = []
-    for fs in sets:
-        truth = world.true_centers(fs.frame)
-        by: dict = {}
-        for c in cams:
-            for d in fs.detections.get(c, []):
-                by.setdefault(d.tag_id, {})[c] = d
-        for tid, dets in by.items():
-            if tid in truth and len(dets) >= 2:
-                ns = sorted(dets)
-                Ms = np.array([[rig[c].projection_matrix for c in ns]])
-                uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
-                out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
-    return np.array(out)
 
 
 def fused_errors(world, rig, sets, cams, method: str, settings: FusionSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +58,7 @@ def _row(label, e, z=None, extra=()):
 
 
 def method_rows(world, rig, sets, cams, extra) -> list:
-    rows = [_row("plain DLT (centres, all views)", dlt_errors(world, rig, sets, cams), None, extra)]
+    rows = [_row("plain DLT (centres, all views)", dlt_center_errors(world, rig, sets, cams), None, extra)]
     rows.append(_row("pairwise_centroid (paper)", *fused_errors(world, rig, sets, cams, "pairwise_centroid",
                                                                FusionSettings()), extra))
     for label, s in GATES.items():
@@ -112,7 +70,7 @@ def scene_rows(n: int) -> str:
     """Ideal vs realistic, 3 and 4 cameras, every method (the table accuracy.py shows too)."""
     rows = []
     for realistic in (False, True):
-        world, rig, sets = scene(realistic, n)
+        world, rig, sets = four_camera_scene(n, realistic, progress=True)
         for k in (3, 4):
             rows += method_rows(world, rig, sets, rig.names[:k], ("realistic" if realistic else "ideal", k))
     return md_table(["scene", "cameras", "method", "n", "median mm", "p96 mm", "median z"], rows)
@@ -131,7 +89,7 @@ def main() -> None:
            "median of each error normalised by its reported covariance, sqrt(e' C^-1 e); honest = 1.54 "
            "(3-d Gaussian), within a factor of 2 = 0.77-3.1.\n",
            "### Ideal vs realistic, every method\n\n" + scene_rows(a.sets) + "\n"]
-    world, rig, sets = scene(True, a.sets)
+    world, rig, sets = four_camera_scene(a.sets, True, progress=True)
     rows = []
     for k in (3, 4):
         cams = rig.names[:k]

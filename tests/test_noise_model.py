@@ -9,60 +9,23 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import FrameSet
-from tracker.detect.detector import TagDetector
 from tracker.fuse.fusion import FusionSettings
 from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.fuse.pipeline import fuse_frameset
-from tracker.fuse.points import dlt_points
 from tracker.geometry.camera import Camera
-from tracker.io.config import SimCameraSpec, SimRealism, default_sim_settings
+from tracker.io.config import default_sim_settings
 from tracker.io.rig import CameraRig
-from tracker.sim.cache import cached_sim_frames, cache_root
-from tracker.sim.realism import knocked, realistic_rig, reprojection_rms_px, spoilt_views, working_volume
+from tracker.sim.evaluate import dlt_center_errors, four_camera_scene
+from tracker.sim.realism import knocked, reprojection_rms_px, spoilt_views, working_volume
 from tracker.sim.scene import SimWorld
 
 N_SETS = 24
-TARGET = np.array([0.0, 0.25, 0.2])
-
-
-def four_cameras() -> list[SimCameraSpec]:
-    az = np.radians([-145, -108, -72, -35])
-    el = np.radians([35, 45, 30, 40])
-    return [SimCameraSpec(name=f"cam{k}", position_m=tuple(TARGET + 1.7 * np.array([np.cos(a) * np.cos(e),
-                          np.sin(a) * np.cos(e), np.sin(e)])), look_at_m=tuple(TARGET)) for k, (a, e) in
-            enumerate(zip(az, el))]
 
 
 @pytest.fixture(scope="module")
 def realistic():
     """(world, rig given to the tracker, detections per frame set) of the realistic 4-camera scene."""
-    sim = default_sim_settings(frames=N_SETS, seed=6, cameras=four_cameras(), noise_sigma_dn=4.0, blur_sigma_px=0.9,
-                               realism=SimRealism(calibration_error_px=0.5))
-    world = SimWorld(sim)
-    frames = cached_sim_frames(sim, N_SETS, cache_dir=cache_root() / "tests", progress=False)
-    det = TagDetector()
-    sets = [FrameSet(f, f / sim.fps, {c: det.detect(np.asarray(frames[c][f]), c, f) for c in world.rig.names})
-            for f in range(N_SETS)]
-    det.close()
-    return world, realistic_rig(sim, world.rig), sets
-
-
-def _dlt_errors(world, rig, sets, cams):
-    out = []
-    for fs in sets:
-        truth = world.true_centers(fs.frame)
-        by = {}
-        for c in cams:
-            for d in fs.detections[c]:
-                by.setdefault(d.tag_id, {})[c] = d
-        for tid, dets in by.items():
-            if tid not in truth or len(dets) < 2:
-                continue
-            ns = sorted(dets)
-            Ms = np.array([[rig[c].projection_matrix for c in ns]])
-            uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
-            out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
-    return np.array(out)
+    return four_camera_scene(N_SETS, realistic=True)
 
 
 def _nview(world, rig, sets, cams, settings=FusionSettings()):
@@ -97,7 +60,7 @@ def test_realistic_rig_has_real_calibration_sized_errors(realistic):
 def test_realistic_nview_never_worse_than_dlt_and_covariance_honest(realistic, cams):
     world, rig, sets = realistic
     names = rig.names[:cams]
-    dlt = _dlt_errors(world, rig, sets, names)
+    dlt = dlt_center_errors(world, rig, sets, names)
     nv, z = _nview(world, rig, sets, names)
     print(f"{cams} cams: dlt median {1e3 * np.median(dlt):.3f} p96 {1e3 * np.percentile(dlt, 96):.3f} mm; nview median "
           f"{1e3 * np.median(nv):.3f} p96 {1e3 * np.percentile(nv, 96):.3f} mm; median z {np.median(z):.2f}")
@@ -123,7 +86,7 @@ def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, ki
         bad = sets
     else:
         bad = spoilt_views(sets, kind, names, seed=cams)
-    dlt = _dlt_errors(world, rig, bad, names)
+    dlt = dlt_center_errors(world, rig, bad, names)
     nv, z = _nview(world, rig, bad, names)
     print(f"{cams} cams {kind}: dlt p96 {1e3 * np.percentile(dlt, 96):.2f} mm, nview p96 "
           f"{1e3 * np.percentile(nv, 96):.2f} mm, median z {np.median(z):.2f}")

@@ -10,11 +10,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tracker.datatypes import TagDetection
+from tracker.datatypes import FrameSet, TagDetection
 from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.fuse.pipeline import Tracker
-from tracker.io.config import DetectorConfig, FusionConfig, SimSettings
-from tracker.sim.cache import cached_sim_frames
+from tracker.fuse.points import dlt_points
+from tracker.io.config import DetectorConfig, FusionConfig, SimCameraSpec, SimRealism, SimSettings, default_sim_settings
+from tracker.io.rig import CameraRig
+from tracker.sim.cache import cache_root, cached_sim_frames
+from tracker.sim.realism import realistic_rig
 from tracker.sim.scene import SimWorld
 
 LOOK_AT_M = np.array([0.0, 0.25, 0.2])  # the default simulated cameras' look-at point
@@ -162,3 +165,47 @@ def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorConfig
     extra["mono_nees_ratio"] = (float(np.median(mono_nees) / CHI2_3_MEDIAN) if mono_nees else float("nan"))
     return SimScore(n_frames, n_frames * len(scene.joints), dict(hist), wrong, wrong_used, dict(methods),
                     {m: np.array(v) for m, v in errs.items()}, np.array(nees), reported, extra)
+
+
+# ---------------------------------------------------------------------------- the four-camera scene
+def four_cameras(distance_m: float = 1.7) -> list[SimCameraSpec]:
+    """Four cameras around LOOK_AT_M at distance_m, spread in azimuth and elevation."""
+    az, el = np.radians([-145, -108, -72, -35]), np.radians([35, 45, 30, 40])
+    return [SimCameraSpec(name=f"cam{k}", position_m=tuple(LOOK_AT_M + distance_m * np.array(
+        [np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])), look_at_m=tuple(LOOK_AT_M))
+        for k, (a, e) in enumerate(zip(az, el))]
+
+
+def four_camera_scene(n_sets: int, realistic: bool = True, progress: bool = False
+                      ) -> tuple[SimWorld, CameraRig, list[FrameSet]]:
+    """(world, rig given to the tracker, detections of each frame set) of the four-camera
+    scene the noise model is judged on: realistic adds sensor noise 4 DN, blur 0.9 px and a rig
+    0.5 px RMS off (tracker/sim/realism.py). Frames come from the tests' render cache."""
+    extra = dict(noise_sigma_dn=4.0, blur_sigma_px=0.9, realism=SimRealism(calibration_error_px=0.5)) if realistic else {}
+    sim = default_sim_settings(frames=n_sets, seed=6, cameras=four_cameras(), **extra)
+    world = SimWorld(sim)
+    frames = cached_sim_frames(sim, n_sets, cache_dir=cache_root() / "tests", progress=progress)
+    det = TagDetector()
+    sets = [FrameSet(f, f / sim.fps, {c: det.detect(np.asarray(frames[c][f]), c, f) for c in world.rig.names})
+            for f in range(n_sets)]
+    det.close()
+    return world, realistic_rig(sim, world.rig), sets
+
+
+def dlt_center_errors(world: SimWorld, rig: CameraRig, sets: list[FrameSet], cameras: list[str]) -> np.ndarray:
+    """(N,) metres: plain DLT of every tag centre over all of `cameras` that saw it (two or
+    more), against the truth: the baseline nview is held to."""
+    out = []
+    for fs in sets:
+        truth = world.true_centers(fs.frame)
+        by: dict[int, dict[str, TagDetection]] = {}
+        for c in cameras:
+            for d in fs.detections.get(c, []):
+                by.setdefault(d.tag_id, {})[c] = d
+        for tid, dets in by.items():
+            if tid in truth and len(dets) >= 2:
+                ns = sorted(dets)
+                Ms = np.array([[rig[c].projection_matrix for c in ns]])
+                uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
+                out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
+    return np.array(out)
