@@ -76,6 +76,19 @@ def scene_rows(n: int) -> str:
     return md_table(["scene", "cameras", "method", "n", "median mm", "p96 mm", "median z"], rows)
 
 
+def real_rows(data: str, rig, obs, board_points, digits: int) -> list[list]:
+    """Rows of the real-camera table: plain DLT and nview with either gate, board-distance
+    errors x 1000 (mm for metres, thousandths of a square for square units)."""
+    rows = []
+    for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
+                        ("nview chi2 gate", "nview", "chi2")):
+        pts, covs, _ = triangulate_observations(rig, obs, m, gate=g)
+        e, z = board_distance_errors(pts, board_points, covs if m == "nview" else None)
+        rows.append([data, label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.{digits}f}",
+                     f"{1e3 * np.percentile(np.abs(e), 96):.{digits}f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sets", type=int, default=24)
@@ -103,12 +116,7 @@ def main() -> None:
     d = SHARED / "caliscope-4cam"
     if d.is_dir():
         crig, obs, board = read_caliscope(d)
-        for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
-                            ("nview chi2 gate", "nview", "chi2")):
-            pts, covs, _ = triangulate_observations(crig, obs, m, gate=g)
-            e, z = board_distance_errors(pts, board, covs if m == "nview" else None)
-            rows.append(["caliscope-4cam (mm)", label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.3f}",
-                         f"{1e3 * np.percentile(np.abs(e), 96):.3f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])
+        rows += real_rows("caliscope-4cam (mm)", crig, obs, board, digits=3)
     d = SHARED / "opencv-chessboards"
     if d.is_dir():
         from calibration.boards import Board
@@ -118,13 +126,7 @@ def main() -> None:
         board = Board(BoardSpec(type="chessboard", squares_x=10, squares_y=7, square_m=1.0))
         with tempfile.TemporaryDirectory() as tmp:
             sp = stereo_from_photos(d, board, Path(tmp))
-        srig, obs, pts_b = sp.rig, sp.observations, sp.board_points
-        for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
-                            ("nview chi2 gate", "nview", "chi2")):
-            pts, covs, _ = triangulate_observations(srig, obs, m, gate=g)
-            e, z = board_distance_errors(pts, pts_b, covs if m == "nview" else None)
-            rows.append(["opencv-chessboards (squares x 1000)", label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.2f}",
-                         f"{1e3 * np.percentile(np.abs(e), 96):.2f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])
+        rows += real_rows("opencv-chessboards (squares x 1000)", sp.rig, sp.observations, sp.board_points, digits=2)
     if rows:
         out.append("### Real cameras: distances between board corners against the board\n\n'median z' here: median "
                    "|error / predicted std| of each distance, honest = 0.674.\n\n" +
