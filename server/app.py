@@ -142,7 +142,7 @@ class Health(BaseModel):
 
 
 class Stats(BaseModel):
-    fps: float = Field(description="frame sets per second, recent")
+    fps: float = Field(description="frame sets per second of capture time, over the last 300 sets")
     frame_sets: int
     latency_ms: dict[str, float] = Field(description="capture -> fused, percentiles over the last "
                                          "latency_window_s seconds, milliseconds")

@@ -54,14 +54,16 @@ class LoopStats:
 
     def add(self, fused_at: float, latency_s: float, detect_latency_s: float) -> None:
         self.frame_sets += 1
-        self.set_times.append(fused_at)
+        self.set_times.append(fused_at - latency_s)  # the set's capture time
         self.last_latency_s = latency_s
         self.recent.append((fused_at, latency_s, detect_latency_s))
 
     def fps(self) -> float:
+        """Frame sets per second of capture time over the last 300 sets: the cameras' rate as
+        measured, so that a backlog fused quickly after a stall does not read as a rate above it."""
         if len(self.set_times) < 2:
             return 0.0
-        return (len(self.set_times) - 1) / max(self.set_times[-1] - self.set_times[0], 1e-9)
+        return (len(self.set_times) - 1) / max(max(self.set_times) - min(self.set_times), 1e-9)
 
     def _window(self, column: int) -> np.ndarray:
         recent = list(self.recent)
