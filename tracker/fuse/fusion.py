@@ -23,6 +23,7 @@ from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
 from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
+from tracker.fuse.nview_compiled import fuse_nview_compiled
 from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
 from tracker.fuse.stat_gate import DEFAULT_TAIL, select_views_chi2
 from tracker.geometry.triangulation import (
@@ -67,6 +68,9 @@ class FusionSettings:
     # the pixel noise the covariances assume at least (the residuals raise it when they show
     # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
     pixel_sigma_px: float = 0.3
+    # nview with gate chi2 and the corners through the compiled per-set kernel
+    # (tracker/fuse/nview_kernel.py); False: the numpy path, its reference
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if self.gate not in GATES:
@@ -277,9 +281,6 @@ def _check_method(method: str) -> None:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
 
 
-
-
-
 def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
                 method: str = "nview", settings: FusionSettings = FusionSettings(),
                 noise: NoiseModel | None = None) -> list[JointEstimate | None]:
@@ -293,6 +294,12 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
         noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
         out = [fuse_pairwise_centroid(name, tag_id, v, local, settings, cameras, noise)
                for name, tag_id, v, local in prepared]
+    elif settings.compiled and settings.gate == "chi2" and settings.use_corners:
+        noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
+        return fuse_nview_compiled(prepared, settings, noise,
+                                   lambda n, t, v, local, rej: _mono(n, t, v, cameras, local, settings, rej),
+                                   lambda n, t, u, rej, X0, corner_sig, other, local: _nview_finish(
+                                       n, t, _Gated(u, rej, X0, corner_sig, other), local, settings, None, noise))
     else:
         out = fuse_nview_joints(prepared, settings, cameras, noise)
     return _with_pair_residuals(out, views)

@@ -33,7 +33,7 @@ def fusion_settings(cfg: FusionConfig) -> FusionSettings:
     return FusionSettings(
         gate_px=cfg.gate_px, min_ray_angle_deg=cfg.min_ray_angle_deg, max_position_sigma_m=cfg.max_position_sigma_m,
         use_corners=cfg.use_corners, allow_mono=cfg.allow_mono, pixel_sigma_px=cfg.pixel_sigma_px,
-        gate=cfg.gate, false_rejection_rate=cfg.false_rejection_rate,
+        gate=cfg.gate, false_rejection_rate=cfg.false_rejection_rate, compiled=cfg.compiled,
     )
 
 

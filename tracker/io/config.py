@@ -179,6 +179,9 @@ class FusionConfig(_Strict):
     calibration_check_px: float = Field(default=0.15, gt=0, description="camera pairs whose tag centres, triangulated "
                                         "from the pair alone, reproject worse than this (median px) and than 4x the "
                                         "best pair disagree; a camera in no agreeing pair is calibration suspect")
+    compiled: bool = Field(default=True, description="nview with gate chi2 and the corners runs as one compiled call "
+                           "per frame set (numba, tracker/fuse/nview_kernel.py); false: the numpy path, the same maths "
+                           "(its reference, kept for comparison)")
 
 
 class CameraSourceConfig(_Strict):

@@ -1,0 +1,96 @@
+"""nview for the joints of one frame set through the compiled kernel (nview_kernel.py): the
+joints' views packed into padded arrays, one kernel call, JointEstimates built from what it
+returns. The default path (gate chi2, square fit on the corners); fusion.py keeps the numpy
+path (FusionSettings.compiled False) as the reference the kernel is tested against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from tracker.datatypes import JointEstimate
+from tracker.fuse.noise import REF_SIDE_PX, NoiseModel
+from tracker.fuse.nview_kernel import CENTRE_ONLY, FITTED, MONO_ALL, MONO_USED, nview_set
+from tracker.fuse.stat_gate import chi2_limits
+from tracker.fuse.views import JointViews
+
+if TYPE_CHECKING:
+    from tracker.fuse.fusion import FusionSettings
+
+MAX_VIEWS = 16  # stat_gate.select_views_chi2's limit
+MAX_ITER = 20  # square_fit.fit_tag_squares' default
+
+
+def kernel_inputs(views: list[JointViews], locals_: list[np.ndarray], noise: NoiseModel) -> tuple:
+    """The kernel's array arguments (before params, limits) for joints of >= 2 views each:
+    Ms (J, V, 3, 4), centres (J, V, 2), corners (J, V, 4, 2), alignment noise (J, V), camera
+    scales (J, V), ray matrices (J, V, 3, 3), n_views (J,) int64, local corners (J, 4, 3);
+    V the most views of any joint, the rest of each row zero."""
+    J, V = len(views), max(len(v.names) for v in views)
+    Ms, cuv, kuv = np.zeros((J, V, 3, 4)), np.zeros((J, V, 2)), np.zeros((J, V, 4, 2))
+    align, scale, rays = np.zeros((J, V)), np.ones((J, V)), np.zeros((J, V, 3, 3))
+    n_views = np.empty(J, np.int64)
+    for j, v in enumerate(views):
+        n = n_views[j] = len(v.names)
+        Ms[j, :n], cuv[j, :n], kuv[j, :n], align[j, :n], rays[j, :n] = v.Ms, v.centers_uv, v.corners_uv, v.sigma_px, \
+            v.ray_mats
+        scale[j, :n] = noise.camera_scales(v.names)
+    return Ms, cuv, kuv, align, scale, rays, n_views, np.array(locals_, dtype=np.float64).reshape(J, 4, 3)
+
+
+def kernel_params(settings: FusionSettings, noise: NoiseModel) -> np.ndarray:
+    """(8,) the kernel's scalar settings, in nview_kernel.PARAM_NAMES order."""
+    return np.array([settings.gate_px, settings.gate_tail, noise.corner_sigma_px, REF_SIDE_PX,
+                     settings.min_ray_angle_deg, settings.max_position_sigma_m, settings.robust_k, MAX_ITER],
+                    dtype=np.float64)
+
+
+def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
+                        noise: NoiseModel, mono: Callable, centre_only: Callable) -> list[JointEstimate | None]:
+    """fusion.fuse_nview_joints followed by fusion._with_pair_residuals, for gate chi2 and
+    use_corners: one JointEstimate (or None) per joint (name, tag_id, views, local corners
+    (4, 3) m), in order. mono(name, tag_id, views, local, rejected) is the one-view fallback;
+    centre_only(name, tag_id, used_views, rejected, X0, corner_sigma_px, other_var_px2, local)
+    the estimate from the centre alone where the corners could not be triangulated."""
+    out: list[JointEstimate | None] = [None] * len(joints)
+    multi = [i for i, j in enumerate(joints) if len(j[2].names) >= 2]
+    for i, (name, tag_id, v, local) in enumerate(joints):
+        if len(v.names) < 2:
+            out[i] = mono(name, tag_id, v, local, ())
+    if not multi:
+        return out
+    if max(len(joints[i][2].names) for i in multi) > MAX_VIEWS:
+        raise ValueError(f"select_views_chi2: at most {MAX_VIEWS} views")
+    args = kernel_inputs([joints[i][2] for i in multi], [joints[i][3] for i in multi], noise)
+    status, used, X0, R, t, cov, rms, quat, corner_sig, other, resid, pair = nview_set(
+        *args, kernel_params(settings, noise), chi2_limits(float(settings.false_rejection_rate)))
+    for k, i in enumerate(multi):
+        name, tag_id, v, local = joints[i]
+        n, st = len(v.names), int(status[k])
+        names = v.names
+        pairs = {(names[a], names[b]): float(pair[k, a, b]) for a in range(n) for b in range(a + 1, n)
+                 if np.isfinite(pair[k, a, b])}
+        keep = np.flatnonzero(used[k, :n])
+        if st == MONO_ALL:
+            e = mono(name, tag_id, v, local, ())
+        else:
+            u_names = tuple(names[c] for c in keep)
+            rejected = tuple(c for c in names if c not in u_names)
+            if st == FITTED:
+                view_noise = {c: (float(resid[k, a]), float(other[k, a])) for c, a in zip(u_names, keep)}
+                e = JointEstimate(name, tag_id, t[k], u_names, float(rms[k]), "nview", cov[k], quat[k], rejected,
+                                  pair_residuals_px=pairs, view_noise_px=view_noise)
+            elif st in (MONO_USED, CENTRE_ONLY):
+                u = v.take(keep) if len(keep) < n else v
+                e = (mono(name, tag_id, u, local, rejected) if st == MONO_USED else
+                     centre_only(name, tag_id, u, rejected, X0[k], corner_sig[k, keep], other[k, keep], local))
+            else:  # REJECTED: not finite, behind a camera or not confident
+                e = None
+        if e is not None and st != FITTED:
+            e = replace(e, pair_residuals_px=pairs)
+        out[i] = e
+    return out
