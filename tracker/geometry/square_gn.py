@@ -82,35 +82,55 @@ def _normal(r, J, wts, A, g):
 
 @njit(cache=True)
 def _solve6(A, b, x) -> bool:
-    """x = A^-1 b by Gaussian elimination with partial pivoting; False (x NaN) if singular."""
+    """x = A^-1 b by Gaussian elimination with partial pivoting; False (x NaN) if singular.
+    Scalar loops, no temporaries: this runs every iteration of every fit."""
     n = 6
     Ab = np.empty((n, n + 1))
-    Ab[:, :n] = A
-    Ab[:, n] = b
+    for i in range(n):
+        for j in range(n):
+            Ab[i, j] = A[i, j]
+        Ab[i, n] = b[i]
     for c in range(n):
-        p = c + np.argmax(np.abs(Ab[c:, c]))
+        p = c
+        for i in range(c + 1, n):
+            if abs(Ab[i, c]) > abs(Ab[p, c]):
+                p = i
         if Ab[p, c] == 0.0 or not np.isfinite(Ab[p, c]):
             x[:] = np.nan
             return False
         if p != c:
-            tmp = Ab[c].copy()
-            Ab[c] = Ab[p]
-            Ab[p] = tmp
+            for j in range(n + 1):
+                Ab[c, j], Ab[p, j] = Ab[p, j], Ab[c, j]
         for i in range(c + 1, n):
             f = Ab[i, c] / Ab[c, c]
-            Ab[i, c:] -= f * Ab[c, c:]
+            for j in range(c, n + 1):
+                Ab[i, j] -= f * Ab[c, j]
+    ok = True
     for i in range(n - 1, -1, -1):
-        x[i] = (Ab[i, n] - np.dot(Ab[i, i + 1:n], x[i + 1:n])) / Ab[i, i]
-    return np.all(np.isfinite(x))
+        acc = 0.0
+        for j in range(i + 1, n):
+            acc += Ab[i, j] * x[j]
+        x[i] = (Ab[i, n] - acc) / Ab[i, i]
+        ok = ok and np.isfinite(x[i])
+    return ok
 
 
 @njit(cache=True)
-def _rodrigues(w, out):
+def _rotate(w, R, out):
+    """out = exp([w]x) R (Rodrigues), 3x3 products as scalar loops."""
     th = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2)
     s_th = max(th, 1e-300)
     k0, k1, k2 = w[0] / s_th, w[1] / s_th, w[2] / s_th
-    K = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
-    out[:] = np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    K = ((0.0, -k2, k1), (k2, 0.0, -k0), (-k1, k0, 0.0))
+    sn, cs = np.sin(th), 1.0 - np.cos(th)
+    dR = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            kk = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j]
+            dR[i, j] = (1.0 if i == j else 0.0) + sn * K[i][j] + cs * kk
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = dR[i, 0] * R[0, j] + dR[i, 1] * R[1, j] + dR[i, 2] * R[2, j]
 
 
 @njit(cache=True)
@@ -125,7 +145,7 @@ def gauss_newton_squares(Ms, corners_uv, local, scale, R, t, active, huber, f_sc
     r, J = np.empty((N, 2)), np.empty((N, 2, 6))
     r_new, J_new = np.empty((N, 2)), np.empty((N, 2, 6))
     wts, w_new = np.empty(N), np.empty(N)
-    A, g, delta, dR = np.empty((6, 6)), np.empty(6), np.empty(6), np.empty((3, 3))
+    A, g, delta, neg_g, damped = np.empty((6, 6)), np.empty(6), np.empty(6), np.empty(6), np.empty((6, 6))
     R_new, t_new = np.empty((3, 3)), np.empty(3)
     for b in range(B):
         _system(R[b], t[b], Ms[b], corners_uv[b], local[b], scale[b], r, J)
@@ -136,20 +156,25 @@ def gauss_newton_squares(Ms, corners_uv, local, scale, R, t, active, huber, f_sc
             if not go:
                 break
             _normal(r, J, wts, A, g)
-            damped = A.copy()
             for i in range(6):
+                for j in range(6):
+                    damped[i, j] = A[i, j]
                 damped[i, i] += lam * (A[i, i] + 1e-12)
-            if not _solve6(damped, -g, delta):
+                neg_g[i] = -g[i]
+            if not _solve6(damped, neg_g, delta):
                 break  # broken: the state stays as it was
-            _rodrigues(delta[:3], dR)
-            R_new[:] = dR @ R[b]
-            t_new[:] = t[b] + delta[3:]
+            _rotate(delta, R[b], R_new)
+            for i in range(3):
+                t_new[i] = t[b, i] + delta[3 + i]
             _system(R_new, t_new, Ms[b], corners_uv[b], local[b], scale[b], r_new, J_new)
             cost_new = _robust(r_new, huber, f_scale, w_new)
             accept = cost_new <= cost
             # a step under 1e-7 rad / 1e-7 m is far below anything a camera resolves; a
             # rejected tiny step is the minimum's rounding noise: stopping there changes nothing
-            tiny = np.max(np.abs(delta)) < 1e-7
+            step = 0.0
+            for i in range(6):
+                step = max(step, abs(delta[i]))
+            tiny = step < 1e-7
             converged = tiny or (accept and cost - cost_new <= 1e-12 * max(cost, 1e-30))
             if accept:
                 R[b] = R_new
