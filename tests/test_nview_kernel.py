@@ -7,15 +7,16 @@ place, a camera knocked 1 degree), too few views (mono) and near-parallel rays.
 
 What must be equal: which estimates exist, their method, views used and rejected, and the
 pair residuals' keys; positions to 1e-9 m, covariances to 1e-9 of their largest element
-(99% of them; all to 1e-7, see below). Not to the last bit: the Gauss-Newton starts differ
+(99% of them, all to 1e-8: see below). Not to the last bit: the Gauss-Newton starts differ
 in their last bits (the kernel's DLT and kabsch SVDs are Jacobi's, numpy's LAPACK gesdd, and
 kabsch's products are summed in another order; with LAPACK's SVD in the kernel the
 differences stayed as large), and the fit stops once a step or the cost's decrease is
 negligible (square_gn.py), which leaves the two results up to a fraction of that last step
-apart: measured up to 3e-10 m, the median difference 6e-17 m. A corner in the Huber region
-(the corner 5 px off) has the weight threshold / distance, which follows that end point
-about 100 times more steeply than the position does, so its estimate's covariance differs
-by up to 2.2e-8 (measured; 2 of 792 fitted estimates above 1e-9).
+apart. Measured: positions up to 3.0e-10 m apart (median 6e-17 m), covariances up to 7.9e-10
+relative (median 1e-15). A covariance can move more than its position: a corner in the Huber
+region is weighted threshold / distance, which follows the fit's end point ~100 times more
+steeply than the position does (an earlier kabsch that stopped on its sweep limit gave one
+estimate with a corner 5 px off 2.2e-8), hence the 1e-8 bound on all of them.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from tracker.sim.realism import knocked, spoilt_detection, spoilt_views
 N_SETS = 24
 NUMPY, COMPILED = FusionSettings(compiled=False), FusionSettings()
 POSITION_M, PAIR_PX = 1e-9, 1e-9
-COV_REL, COV_REL_ALL = 1e-9, 1e-7  # 99% of the covariances, all of them (see above)
+COV_REL, COV_REL_ALL = 1e-9, 1e-8  # 99% of the covariances, all of them (see above)
 RESIDUAL_PX = 1e-6  # view_noise_px's centre residuals: 1e-9 m of position is ~1e-6 px at 1 m
 
 

@@ -34,11 +34,13 @@ def kernel_inputs(views: list[JointViews], locals_: list[np.ndarray], noise: Noi
     Ms, cuv, kuv = np.zeros((J, V, 3, 4)), np.zeros((J, V, 2)), np.zeros((J, V, 4, 2))
     align, scale, rays = np.zeros((J, V)), np.ones((J, V)), np.zeros((J, V, 3, 3))
     n_views = np.empty(J, np.int64)
+    names = sorted({c for v in views for c in v.names})
+    scales = dict(zip(names, noise.camera_scales(names).tolist()))
     for j, v in enumerate(views):
         n = n_views[j] = len(v.names)
         Ms[j, :n], cuv[j, :n], kuv[j, :n], align[j, :n], rays[j, :n] = v.Ms, v.centers_uv, v.corners_uv, v.sigma_px, \
             v.ray_mats
-        scale[j, :n] = noise.camera_scales(v.names)
+        scale[j, :n] = [scales[c] for c in v.names]
     return Ms, cuv, kuv, align, scale, rays, n_views, np.array(locals_, dtype=np.float64).reshape(J, 4, 3)
 
 
@@ -68,21 +70,23 @@ def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], s
     args = kernel_inputs([joints[i][2] for i in multi], [joints[i][3] for i in multi], noise)
     status, used, X0, R, t, cov, rms, quat, corner_sig, other, resid, pair = nview_set(
         *args, kernel_params(settings, noise), chi2_limits(float(settings.false_rejection_rate)))
+    # as Python lists: indexing numpy arrays element by element costs more than the kernel
+    status_l, used_l, rms_l, resid_l, other_l, pair_l = (a.tolist() for a in (status, used, rms, resid, other, pair))
     for k, i in enumerate(multi):
         name, tag_id, v, local = joints[i]
-        n, st = len(v.names), int(status[k])
-        names = v.names
-        pairs = {(names[a], names[b]): float(pair[k, a, b]) for a in range(n) for b in range(a + 1, n)
-                 if np.isfinite(pair[k, a, b])}
-        keep = np.flatnonzero(used[k, :n])
+        names, st = v.names, status_l[k]
+        n = len(names)
+        pk = pair_l[k]
+        pairs = {(names[a], names[b]): pk[a][b] for a in range(n) for b in range(a + 1, n) if pk[a][b] == pk[a][b]}
+        keep = [c for c in range(n) if used_l[k][c]]
         if st == MONO_ALL:
             e = mono(name, tag_id, v, local, ())
         else:
             u_names = tuple(names[c] for c in keep)
-            rejected = tuple(c for c in names if c not in u_names)
+            rejected = tuple(names[c] for c in range(n) if not used_l[k][c])
             if st == FITTED:
-                view_noise = {c: (float(resid[k, a]), float(other[k, a])) for c, a in zip(u_names, keep)}
-                e = JointEstimate(name, tag_id, t[k], u_names, float(rms[k]), "nview", cov[k], quat[k], rejected,
+                view_noise = {names[c]: (resid_l[k][c], other_l[k][c]) for c in keep}
+                e = JointEstimate(name, tag_id, t[k], u_names, rms_l[k], "nview", cov[k], quat[k], rejected,
                                   pair_residuals_px=pairs, view_noise_px=view_noise)
             elif st in (MONO_USED, CENTRE_ONLY):
                 u = v.take(keep) if len(keep) < n else v

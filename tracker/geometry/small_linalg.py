@@ -28,7 +28,9 @@ def jacobi_svd(A, m, n, Q):
                     a += A[i, p] * A[i, p]
                     b += A[i, q] * A[i, q]
                     g += A[i, p] * A[i, q]
-                if g == 0.0 or abs(g) <= 1e-15 * np.sqrt(a * b):
+                # orthogonal to rounding, or one column rounding noise (kabsch's planar tag
+                # has a zero singular value, whose column stays noise that no rotation makes orthogonal)
+                if g == 0.0 or abs(g) <= 1e-15 * np.sqrt(a * b) or min(a, b) <= 1e-30 * max(a, b):
                     continue
                 rotated = True
                 zeta = (b - a) / (2.0 * g)
