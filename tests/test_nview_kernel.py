@@ -7,7 +7,7 @@ place, a camera knocked 1 degree), too few views (mono) and near-parallel rays.
 
 What must be equal: which estimates exist, their method, views used and rejected, and the
 pair residuals' keys; positions to 1e-9 m, covariances to 1e-9 of their largest element
-(99% of them, all to 1e-8: see below). Not to the last bit: the Gauss-Newton starts differ
+(99% of them, all to 1e-7: see below). Not to the last bit: the Gauss-Newton starts differ
 in their last bits (the kernel's DLT and kabsch SVDs are Jacobi's, numpy's LAPACK gesdd, and
 kabsch's products are summed in another order; with LAPACK's SVD in the kernel the
 differences stayed as large), and the fit stops once a step or the cost's decrease is
@@ -15,8 +15,10 @@ negligible (square_gn.py), which leaves the two results up to a fraction of that
 apart. Measured: positions up to 3.0e-10 m apart (median 6e-17 m), covariances up to 7.9e-10
 relative (median 1e-15). A covariance can move more than its position: a corner in the Huber
 region is weighted threshold / distance, which follows the fit's end point ~100 times more
-steeply than the position does (an earlier kabsch that stopped on its sweep limit gave one
-estimate with a corner 5 px off 2.2e-8), hence the 1e-8 bound on all of them.
+steeply than the position does; for the estimates with a corner 5 px off the largest
+difference was 7.9e-10, 1.3e-8 or 2.2e-8 in three builds of the same maths that differed in
+rounding only (a kabsch that ran to its sweep limit; a flag typed as bool instead of a
+literal), hence the 1e-7 bound on all of them.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from tracker.sim.realism import knocked, spoilt_detection, spoilt_views
 N_SETS = 24
 NUMPY, COMPILED = FusionSettings(compiled=False), FusionSettings()
 POSITION_M, PAIR_PX = 1e-9, 1e-9
-COV_REL, COV_REL_ALL = 1e-9, 1e-8  # 99% of the covariances, all of them (see above)
+COV_REL, COV_REL_ALL = 1e-9, 1e-7  # 99% of the covariances, all of them (see above)
 RESIDUAL_PX = 1e-6  # view_noise_px's centre residuals: 1e-9 m of position is ~1e-6 px at 1 m
 
 

@@ -297,8 +297,7 @@ def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, m
             loc[0, p, i] = local[p, i]
     kabsch4(local, corners, Rb[0], tb[0])
     f_scale = robust_k * floor
-    huber = f_scale > -1.0  # True, typed as a plain bool (a literal True would compile another specialisation)
-    An, r = gauss_newton_squares(Mu, ku, loc, scale, Rb, tb, np.ones(1, np.bool_), huber, f_scale, max_iter)
+    An, r = gauss_newton_squares(Mu, ku, loc, scale, Rb, tb, np.ones(1, np.bool_), True, f_scale, max_iter)
     s2, sp = 0.0, 0.0
     for i in range(N):
         d2 = r[0, i, 0] ** 2 + r[0, i, 1] ** 2
