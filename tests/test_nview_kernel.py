@@ -12,13 +12,12 @@ in their last bits (the kernel's DLT and kabsch SVDs are Jacobi's, numpy's LAPAC
 kabsch's products are summed in another order; with LAPACK's SVD in the kernel the
 differences stayed as large), and the fit stops once a step or the cost's decrease is
 negligible (square_gn.py), which leaves the two results up to a fraction of that last step
-apart. Measured: positions up to 3.0e-10 m apart (median 6e-17 m), covariances up to 7.9e-10
-relative (median 1e-15). A covariance can move more than its position: a corner in the Huber
+apart. Measured: positions up to 3.0e-10 m apart (median 6e-17 m), covariances 1e-15
+relative (median). A covariance can move more than its position: a corner in the Huber
 region is weighted threshold / distance, which follows the fit's end point ~100 times more
-steeply than the position does; for the estimates with a corner 5 px off the largest
-difference was 7.9e-10, 1.3e-8 or 2.2e-8 in three builds of the same maths that differed in
-rounding only (a kabsch that ran to its sweep limit; a flag typed as bool instead of a
-literal), hence the 1e-7 bound on all of them.
+steeply than the position does: for the estimates with a corner 5 px off (1-2 of 792 above 1e-9) the
+largest difference was 2.2e-8, 7.9e-10 and 1.3e-8 in successive builds that changed rounding
+only (kabsch's SVD stopping earlier, then a recompile), hence the 1e-7 bound on all of them.
 """
 
 from __future__ import annotations
