@@ -29,6 +29,7 @@ fusion:
   allow_mono: true       # one view left: monocular PnP from the tag size, flagged "mono"
   pixel_sigma_px: 0.3    # pixel noise the reported covariances assume at least
   calibration_check_px: 0.15 # camera pairs disagreeing by more (median px, and > 4x the best pair) flag a camera
+  compiled: true         # nview (gate chi2, corners) as one compiled call per frame set; false: the numpy path
 
 sync:                    # free-running cameras: every camera's tags brought to each output instant
   mode: interpolate      # interpolate between each camera's frames (live: up to one frame period later)
