@@ -139,6 +139,46 @@ def test_remote_camera_places_frames_on_this_clock_and_counts_gaps():
     assert [out.get(0.1).seq for _ in range(2)] == [0, 4]
 
 
+def test_estimated_clocks_of_triggered_cameras_do_not_wait_a_frame():
+    """Triggered cameras on hosts with estimated clocks: their capture times differ by the
+    offset estimates' noise (tens of microseconds). A frame within its clock's uncertainty of
+    the instant is the camera's view at it: the instant is fused as soon as every camera's
+    frame of it has arrived (no wait for the next frame), with the image motion over the
+    difference in its alignment sigma; with exact clocks such frames would wait."""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    speed = 900.0  # px/s, along x
+    move = lambda t: np.array([speed * t, 0.0])  # noqa: E731
+    det = lambda cam, k, t: [TagDetection(cam, k, 1, np.array([[0, 0], [20, 0], [20, -20], [0, -20]]) + move(t),  # noqa: E731
+                                          np.full(2, 10.0) + move(t))]
+    clock_error_s = {"a": 0.0, "b": -40e-6, "c": 25e-6}  # each host's offset estimate's error
+
+    def run(uncertainty_s):
+        al = TimeAligner(["a", "b", "c"], [1], timeout_s=10.0)
+        sets = []
+        for k in range(12):
+            for c in ("a", "b", "c"):
+                t = k / 30 + clock_error_s[c]
+                al.add(CameraFrame(c, t, k, det(c, k, k / 30), clock_uncertainty_s=uncertainty_s), now=k / 30,
+                       live={"a", "b", "c"})
+            sets.append(al.ready({"a", "b", "c"}, now=k / 30))
+        return sets
+
+    sets = run(uncertainty_s=0.2e-3)
+    assert [len(s) for s in sets] == [1] * 12  # each instant out with its own frames
+    for k, (s,) in enumerate(sets):
+        fs = s.frame_set
+        assert fs.timestamp == pytest.approx(k / 30, abs=1e-12) and fs.missing == ()
+        for c in ("b", "c"):
+            d = fs.detections[c][0]
+            assert d.frame == k  # the frame of that trigger, as taken
+            if k > 0:  # (the tag's speed is known from its second frame on)
+                assert d.alignment_sigma_px == pytest.approx(speed * abs(clock_error_s[c]), rel=1e-3)
+    exact = run(uncertainty_s=0.0)
+    assert [len(s) for s in exact[:4]] == [0, 1, 1, 1]  # each instant waits for b's next frame
+
+
 def test_late_frame_is_counted_and_joins_no_emitted_instant():
     from tracker.align.aligner import TimeAligner
     from tracker.live.worker import CameraFrame

@@ -19,6 +19,7 @@ import numpy as np
 
 from tracker.align.timeline import (
     EXACT_S,
+    MAX_SAME_INSTANT_S,
     MODES,
     CameraTimeline,
     align_frame_set,
@@ -55,6 +56,7 @@ class _Camera:
         self.jitter_s = 0.0
         self.period_s = 0.0
         self.late = 0  # its frames that arrived after every instant they could serve
+        self.same_instant_s = EXACT_S  # its clock's uncertainty, within [EXACT_S, MAX_SAME_INSTANT_S]
         self._n = 0
 
     def add(self, f: CameraFrame) -> float | None:
@@ -65,6 +67,7 @@ class _Camera:
         self.frames.append(f)
         self.tags.append(tags_by_id(f.detections))
         self.recent_times.append(t)
+        self.same_instant_s = min(max(f.clock_uncertainty_s, EXACT_S), MAX_SAME_INSTANT_S)
         self._n += 1
         # the clock's figures move slowly: refreshed every 30 frames (every frame at first)
         if self._n < 30 or self._n % 30 == 0:
@@ -76,10 +79,10 @@ class _Camera:
 
     def timeline(self) -> CameraTimeline:
         return CameraTimeline(self.name, np.array(self.times), list(self.tags), jitter_s=self.jitter_s,
-                              period_s=self.period_s)
+                              period_s=self.period_s, same_instant_s=self.same_instant_s)
 
     def has_frame_at_or_after(self, t: float) -> bool:
-        return bool(self.times) and self.times[-1] >= t - EXACT_S
+        return bool(self.times) and self.times[-1] >= t - self.same_instant_s
 
 
 class TimeAligner:
@@ -168,7 +171,7 @@ class TimeAligner:
             dt = np.abs(np.array(cam.times) - t)
             k = int(np.argmin(dt))
             nearest[c] = cam.frames[k]
-            if dt[k] <= EXACT_S and cam.frames[k].source_index is not None:
+            if dt[k] <= cam.same_instant_s and cam.frames[k].source_index is not None:
                 at_instant.append(cam.frames[k].source_index)
         self.last_emitted_t = t
         self.emitted += 1

@@ -28,6 +28,11 @@ import numpy as np
 from tracker.datatypes import FrameSet, TagDetection
 
 EXACT_S = 1e-6  # a frame this close to the instant is used as taken (triggered cameras)
+# A camera whose capture times are only known to within a clock estimate's uncertainty (a
+# network camera, tracker/net/clock.py) has its frame used as taken up to that far from the
+# instant, at most this far: waiting a frame for the interpolation would not be more exact
+# than the clock, the view's alignment sigma carries the image motion over the difference.
+MAX_SAME_INSTANT_S = 0.5e-3
 MODES = ("interpolate", "predict")
 
 
@@ -43,6 +48,7 @@ class CameraTimeline:
     source_index: list[int | None] = field(default_factory=list)
     jitter_s: float | None = None  # timestamp noise (std, s); None: estimated from times_s
     period_s: float | None = None  # median frame interval (s); None: from times_s
+    same_instant_s: float = EXACT_S  # a frame this close to an instant is the camera's view at it
 
     def __post_init__(self) -> None:
         self.times_s = np.asarray(self.times_s, dtype=np.float64)
@@ -115,22 +121,34 @@ def _speeds_px_s(tl: CameraTimeline, first: list[int], last: list[int], tag_ids:
     return np.where(np.asarray(last) != np.asarray(first), v, 0.0)
 
 
+def frame_at_instant(tl: CameraTimeline, t: float, i: int) -> int | None:
+    """The camera's frame taken at t (within tl.same_instant_s; the nearer of i-1 and i, where
+    times[i-1] <= t < times[i]), or None."""
+    times, tol = tl.times_s, max(tl.same_instant_s, EXACT_S)
+    before = t - times[i - 1] if i >= 1 else np.inf
+    after = times[i] - t if i < times.size else np.inf
+    if min(before, after) > tol:
+        return None
+    return i - 1 if before <= after else i
+
+
 def _nodes(tl: CameraTimeline, tag_id: int, t: float, i: int, max_gap_s: float, extrapolate: bool,
-           max_after: int) -> tuple[list[int], bool] | None:
+           max_after: int) -> tuple[list[int], int | None] | None:
     """The frames through which tag_id is brought to t (times[i-1] <= t < times[i]) and
-    whether the frame i-1 is at t itself; None when the frames cannot say where it was."""
+    the frame at t itself when there is one; None when the frames cannot say where it was."""
     times = tl.times_s
     a = i - 1
-    if a >= 0 and t - times[a] <= EXACT_S:
-        if tag_id not in tl.tags[a]:
+    k = frame_at_instant(tl, t, i)
+    if k is not None:
+        if tag_id not in tl.tags[k]:
             return None
-        return _run(tl, tag_id, a, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, a + 1, 1, 1, max_gap_s), True
+        return _run(tl, tag_id, k, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, k + 1, 1, 1, max_gap_s), k
     before = _run(tl, tag_id, a, -1, 2, max_gap_s) if a >= 0 else []
     after = _run(tl, tag_id, i, 1, max_after, max_gap_s) if max_after > 0 else []
     if before and after and times[after[0]] - times[before[0]] <= max_gap_s:
-        return before[::-1] + after, False
+        return before[::-1] + after, None
     if extrapolate and len(before) == 2 and t - times[before[0]] <= max_gap_s:
-        return before[::-1], False
+        return before[::-1], None
     return None
 
 
@@ -143,20 +161,23 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
     i = int(np.searchsorted(tl.times_s, t, side="right"))  # times[i-1] <= t < times[i]
     out: list[TagDetection] = []
     groups: dict[tuple[int, ...], list[int]] = {}
-    exact: list[tuple[int, list[int]]] = []
+    exact: list[tuple[int, list[int], int]] = []
     for tid in tag_ids:
         found = _nodes(tl, tid, t, i, max_gap_s, extrapolate, max_after)
         if found is None:
             continue
         nodes, at_t = found
-        if at_t:
-            exact.append((tid, nodes))
+        if at_t is not None:
+            exact.append((tid, nodes, at_t))
         else:
             groups.setdefault(tuple(nodes), []).append(tid)
     if exact:
-        sig = _speeds_px_s(tl, [n[0] for _, n in exact], [n[-1] for _, n in exact], [tid for tid, _ in exact])
-        for (tid, _), sigma in zip(exact, (sig * tl.jitter_s).tolist()):
-            d = tl.tags[i - 1][tid]
+        sig = _speeds_px_s(tl, [n[0] for _, n, _ in exact], [n[-1] for _, n, _ in exact], [tid for tid, _, _ in exact])
+        k = exact[0][2]  # one frame at the instant for every tag
+        off_s = abs(t - tl.times_s[k])  # beyond EXACT_S: a clock estimate's few tens of microseconds
+        timing_s = tl.jitter_s if off_s <= EXACT_S else float(np.hypot(tl.jitter_s, off_s))
+        for (tid, _, _), sigma in zip(exact, (sig * timing_s).tolist()):
+            d = tl.tags[k][tid]
             out.append(d if sigma == 0.0 else TagDetection(d.camera, d.frame, d.tag_id, d.corners_px, d.center_px,
                                                            d.decision_margin, d.hamming, sigma))
     for nodes_t, tids in groups.items():
@@ -200,8 +221,9 @@ def covering_frame(tl: CameraTimeline, t: float, max_gap_s: float, extrapolate: 
     times = tl.times_s
     i = int(np.searchsorted(times, t, side="right"))
     a, b = i - 1, i
-    if a >= 0 and t - times[a] <= EXACT_S:
-        return a
+    k = frame_at_instant(tl, t, i)
+    if k is not None:
+        return k
     if a >= 0 and b < times.size and times[b] - times[a] <= max_gap_s:
         return a if t - times[a] <= times[b] - t else b
     if extrapolate and a >= 0 and t - times[a] <= max_gap_s:

@@ -87,6 +87,7 @@ class CameraFrame:
     source_index: int | None = None  # the source's own frame number, where it has one
     ready_time: float | None = None  # monotonic seconds when the detections were done
     image_size: tuple[int, int] | None = None  # (width, height) px of the frame
+    clock_uncertainty_s: float = 0.0  # capture_time is on the common clock to within this (a network camera's estimate)
 
 
 class CameraWorker(threading.Thread):

@@ -170,7 +170,9 @@ class RemoteCamera:
                 return None
             self._last_capture = t_cap
             ready = None if w.ready_time_s is None else w.ready_time_s - offset
-            f = CameraFrame(self.name, t_cap, w.seq, w.detections, None, w.source_index, ready, w.image_size)
+            est = self.clock.estimate if self.clock_mode == "estimate" else None
+            f = CameraFrame(self.name, t_cap, w.seq, w.detections, None, w.source_index, ready, w.image_size,
+                            clock_uncertainty_s=0.0 if est is None else est.uncertainty_s)
             st.frames += 1
             st.detections += len(w.detections)
             st.state = "running"
