@@ -38,7 +38,9 @@ class TagDetection:
     def points_px(self) -> np.ndarray:
         """(5, 2) distorted pixels: the centre, then the four corners (computed once; time
         alignment reads it for every instant the detection helps bring a tag to)."""
-        return np.vstack([self.center_px[None], self.corners_px])
+        p = np.empty((5, 2))
+        p[0], p[1:] = self.center_px, self.corners_px
+        return p
 
 
 @dataclass(frozen=True)

@@ -84,13 +84,15 @@ def corrected_times(reported_s: np.ndarray, time_offset_s: float) -> np.ndarray:
 
 def lagrange_weights(t_nodes: np.ndarray, t: float) -> np.ndarray:
     """(n,) weights w with p(t) = sum_i w_i y_i for the polynomial through (t_nodes, y)."""
-    n = len(t_nodes)
-    w = np.ones(n)
-    for i in range(n):
-        for j in range(n):
+    ts = [float(x) for x in t_nodes]  # two to four nodes: plain floats beat array calls
+    w = []
+    for i, ti in enumerate(ts):
+        wi = 1.0
+        for j, tj in enumerate(ts):
             if i != j:
-                w[i] *= (t - t_nodes[j]) / (t_nodes[i] - t_nodes[j])
-    return w
+                wi *= (t - tj) / (ti - tj)
+        w.append(wi)
+    return np.array(w)
 
 
 def _run(tl: CameraTimeline, tag_id: int, start: int, step: int, count: int, max_gap_s: float) -> list[int]:
@@ -183,24 +185,29 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
     for nodes_t, tids in groups.items():
         nodes = list(nodes_t)
         t_nodes = tl.times_s[nodes]
-        pts = np.array([[_points(tl, k, tid) for tid in tids] for k in nodes])  # (n, G, 5, 2)
+        n, g = len(nodes), len(tids)
+        pts = np.array([[tl.tags[k][tid].points_px for tid in tids] for k in nodes]).reshape(n, g * 10)
         w = lagrange_weights(t_nodes, t)
-        p = np.tensordot(w, pts, axes=1)  # (G, 5, 2)
+        p = (w @ pts).reshape(g, 5, 2)
         # truncation error: the change from the interpolant of one node fewer (the farthest one)
-        model_px = np.zeros(len(tids))
-        if len(nodes) >= 3:
+        if n >= 3:
             far = int(np.argmax(np.abs(t_nodes - t)))
-            keep = [k for k in range(len(nodes)) if k != far]
-            p_lower = np.tensordot(lagrange_weights(t_nodes[keep], t), pts[keep], axes=1)
-            model_px = np.linalg.norm(p - p_lower, axis=2).max(axis=1)
+            keep = [k for k in range(n) if k != far]
+            p_lower = (lagrange_weights(t_nodes[keep], t) @ pts[keep]).reshape(g, 5, 2)
+            model_px2 = ((p - p_lower) ** 2).sum(axis=2).max(axis=1)
+        else:
+            model_px2 = 0.0
         noise_gain2 = max(float(w @ w) - 1.0, 0.0)  # > 0 only when extrapolating
-        timing_px = _speeds_px_s(tl, [nodes[0]] * len(tids), [nodes[-1]] * len(tids), tids) * tl.jitter_s
-        sigma = np.sqrt(timing_px**2 + model_px**2 + noise_gain2 * detector_sigma_px**2).tolist()
+        # timing noise: each tag's fastest image point (px/s) between the first and last node
+        dt = t_nodes[-1] - t_nodes[0]
+        d2 = ((pts[-1] - pts[0]).reshape(g, 5, 2) ** 2).sum(axis=2).max(axis=1)
+        timing_px2 = d2 * (tl.jitter_s / dt) ** 2 if n > 1 and dt > 0 else np.zeros(g)
+        sigma = np.sqrt(timing_px2 + model_px2 + noise_gain2 * detector_sigma_px**2).tolist()
         nearest = nodes[int(np.argmin(np.abs(t_nodes - t)))]
-        for g, tid in enumerate(tids):
+        for gi, tid in enumerate(tids):
             d0 = tl.tags[nearest][tid]
             margin = min(tl.tags[k][tid].decision_margin for k in nodes)
-            out.append(TagDetection(tl.name, d0.frame, tid, p[g, 1:], p[g, 0], margin, d0.hamming, sigma[g]))
+            out.append(TagDetection(tl.name, d0.frame, tid, p[gi, 1:], p[gi, 0], margin, d0.hamming, sigma[gi]))
     order = {tid: k for k, tid in enumerate(tag_ids)}
     out.sort(key=lambda d: order[d.tag_id])
     return out
