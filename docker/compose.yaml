@@ -1,8 +1,8 @@
 # docker compose -f docker/compose.yaml up            three USB cameras, config in ./config
 # docker compose -f docker/compose.yaml --profile sim up armtrack-sim   the simulated rig
 # docker compose -f docker/compose.yaml --profile zenoh up   one fusion node + three camera hosts over Zenoh
-#   (config in ./config: fusion.yaml with zenoh://cell/camN sources and zenoh.listen tcp/0.0.0.0:7447;
-#    camera.yaml with the cameras and zenoh.connect tcp/armtrack-fusion:7447)
+#   (config in ./config: the examples fusion.yaml, zenoh://cell/camN sources, zenoh.listen tcp/0.0.0.0:7447,
+#    and camera.yaml, the hosts' cameras, zenoh.connect tcp/armtrack-fusion:7447; add rig.yaml and scene.json)
 services:
   armtrack:
     build:

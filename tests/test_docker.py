@@ -55,6 +55,24 @@ def test_compose_file():
         assert [d.split(":")[0] for d in cam["devices"]] == [f"/dev/video{i}"] and "ports" not in cam
 
 
+def test_zenoh_profile_example_configs_match_the_services():
+    """docker/config/fusion.yaml and camera.yaml (the zenoh profile's examples) load, and
+    every camera a host service runs is a zenoh:// source of the fusion node's rig, reached
+    at the fusion service's name."""
+    from tracker.io.config import load_config, zenoh_source
+
+    c = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
+    fusion = load_config(REPO / "docker" / "config" / "fusion.yaml")
+    host = load_config(REPO / "docker" / "config" / "camera.yaml")
+    assert fusion.zenoh.rig == host.zenoh.rig == "cell"
+    assert any(e.startswith("tcp/0.0.0.0:") for e in fusion.zenoh.listen)
+    port = fusion.zenoh.listen[0].rsplit(":", 1)[1]
+    assert host.zenoh.connect == [f"tcp/armtrack-fusion:{port}"] and "armtrack-fusion" in c["services"]
+    run = {s["command"][-1] for n, s in c["services"].items() if n.startswith("camera")}
+    assert run <= set(host.cameras) and all(zenoh_source(host.cameras[n].source) is None for n in run)
+    assert {n: zenoh_source(fusion.cameras[n].source) for n in run} == {n: ("cell", n) for n in run}
+
+
 @pytest.mark.skipif(not (shutil.which("docker-compose") or shutil.which("docker")), reason="no docker client")
 def test_compose_config_validates_without_an_engine():
     env = {"ARMTRACK_TOKEN": "x", "PATH": "/usr/local/bin:/usr/bin:/bin"}
