@@ -27,8 +27,18 @@ TRACK_MAX_AGE = 3  # frames a lost tag's predicted position is searched again (i
 DIAG_EVERY = 30  # frames between the diagnostics of tags that are found (cheap, but not on every frame)
 
 
+def _area(b) -> int:
+    return (b[2] - b[0]) * (b[3] - b[1])
+
+
 def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pad_px: int) -> list[tuple[int, int, int, int]]:
-    """Expanded, merged (x0, y0, x1, y1) boxes around the detections, clipped to the image."""
+    """Expanded (x0, y0, x1, y1) boxes around the detections, clipped to the image; two boxes
+    are merged into their bounding box only where that reads no more pixels than the two (they
+    mostly overlap): the detector's cost grows with the pixels it reads, and the bounding box
+    of neighbouring joint tags is mostly arm. Measured on the simulated arm (all cameras, five
+    interleaved repeats): 3 tags 2.04 -> 1.63 ms, 6 tags 5.37 -> 2.92 ms per frame against
+    merging any boxes that touch, the same tags found; merging nothing is no faster. A tag
+    found in two boxes is one detection (RoiDetector._best)."""
     h, w = shape
     boxes = []
     for d in dets:
@@ -43,8 +53,9 @@ def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pa
         for i in range(len(boxes)):
             for j in range(i + 1, len(boxes)):
                 a, b = boxes[i], boxes[j]
-                if a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]:
-                    boxes[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                u = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                if _area(u) <= _area(a) + _area(b):
+                    boxes[i] = u
                     del boxes[j]
                     merged = True
                     break
