@@ -331,6 +331,7 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
     try:
         wait_until(lambda: pipeline.stats.frame_sets > 45, 90)
         errors, multi = [], []
+        worst = (0.0,)
         version = 0
         for _ in range(20):
             (fs, poses, _), version = pipeline.latest.get(version, timeout=2)
@@ -340,6 +341,7 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
                 errors.append(e)
                 if len(j.views) >= 2:
                     multi.append(e)
+                    worst = max(worst, (e, poses.source_frame, j.name, j.views, j.rejected_views, fs.capture_times))
                 else:
                     # a camera that load delayed past the aligner's timeout leaves the set: one view
                     # left is a mono estimate, held to its own covariance (an instant mixed with
@@ -347,7 +349,7 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
                     sigma = np.sqrt(np.linalg.eigvalsh(np.array(j.covariance_m2)).max())
                     assert e <= 4 * sigma + 0.001, (poses.source_frame, j.name, j.method, e, sigma)
         assert len(errors) >= 50 and np.median(errors) < 0.001, (len(errors), np.median(errors))
-        assert len(multi) >= 0.8 * len(errors) and max(multi) < 0.003, (len(multi), len(errors), max(multi))
+        assert len(multi) >= 0.8 * len(errors) and max(multi) < 0.003, (len(multi), len(errors), worst)
         assert all(w.pid is not None and w.pid != os.getpid() for w in pipeline.workers.values())
     finally:
         busy.__exit__()

@@ -284,3 +284,24 @@ def test_live_free_running_cameras_make_trinocular_sets(mode):
     bound_p96 = 1.0 if mode == "interpolate" else 5.0
     assert np.median(e) < 0.3 and np.percentile(e, 96) < bound_p96, (np.median(e), np.percentile(e, 96))
     assert all("cam0" in fs.capture_times for fs, _ in got)
+
+
+def test_a_starved_camera_is_not_interpolated_over_its_dropped_frames():
+    """A camera that, under load, delivers only every third frame for a while: its median
+    frame interval is three periods, but the gap bridged stays 1.5 of its true period, so
+    it leaves the instants between its frames instead of being interpolated over 100 ms of
+    motion (live: tracker/align/aligner.py)."""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)  # each instant waits for b's next frame
+    sets = []
+    for k in range(150):
+        now = k / 30
+        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
+        if k < 15 or k % 3 == 0:  # b: every frame, then starved
+            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
+        sets += al.ready({"a", "b"}, now=now)
+    late = [s.frame_set for s in sets if s.frame_set.timestamp > 90 / 30]  # after b's interval is re-estimated
+    assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 3 == 0) for fs in late)

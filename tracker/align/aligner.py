@@ -72,7 +72,11 @@ class _Camera:
         # the clock's figures move slowly: refreshed every 30 frames (every frame at first)
         if self._n < 30 or self._n % 30 == 0:
             rt = np.array(self.recent_times)
-            self.period_s = float(np.median(np.diff(rt))) if rt.size >= 2 else 0.0
+            # the 10th percentile, not the median: a camera starved of CPU (or a network that
+            # drops) delivers every second or third frame for a while, and a median of those
+            # intervals would let max_gap_s (1.5 periods) bridge them, interpolating over
+            # three frame periods of motion as if it were one
+            self.period_s = float(np.percentile(np.diff(rt), 10)) if rt.size >= 2 else 0.0
             if rt.size >= 10:
                 self.jitter_s = timestamp_jitter_s(rt)
         return t

@@ -108,6 +108,8 @@ class RoiDetector:
         self.discover_async = discover_async
         self._prev: dict[int, TagDetection] = {}
         self._found: dict[int, TagDetection] = {}
+        self._hints: dict[int, TagDetection] = {}  # where the other cameras put a tag this one lost (hint)
+        self.hinted_finds = 0  # tags found again in a hinted box
         self._full_lock = threading.Lock()  # the full-frame detectors: background search or cold start
         self._found_lock = threading.Lock()  # only the hand-over of what a background search found
         self._busy = threading.Event()
@@ -145,7 +147,8 @@ class RoiDetector:
 
     def status(self) -> dict:
         """Counters and per-tag diagnostics, for the camera's status."""
-        out = {"tags": {str(t): dg.as_dict() for t, dg in sorted(self.diagnostics.items())}}
+        out = {"tags": {str(t): dg.as_dict() for t, dg in sorted(self.diagnostics.items())},
+               "hinted_finds": self.hinted_finds}
         if self.researcher is not None:
             out.update(self.researcher.counters())
         return out
@@ -213,11 +216,31 @@ class RoiDetector:
         finally:
             self._busy.clear()
 
+    def hint(self, tags: dict[int, tuple[np.ndarray, float]]) -> None:
+        """Where the other cameras put wanted tags that this camera does not track: tag id ->
+        (centre (2,) distorted px, edge px). The next frame also searches a box around each
+        (at crop cost, ~0.5 ms), so a tag that comes back into view (an occluder gone) is
+        found at once instead of at the next full search (up to retry_max_s later). Safe to
+        call from another thread."""
+        boxes = {}
+        for tid, (uv, size_px) in tags.items():
+            if tid not in self.wanted:
+                continue
+            half = 0.5 * float(size_px) * 1.4  # the box of a tag at any rotation
+            c = np.asarray(uv, dtype=np.float64)
+            boxes[tid] = TagDetection("", -1, tid, c + half * np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]]), c)
+        with self._found_lock:
+            self._hints.update(boxes)
+
     def detect(self, image: np.ndarray, camera: str = "", frame: int = 0) -> list[TagDetection]:
         now = time.monotonic()
         with self._found_lock:  # never held across a detection: a frame never waits for a search
             found, self._found = self._found, {}
+            hinted, self._hints = self._hints, {}
         seeds = {**found, **self._prev}  # tracked positions win over older discoveries
+        hinted = {t: d for t, d in hinted.items() if t not in seeds}
+        if seeds and hinted:
+            seeds.update(hinted)
         if not seeds:
             self._last_full = now
             dets = self._full_search(image, camera, frame)
@@ -235,6 +258,7 @@ class RoiDetector:
                 dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
+        self.hinted_finds += len(hinted.keys() & self._prev.keys())
         self._frames += 1
         self._second_look(image, camera, frame)
         missing = self.wanted - set(self._prev)

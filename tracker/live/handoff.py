@@ -85,9 +85,9 @@ class PipeWriter:
 
     def send(self, message: bytes) -> bool:
         """True when sent; False when dropped (reader behind) or the reader has gone."""
-        if self.closed:
-            return False
         with self._lock:
+            if self.closed:
+                return False
             try:
                 # A pipe holds `capacity` bytes only when its pages are full; writes that do
                 # not fill a page waste the rest of it (down to half a page used), and a full
@@ -104,8 +104,9 @@ class PipeWriter:
         return True
 
     def close(self) -> None:
-        self.closed = True
-        try:
-            self.conn.close()
-        except OSError:
-            pass
+        with self._lock:  # not while a send is under way (the fd number could be reused)
+            self.closed = True
+            try:
+                self.conn.close()
+            except OSError:
+                pass

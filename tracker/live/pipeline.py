@@ -27,8 +27,9 @@ from tracker.detect.detector import DetectorSettings
 from tracker.fuse.pipeline import Tracker
 from tracker.io.config import SyncConfig
 from tracker.io.poses import PosesFrame
-from tracker.live.process import CameraProcess
 from tracker.live.handoff import DropOldestQueue, LatestValue
+from tracker.live.hints import ViewHints
+from tracker.live.process import CameraProcess
 from tracker.live.worker import CameraStatus, CameraWorker, LiveSource, make_live_detector
 
 log = logging.getLogger("armtrack.live")
@@ -120,6 +121,9 @@ class LivePipeline:
             else:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
                                                     keep_images)
+        # cross-camera hints to the cameras' ROI detectors (remote cameras do not take them yet)
+        takes = [n for n, w in self.workers.items() if hasattr(w, "hint")] if roi_tracking else []
+        self.hints = ViewHints({n: tracker.rig[n] for n in takes}, {j.tag_id: j.size_m for j in tracker.scene.joints})
         self.sim = None  # the simulated cameras (trigger, simulated cables) when the sources are simulated
         self.closers: list[Callable[[], None]] = []  # called by stop(), after the cameras (e.g. a Zenoh session)
         names = [s.name for s in sources]
@@ -229,6 +233,10 @@ class LivePipeline:
         st.fuse_ms = 0.9 * st.fuse_ms + 0.1 * (time.perf_counter() - t0) * 1e3
         images = {c: f.image for c, f in frames.items() if f.image is not None}
         self.latest.put((fs, poses, images))
+        if self.hints.cameras:
+            seen = {c: {d.tag_id for d in ds} for c, ds in fs.detections.items()}
+            for cam, tags in self.hints.after_set(poses.joints, seen).items():
+                self.workers[cam].hint(tags)
         for sink in self.sinks:
             try:
                 sink(fs, poses, images)

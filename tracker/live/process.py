@@ -23,7 +23,7 @@ import threading
 import time
 
 from tracker.detect.detector import DetectorSettings
-from tracker.live.handoff import DropOldestQueue
+from tracker.live.handoff import DropOldestQueue, PipeWriter
 from tracker.live.worker import MP_CONTEXT, CameraFrame, CameraStatus, CameraWorker, LiveSource, make_live_detector
 
 log = logging.getLogger("armtrack.camera_process")
@@ -64,9 +64,18 @@ def _watch_parent(stop_flag, parent_pid: int, worker: CameraWorker) -> None:
     os._exit(0)
 
 
+def _read_hints(conn, worker: CameraWorker) -> None:
+    """The parent's cross-camera hints (pickled dicts, tracker/live/hints.py) -> the detector."""
+    try:
+        while True:
+            worker.hint(pickle.loads(conn.recv_bytes()))
+    except (EOFError, OSError):
+        pass
+
+
 def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: set[int], phase: int,
                         expected_size: tuple[int, int] | None, keep_images: bool, backoff_s: tuple[float, float],
-                        conn, stop_flag, parent_pid: int) -> None:
+                        conn, stop_flag, parent_pid: int, hints_conn=None) -> None:
     """The child process: run one CameraWorker until stopped."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent stops us
     out = _PipeOut(conn)
@@ -76,6 +85,8 @@ def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: 
     gc.collect()
     gc.freeze()  # the imported modules live as long as we do: keep full collections short (see LivePipeline.start)
     threading.Thread(target=_watch_parent, args=(stop_flag, parent_pid, worker), daemon=True).start()
+    if hints_conn is not None:
+        threading.Thread(target=_read_hints, args=(hints_conn, worker), daemon=True, name="hints").start()
     worker.run()
     conn.close()
 
@@ -100,10 +111,18 @@ class CameraProcess:
         self._base = dict.fromkeys(_COUNTERS, 0)
         self._stop_evt = threading.Event()
         self._child_stop = MP_CONTEXT.RawValue("b", 0)
+        self._hints: PipeWriter | None = None  # to the running child's hint reader
         self._thread = threading.Thread(target=self._supervise, name=f"camera-{source.name}", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
+
+    def hint(self, tags: dict) -> None:
+        """Where the other cameras put tags this one lost: to the child's detector (dropped,
+        never waited for, when the child does not read)."""
+        w = self._hints
+        if w is not None:
+            w.send(pickle.dumps(tags))
 
     def stop(self) -> None:
         self._stop_evt.set()
@@ -151,8 +170,10 @@ class CameraProcess:
         delay = self._backoff[0]
         while not self._stop_evt.is_set():
             recv_conn, send_conn = MP_CONTEXT.Pipe(duplex=False)
+            hints_r, hints_w = MP_CONTEXT.Pipe(duplex=False)
             proc = MP_CONTEXT.Process(target=camera_process_main, name=f"armtrack-camera-{self.name}", daemon=True,
-                                      args=(self.source, *self._args, send_conn, self._child_stop, os.getpid()))
+                                      args=(self.source, *self._args, send_conn, self._child_stop, os.getpid(),
+                                            hints_r))
             try:
                 proc.start()
             except (TypeError, AttributeError, pickle.PicklingError) as exc:
@@ -163,13 +184,21 @@ class CameraProcess:
                 log.error("camera %s: %s", self.name, self.status.last_error)
                 recv_conn.close()
                 send_conn.close()
+                hints_r.close()
+                hints_w.close()
                 return
             except Exception as exc:  # noqa: BLE001 - cannot start a process now (resources): retry
                 got_frame, why = False, f"camera process could not start ({type(exc).__name__}: {exc})"
+                hints_r.close()
+                hints_w.close()
             else:
                 self.proc = proc
                 send_conn.close()
+                hints_r.close()
+                self._hints = writer = PipeWriter(hints_w, capacity_bytes=1 << 14)
                 got_frame = self._receive(recv_conn)
+                self._hints = None
+                writer.close()
                 proc.join(2.0)
                 if proc.is_alive():  # closed its pipe but did not exit
                     proc.kill()

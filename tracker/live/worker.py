@@ -111,6 +111,12 @@ class CameraWorker(threading.Thread):
         self._last_capture = -np.inf
         self._on_status = on_status  # told of state changes that come without a frame
 
+    def hint(self, tags: dict) -> None:
+        """Where the other cameras put tags this one lost (tracker/live/hints.py)."""
+        take = getattr(self.detector, "hint", None)
+        if take is not None:
+            take(tags)
+
     def stop(self) -> None:
         self._stop_evt.set()
 
