@@ -30,6 +30,7 @@ from tracker.geometry.triangulation import (
     max_ray_angle_deg,
     max_ray_angles_deg,
     pairwise_centroid,
+    pairwise_centroid_covariance,
     point_covariance,
     refine_point,
     reprojection_residuals,
@@ -115,6 +116,16 @@ def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, in
             if max_ray_angle_deg(rays[[i, j]]) >= settings.min_ray_angle_deg]
 
 
+def _centroid_sigmas(u: JointViews, noise: NoiseModel) -> np.ndarray:
+    """(V,) each view's centre noise (px per axis) for the centroid's covariance, per camera:
+    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2. The camera's scale counts as nview's
+    square fit counts it (s_c on each of the four corners, taken as independent: a quarter of
+    it on their centre; tracker/fuse/noise.py says why), and the residuals raise it where
+    they show more (fuse_pairwise_centroid)."""
+    s_c, side = noise.camera_scales(u.names), tag_side_px(u.corners_uv)
+    return noise.center_sigma(s_c / 2.0, side, u.sigma_px)
+
+
 def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndarray, settings: FusionSettings,
                            cameras: dict[str, Camera], noise: NoiseModel | None = None) -> JointEstimate | None:
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
@@ -128,13 +139,21 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
     u = v.take(used)
     if np.any(depths(u.Ms, X) <= 0):
         return _mono(name, tag_id, v, cameras, local, settings, ())
-    floor, extra = settings.pixel_sigma_px, u.sigma_px
-    if settings.gate == "chi2" and noise is not None:  # the covariance of the noise model's centre noise
-        sig = u.noise_sigmas(noise, pooled=True)[0]
-        floor = float(sig.min())
-        extra = np.sqrt(np.maximum(sig**2 - floor**2, 0.0))
-    cov, _ = point_covariance(u.Ms, u.centers_uv, X, floor, extra)
-    rms = float(np.sqrt(np.mean(reprojection_residuals(u.Ms, u.centers_uv, X) ** 2)))
+    # the covariance of the centroid itself (pairwise_centroid_covariance: not that of a point
+    # fitted to all views), each view's centre noise from the noise model, raised by the factor
+    # the residuals show beyond it (as nview's square fit is); gate "threshold": the residuals'
+    # own scale, at least pixel_sigma_px, with each view's alignment noise added
+    idx = {k: n for n, k in enumerate(used)}
+    upairs = [(idx[i], idx[j]) for i, j in pairs]
+    r = reprojection_residuals(u.Ms, u.centers_uv, X)
+    dof = max(2 * len(u.names) - 3, 1)
+    if settings.gate == "chi2" and noise is not None:
+        sig = _centroid_sigmas(u, noise)
+        sig = sig * np.sqrt(max(1.0, float(np.sum((r / sig) ** 2)) / dof))
+    else:
+        sig = np.sqrt(max(float(r @ r) / dof, settings.pixel_sigma_px**2) + u.sigma_px**2)
+    cov = pairwise_centroid_covariance(u.Ms, u.centers_uv, upairs, sig)
+    rms = float(np.sqrt(np.mean(r**2)))
     if not _confident(cov, settings):
         return None
     rejected = tuple(n for n in v.names if n not in u.names)

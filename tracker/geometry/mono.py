@@ -36,30 +36,48 @@ def tag_pose_pnp(corners_uv: np.ndarray, K: np.ndarray, local: np.ndarray, retur
     return out
 
 
+# The pixel noise a one-view covariance assumes at least: AprilTag's corners on sharp images
+# are good to ~0.1 px (tracker/fuse/fusion.py FusionSettings.pixel_sigma_px says the same).
+MIN_CORNER_SIGMA_PX = 0.1
+# The error of a detected square's size (its span, px) that the corners' residuals do not
+# show: blur moves all four edges of a dark square out or in together. Measured in poor light
+# (tests/test_covariance_honesty.py, tests/test_recall.py): the span 0.15 px too large on
+# 35 px tags at 1.9 m (depth -0.3%), 0.5 px on 23 px tags at 2.9 m (-1.5%); the larger is
+# the one assumed everywhere (too cautious for large tags: too confident is worse).
+SIZE_SIGMA_PX = 0.6
+# Depth from size scales with the focal length: a real calibration's is good to 0.3-0.5%
+# (tracker/sim/realism.py), and with the print's size.
+SCALE_SIGMA_REL = 0.004
+
+
 def mono_position(
     corners_uv: np.ndarray, K: np.ndarray, R_cw: np.ndarray, t_cw: np.ndarray, local: np.ndarray,
-    sigma_px: float = 1.0,
+    sigma_px: float = MIN_CORNER_SIGMA_PX, size_sigma_px: float = SIZE_SIGMA_PX, scale_sigma_rel: float = SCALE_SIGMA_REL,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """World position of a single-view tag.
 
     corners_uv: (4, 2) ideal pixels; R_cw, t_cw: world -> camera. Returns (position_w (3,)
     metres, R_world_tag (3, 3), cov (3, 3) m^2, rms_px). The covariance is the pinhole
-    first-order one, lateral sigma Z / f and depth sigma Z / span_px, in the world frame.
+    first-order one, in the world frame, with the corners' noise s (px per axis; at least
+    sigma_px): across the ray from the camera to the tag, sigma = (s / 2) r / f (the centre
+    is the mean of four corners; r the range); along it, where depth from the tag's apparent
+    size is weak, sigma = r ((s^2 + size_sigma_px^2) / span_px^2 + scale_sigma_rel^2)^0.5
+    (r = f S / span: the span's noise is about one corner's plus the square's size error, so
+    this grows as r^2 / size with the pixel noise).
     """
     R_ct, t_ct, rms, rms_alt, t_alt = tag_pose_pnp(corners_uv, K, local, return_alternative=True)
     pos_w = R_cw.T @ (t_ct - t_cw)
     R_wt = R_cw.T @ R_ct
-    Z = float(t_ct[2])
+    r = float(np.linalg.norm(t_ct))
+    ray = t_ct / max(r, 1e-12)
     f = float((K[0, 0] + K[1, 1]) / 2)
     span_px = 2.0 * float(np.mean(np.linalg.norm(corners_uv - corners_uv.mean(axis=0), axis=1)))
-    # IPPE fits 6 parameters to 8 coordinates: its RMS underestimates the pixel noise (by
-    # sqrt(8 / 2) for the degrees of freedom) and says nothing of blur shrinking the square, so the noise
-    # is taken as at least sigma_px (found by tests/test_robustness.py's property test)
+    # IPPE fits 6 parameters to 8 coordinates: its RMS underestimates the corners' noise by
+    # sqrt(8 / 2) for the degrees of freedom; never below sigma_px
     s = max(sigma_px, rms * 2.0)
-    lateral = s * Z / f
-    # Depth comes from the apparent size: Z = f S / span, so sigma_Z / Z = sigma_span / span.
-    depth = s * Z / max(span_px, 1e-6)
-    cov_c = np.diag([lateral**2, lateral**2, depth**2])
+    lateral = 0.5 * s * r / f
+    depth = r * float(np.sqrt((s**2 + size_sigma_px**2) / max(span_px, 1e-6) ** 2 + scale_sigma_rel**2))
+    cov_c = lateral**2 * (np.eye(3) - np.outer(ray, ray)) + depth**2 * np.outer(ray, ray)
     if t_alt is not None and rms_alt < 3.0 * max(rms, s):
         # the other IPPE pose fits nearly as well: its position is as plausible as ours
         d = t_alt - t_ct

@@ -53,6 +53,50 @@ def pairwise_centroid(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, in
     return P.mean(axis=0), P
 
 
+def lsq_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's least-squares point over the given views and its exact first-order
+    sensitivity to the pixels.
+
+    Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; X: (3,) the solution if already known.
+    Returns (X (3,) metres, J (3, 2 V) metres per pixel, columns u_0, v_0, u_1, ...). From
+    the normal equations A^T (A X - b) = 0: the row of u is a_u = u m3 - m1 with residual
+    rho_u = u w - (m1 . X + m14), w = m3 . X + m34, so dX/du = -(A^T A)^-1 (w a_u + rho_u m3).
+    """
+    rows = [_paper_rows(M, uv) for M, uv in zip(Ms, uvs)]
+    A = np.vstack([r[0] for r in rows])  # (2 V, 3)
+    b = np.concatenate([r[1] for r in rows])
+    N = A.T @ A
+    if X is None:
+        X = np.linalg.solve(N, A.T @ b)
+    rho = A @ X - b  # (2 V,)
+    w = np.repeat(Ms[:, 2, :3] @ X + Ms[:, 2, 3], 2)  # (2 V,) each row's depth
+    m3 = np.repeat(Ms[:, 2, :3], 2, axis=0)  # (2 V, 3)
+    J = -np.linalg.solve(N, (w[:, None] * A + rho[:, None] * m3).T)
+    return X, J
+
+
+def pairwise_centroid_covariance(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tuple[int, int]],
+                                 sigma_px: np.ndarray) -> np.ndarray:
+    """First-order covariance (3, 3) m^2 of pairwise_centroid's point: the centroid is the
+    mean of the pair points, each a function of its two views' pixels, so its Jacobian is
+    the mean of theirs (every view's columns summed over the pairs it is in), and the
+    covariance J diag(sigma^2) J^T with sigma_px (V,) each view's independent pixel noise
+    (px per image axis). It is not the covariance of a point fitted to all views at once
+    (point_covariance): the centroid weights every pair alike, and a view in several pairs
+    moves all of them together.
+
+    Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; pairs: the index pairs that were used."""
+    V = len(Ms)
+    J = np.zeros((3, 2 * V))
+    for i, j in pairs:
+        _, Jk = lsq_jacobian(Ms[[i, j]], uvs[[i, j]])
+        J[:, 2 * i:2 * i + 2] += Jk[:, :2]
+        J[:, 2 * j:2 * j + 2] += Jk[:, 2:]
+    J /= len(pairs)
+    var = np.repeat(np.asarray(sigma_px, dtype=np.float64) ** 2, 2)
+    return (J * var) @ J.T
+
+
 def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     """N linear triangulations at once (smallest singular vector of the stacked rows).
 

@@ -44,7 +44,9 @@ def _joint_dict(e: JointEstimate) -> dict:
     d = {"name": e.name, "tag_id": e.tag_id, "position_m": [round(v, 7) for v in e.position_w.tolist()],
          "views": list(e.views), "reprojection_error_px": round(float(e.reprojection_error_px), 4), "method": e.method}
     if e.covariance_m2 is not None:
-        d["covariance_m2"] = [[float(f"{v:.4g}") for v in row] for row in e.covariance_m2.tolist()]
+        # 8 digits: a one-view covariance is ~10^4 times longer along its ray than across it,
+        # and 4 left it not positive definite
+        d["covariance_m2"] = [[float(f"{v:.8g}") for v in row] for row in e.covariance_m2.tolist()]
     if e.quat_xyzw_w is not None:
         d["orientation_xyzw"] = [round(v, 6) for v in e.quat_xyzw_w.tolist()]
     if e.rejected_views:
