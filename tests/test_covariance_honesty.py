@@ -165,9 +165,10 @@ def test_mono_covariance_honest_on_the_occluded_wrist():
     Now 0.99, p96 2.3 (seed 2: 0.36 -> 0.51, p96 1.8); these 16 frames 0.83. Not within 1.5x:
     the depth error here is mostly one bias of the whole scene (the blurred tag's span ~0.3%
     large: -6 mm, that every frame shares), and the size error assumed (mono.SIZE_SIGMA_PX) is
-    the one measured on 23 px tags at 2.9 m (1.5%), 3x this one's; with the 35 px tags' own
-    figure (0.15 px) the median was 1.15 (seed 2: 0.81), but the far cameras' one-view
-    estimates (40-50 mm off) were then reported with sigma ~15 mm (tests/test_recall.py).
+    the one measured on spans of 25-36 px at 2.9 m (1.5%), 3x this one's; with no size error
+    term (the corners' noise and the focal length's 0.4% alone) the median was 1.15 (seed 2:
+    0.81), but the far cameras' one-view estimates (40-50 mm off) were then reported with
+    sigma ~15 mm (tests/test_recall.py).
     The cautious side is held to a factor 2, the confident one to 1.5."""
     sim = occluded_wrist()
     n = 16

@@ -39,11 +39,13 @@ def tag_pose_pnp(corners_uv: np.ndarray, K: np.ndarray, local: np.ndarray, retur
 # The pixel noise a one-view covariance assumes at least: AprilTag's corners on sharp images
 # are good to ~0.1 px (tracker/fuse/fusion.py FusionSettings.pixel_sigma_px says the same).
 MIN_CORNER_SIGMA_PX = 0.1
-# The error of a detected square's size (its span, px) that the corners' residuals do not
-# show: blur moves all four edges of a dark square out or in together. Measured in poor light
-# (tests/test_covariance_honesty.py, tests/test_recall.py): the span 0.15 px too large on
-# 35 px tags at 1.9 m (depth -0.3%), 0.5 px on 23 px tags at 2.9 m (-1.5%); the larger is
-# the one assumed everywhere (too cautious for large tags: too confident is worse).
+# The error of a detected square's size (its span, px: about its diagonal) that the corners'
+# residuals do not show: blur moves all four edges of a dark square out or in together.
+# Measured against the truth: the span +0.05 px in full light; in poor light +0.12-0.18 px
+# on spans of 36-50 px at 1.9 m (the occluded wrist of tests/test_covariance_honesty.py:
+# depth -0.3%) and +0.48 px on spans of 25-36 px at 2.9 m (tests/test_recall.py's far
+# cameras: -1.5%). The largest is assumed everywhere (cautious for large tags: too confident
+# is worse, and those far one-view estimates, 40-50 mm off, stay above the 5 cm limit).
 SIZE_SIGMA_PX = 0.6
 # Depth from size scales with the focal length: a real calibration's is good to 0.3-0.5%
 # (tracker/sim/realism.py), and with the print's size.
