@@ -33,6 +33,27 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
     assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2
 
 
+def test_caliscope_gain_holds_on_each_half_of_the_recording(caliscope):
+    """The chi2 gate's tail (2) and the Huber scale were chosen on this recording as a whole;
+    the gain over DLT must not come from a few of its frames: each half in time (sync
+    index), learning its noise from scratch, is measured alone. Measured: first half DLT
+    0.624 / nview 0.615 mm RMS, second half 1.039 / 0.725 mm: never worse, and the gain is
+    where some views are bad. (A recording of another rig would be the truly held-out check;
+    the data here has one.)"""
+    rig, obs, board = caliscope
+    keys = sorted(obs)  # by sync index, then corner
+    mid = keys[len(keys) // 2][0]
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
+    for half in ({k: v for k, v in obs.items() if k[0] < mid}, {k: v for k, v in obs.items() if k[0] >= mid}):
+        dlt, _, _ = triangulate_observations(rig, half, "dlt")
+        nv, _, _ = triangulate_observations(rig, half, "nview")
+        e_dlt, _ = board_distance_errors(dlt, board)
+        e_nv, _ = board_distance_errors(nv, board)
+        print(f"half of {len(half)} points: DLT {rms(e_dlt):.3f} mm, nview {rms(e_nv):.3f} mm RMS")
+        assert len(e_dlt) > 1000 and len(e_nv) >= 0.99 * len(e_dlt)
+        assert rms(e_nv) <= rms(e_dlt)
+
+
 def test_real_chessboard_stereo_corners_match_the_board(shared_data, tmp_path):
     """OpenCV's stereo sample photos: calibrate both cameras and the pair from the images,
     triangulate every corner of every pair (13 x 54), and hold the distances between the
