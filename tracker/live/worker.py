@@ -87,6 +87,7 @@ class CameraFrame:
     source_index: int | None = None  # the source's own frame number, where it has one
     ready_time: float | None = None  # monotonic seconds when the detections were done
     image_size: tuple[int, int] | None = None  # (width, height) px of the frame
+    clock_uncertainty_s: float = 0.0  # capture_time is on the common clock to within this (a network camera's estimate)
 
 
 class CameraWorker(threading.Thread):
@@ -109,6 +110,12 @@ class CameraWorker(threading.Thread):
         self._times: deque[float] = deque(maxlen=30)
         self._last_capture = -np.inf
         self._on_status = on_status  # told of state changes that come without a frame
+
+    def hint(self, tags: dict) -> None:
+        """Where the other cameras put tags this one lost (tracker/live/hints.py)."""
+        take = getattr(self.detector, "hint", None)
+        if take is not None:
+            take(tags)
 
     def stop(self) -> None:
         self._stop_evt.set()
