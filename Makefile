@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip >/dev/null
 	$(PY) -m pip install -e ".[dev]"
+	$(PY) -m tracker.fuse.warm
 	touch $(STAMP)
 
 test: $(STAMP)

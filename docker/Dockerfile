@@ -19,6 +19,10 @@ COPY configs ./configs
 # the package and its runtime dependencies, exactly as pyproject.toml lists them
 RUN pip install --no-cache-dir .
 
+# fusion's numba code compiled at build time (~30 s), not on the first frame set
+ENV NUMBA_CACHE_DIR=/app/numba-cache
+RUN mkdir -p /app/numba-cache && python -m tracker.fuse.warm && chown -R armtrack /app/numba-cache
+
 USER armtrack
 ENV ARMTRACK_HOST=0.0.0.0 ARMTRACK_PORT=8000
 EXPOSE 8000

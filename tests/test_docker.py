@@ -27,6 +27,9 @@ def test_dockerfile_installs_the_package_as_pyproject_declares():
     need = re.match(r">=(\d+)\.(\d+)", PYPROJECT["project"]["requires-python"])
     assert m and (int(m[1]), int(m[2])) >= (int(need[1]), int(need[2]))
     assert "opencv-contrib-python-headless" in " ".join(PYPROJECT["project"]["dependencies"])  # headless OpenCV
+    # fusion's numba code compiled at build time into a cache the unprivileged user can read
+    assert re.search(r"^ENV NUMBA_CACHE_DIR=(\S+)$", DOCKERFILE, re.M)
+    assert re.search(r"^RUN .*python -m tracker\.fuse\.warm", DOCKERFILE, re.M)
 
 
 def test_dockerfile_runs_unprivileged_with_a_health_check():

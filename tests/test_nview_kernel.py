@@ -237,3 +237,15 @@ def test_config_switch():
 
     assert fusion_settings(FusionConfig()).compiled
     assert not fusion_settings(FusionConfig(compiled=False)).compiled
+
+
+def test_ahead_of_time_warm_up_fuses_its_synthetic_tag():
+    """`python -m tracker.fuse.warm` (run by make venv and the Docker build) goes through
+    both nview paths; its synthetic tag, seen by three cameras, is where it was put."""
+    from tracker.fuse.warm import _synthetic_joints, warm_up
+
+    warm_up()
+    joints, cams = _synthetic_joints()
+    est = fuse_joints(joints, cams, "nview", FusionSettings())
+    assert est[0].method == "nview" and np.allclose(est[0].position_w, [0.0, 0.0, 0.3], atol=1e-9)
+    assert est[1].method == "mono" and np.linalg.norm(est[1].position_w - [0.0, 0.0, 0.3]) < 1e-6
