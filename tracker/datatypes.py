@@ -34,6 +34,20 @@ class TagDetection:
         object.__setattr__(self, "corners_px", c)
         object.__setattr__(self, "center_px", m)
 
+    @classmethod
+    def from_points(cls, camera: str, frame: int, tag_id: int, points_px: np.ndarray, decision_margin: float,
+                    hamming: int, alignment_sigma_px: float) -> TagDetection:
+        """From (5, 2) float64 distorted pixels (the centre, then the corners) already in
+        shape, without __post_init__'s conversions: time alignment makes one per tag, camera
+        and frame set. The corners and centre are views of points_px."""
+        d = object.__new__(cls)
+        for k, v in (("camera", camera), ("frame", frame), ("tag_id", tag_id), ("corners_px", points_px[1:]),
+                     ("center_px", points_px[0]), ("decision_margin", decision_margin), ("hamming", hamming),
+                     ("alignment_sigma_px", alignment_sigma_px)):
+            object.__setattr__(d, k, v)
+        d.__dict__["points_px"] = points_px
+        return d
+
     @cached_property
     def points_px(self) -> np.ndarray:
         """(5, 2) distorted pixels: the centre, then the four corners (computed once; time

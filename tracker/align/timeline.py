@@ -95,13 +95,13 @@ def lagrange_weights(t_nodes: np.ndarray, t: float) -> np.ndarray:
     return np.array(w)
 
 
-def _run(tl: CameraTimeline, tag_id: int, start: int, step: int, count: int, max_gap_s: float) -> list[int]:
-    """Up to `count` frames from `start` going `step` (+1/-1) in which the tag is seen,
-    consecutive, each within max_gap_s of the previous one taken."""
+def _run(tl: CameraTimeline, tag_id: int | None, start: int, step: int, count: int, max_gap_s: float) -> list[int]:
+    """Up to `count` frames from `start` going `step` (+1/-1) in which the tag is seen
+    (tag_id None: any frame), consecutive, each within max_gap_s of the previous one taken."""
     out: list[int] = []
     k = start
     while len(out) < count and 0 <= k < len(tl.tags):
-        if tag_id not in tl.tags[k]:
+        if tag_id is not None and tag_id not in tl.tags[k]:
             break
         if out and abs(tl.times_s[k] - tl.times_s[out[-1]]) > max_gap_s:
             break
@@ -134,15 +134,17 @@ def frame_at_instant(tl: CameraTimeline, t: float, i: int) -> int | None:
     return i - 1 if before <= after else i
 
 
-def _nodes(tl: CameraTimeline, tag_id: int, t: float, i: int, max_gap_s: float, extrapolate: bool,
+def _nodes(tl: CameraTimeline, tag_id: int | None, t: float, i: int, max_gap_s: float, extrapolate: bool,
            max_after: int) -> tuple[list[int], int | None] | None:
     """The frames through which tag_id is brought to t (times[i-1] <= t < times[i]) and
-    the frame at t itself when there is one; None when the frames cannot say where it was."""
+    the frame at t itself when there is one; None when the frames cannot say where it was.
+    tag_id None: the frames for a tag seen in every frame (those of any tag seen in all of
+    them, since each tag's frames are the same runs stopped at its first absence)."""
     times = tl.times_s
     a = i - 1
     k = frame_at_instant(tl, t, i)
     if k is not None:
-        if tag_id not in tl.tags[k]:
+        if tag_id is not None and tag_id not in tl.tags[k]:
             return None
         return _run(tl, tag_id, k, -1, 2, max_gap_s)[::-1] + _run(tl, tag_id, k + 1, 1, 1, max_gap_s), k
     before = _run(tl, tag_id, a, -1, 2, max_gap_s) if a >= 0 else []
@@ -164,8 +166,13 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
     out: list[TagDetection] = []
     groups: dict[tuple[int, ...], list[int]] = {}
     exact: list[tuple[int, list[int], int]] = []
+    every = _nodes(tl, None, t, i, max_gap_s, extrapolate, max_after)
+    if every is None:  # no tag's frames can do better than all frames'
+        return out
+    # the usual case, tags seen in all of those frames, without a search per tag
+    common = set(tag_ids).intersection(*[tl.tags[k].keys() for k in every[0]])
     for tid in tag_ids:
-        found = _nodes(tl, tid, t, i, max_gap_s, extrapolate, max_after)
+        found = every if tid in common else _nodes(tl, tid, t, i, max_gap_s, extrapolate, max_after)
         if found is None:
             continue
         nodes, at_t = found
@@ -180,8 +187,8 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
         timing_s = tl.jitter_s if off_s <= EXACT_S else float(np.hypot(tl.jitter_s, off_s))
         for (tid, _, _), sigma in zip(exact, (sig * timing_s).tolist()):
             d = tl.tags[k][tid]
-            out.append(d if sigma == 0.0 else TagDetection(d.camera, d.frame, d.tag_id, d.corners_px, d.center_px,
-                                                           d.decision_margin, d.hamming, sigma))
+            out.append(d if sigma == 0.0 else TagDetection.from_points(d.camera, d.frame, d.tag_id, d.points_px,
+                                                                       d.decision_margin, d.hamming, sigma))
     for nodes_t, tids in groups.items():
         nodes = list(nodes_t)
         t_nodes = tl.times_s[nodes]
@@ -206,8 +213,8 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
         nearest = nodes[int(np.argmin(np.abs(t_nodes - t)))]
         for gi, tid in enumerate(tids):
             d0 = tl.tags[nearest][tid]
-            margin = min(tl.tags[k][tid].decision_margin for k in nodes)
-            out.append(TagDetection(tl.name, d0.frame, tid, p[gi, 1:], p[gi, 0], margin, d0.hamming, sigma[gi]))
+            margin = min([tl.tags[k][tid].decision_margin for k in nodes])
+            out.append(TagDetection.from_points(tl.name, d0.frame, tid, p[gi], margin, d0.hamming, sigma[gi]))
     order = {tid: k for k, tid in enumerate(tag_ids)}
     out.sort(key=lambda d: order[d.tag_id])
     return out
