@@ -4,6 +4,7 @@ this one, run alternately on the same pre-rendered frames (benchmarks/throughput
 
     python benchmarks/live_compare.py --before REV [--runs 3] [--seconds 8]
 
+The frames are played forwards then backwards (no jump at the loop; see throughput.ping_pong).
 Rows: three cameras at 60 fps paced (latency capture -> WebSocket), the same with a Rerun
 recording, lockstep (the maximum rate), and six cameras with six tags at 60 fps paced.
 Medians over the runs; each run of one revision is followed by the same run of the other.
@@ -49,15 +50,16 @@ if __name__ == "__main__":  # camera and server processes are spawned: they re-i
 
 
 def frames_file(n_cams: int, n_joints: int, n_frames: int) -> Path:
-    """The simulator's frames for this rig, rendered once and kept in the temp folder."""
-    path = Path(tempfile.gettempdir()) / f"armtrack-frames-{n_cams}x{n_joints}-{n_frames}.pkl"
+    """The simulator's frames for this rig, rendered once and kept in the temp folder, played
+    forwards then backwards (throughput.ping_pong: no jump at the loop)."""
+    path = Path(tempfile.gettempdir()) / f"armtrack-frames-{n_cams}x{n_joints}-{n_frames}-pingpong.pkl"
     if not path.exists():
-        from throughput import sim_with
+        from throughput import ping_pong, sim_with
 
         from tracker.sim.live import prerender
         from tracker.sim.scene import SimWorld
 
-        frames = prerender(SimWorld(sim_with(n_cams, n_joints, n_frames)), progress=True)
+        frames = ping_pong(prerender(SimWorld(sim_with(n_cams, n_joints, n_frames)), progress=True))
         path.write_bytes(pickle.dumps(frames, protocol=5))
     return path
 

@@ -125,6 +125,15 @@ def run(sim, frames, seconds: float, lockstep: bool, fps: float | None = None, r
     }
 
 
+def ping_pong(frames: dict[str, list]) -> dict[str, list]:
+    """Each camera's frames forwards then backwards (0..N-1..1), so that the looped playback
+    has no jump: the simulated trajectory ends ~90 mm from where it starts, and that jump,
+    once a loop, made every camera lose its tags and run full-frame searches together, a
+    latency tail that no arm makes (it dominated the p99 at 60 fps once ROI boxes were one
+    per tag)."""
+    return {c: list(f) + list(f)[-2:0:-1] for c, f in frames.items()}
+
+
 def sim_with(n_cams: int = 3, n_joints: int = 3, frames: int = 60):
     joints = [JointSpec(name=f"joint{k + 1}", tag_id=k + 1, size_m=0.06) for k in range(n_joints)]
     arm = SimArmSpec(link_lengths_m=[0.13] * max(n_joints - 1, 1)) if n_joints > 4 else SimArmSpec()
@@ -145,7 +154,7 @@ def main() -> None:
         key = (n_cams, n_joints)
         if key not in cache:
             sim = sim_with(n_cams, n_joints, a.frames)
-            cache[key] = (sim, prerender(SimWorld(sim), progress=True))
+            cache[key] = (sim, ping_pong(prerender(SimWorld(sim), progress=True)))
         return cache[key]
 
     def measure(label, n_cams=3, n_joints=3, workers="process", **kw):
