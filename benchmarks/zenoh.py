@@ -231,13 +231,16 @@ def main() -> int:
                        and r["complete_pct"] >= 90.0], default=0) for fps in (30.0, 60.0)}
     body = f"""## Cameras over Zenoh (benchmarks/zenoh.py)
 
-Machine: {machine_info()}. **Shared machine**: three other engineers' jobs ran at the same time
-(load average {' '.join(load_before)} before, {' '.join(load_after)} after); the figures are what a
-busy 2-core box gave, not a quiet one. {a.seconds:.0f} s measured per run after warm-up.
+Machine: {machine_info()}. Load average {' '.join(load_before)} before, {' '.join(load_after)} after
+(this benchmark's own processes included). {a.seconds:.0f} s measured per run after warm-up.
 
 Latency capture -> fused, both fusion nodes running side by side on the same simulated recording
-(3 cameras 1280x720, {a.latency_fps:.0f} fps, triggered, ROI tracking; six detecting cameras in all): local camera processes (pipes) against
+(3 cameras 1280x720, {a.latency_fps:.0f} fps, ROI tracking; six detecting cameras in all): local camera processes (pipes) against
 three `armtrack camera` host processes publishing over Zenoh on loopback (clock offsets estimated).
+The local cameras play the recording from one epoch (triggered together); each host process plays it
+from its own start, so the hosts' cameras are free-running against each other (phases set by when
+each host started), and `interpolate` waits for every other camera's next frame (up to a period,
+{1e3 / a.latency_fps:.0f} ms here): most of the p50 gap is that wait, not the network.
 
 {md_table(["cameras", "sets/s", "p50 ms", "p99 ms", "capture -> detections ready p50 ms"], lat_rows)}
 
