@@ -116,7 +116,7 @@ def main() -> None:
             f"Machine: {machine_info()}", "",
             f"`{a.before}` (before) against this revision (after), each run of one followed by the same run of the other, "
             f"{a.runs} runs, {a.seconds:.0f} s measured per run after 3 s of warm-up; medians. Simulated cameras 1280x720 "
-            "(pre-rendered, looped, triggered), camera processes, detection with ROI tracking, nview fusion, one "
+            "(pre-rendered, played forwards then backwards in a loop, triggered), camera processes, detection with ROI tracking, nview fusion, one "
             "WebSocket client in a process of its own; latency from capture to the client's receipt.", "",
             md_table(["run", "sets/s before", "sets/s after", "WS p50 ms before", "WS p50 ms after", "WS p99 ms before",
                       "WS p99 ms after", "fuse ms/set before", "fuse ms/set after"], table), ""]

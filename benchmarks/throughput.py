@@ -192,7 +192,7 @@ def main() -> None:
     body = [
         "## Throughput and latency (benchmarks/throughput.py)", "",
         f"Machine: {machine_info()}", "",
-        "Three simulated cameras 1280x720 (pre-rendered, looped), detection with ROI tracking, fusion (nview), the "
+        "Three simulated cameras 1280x720 (pre-rendered, played forwards then backwards in a loop), detection with ROI tracking, fusion (nview), the "
         "FastAPI server on uvicorn and one WebSocket client in a process of its own. Camera workers: `process` (each "
         "camera's source and detector in a process of its own, the service's default) or `thread` (all in the server's "
         f"process). {a.seconds:.0f} s measured per row after 3 s of warm-up.", "",
