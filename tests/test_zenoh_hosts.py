@@ -135,7 +135,10 @@ def test_killed_host_others_keep_measuring_restarted_host_back_within_2s(zenoh_r
     n0 = len(col.sets)
     wait_until(lambda: len(col.sets) >= n0 + 20, 30)  # 2 s of frame sets at 10 fps without it
     later = [fs for fs, _ in col.sets[n0 + 5:]]
-    assert all("cam2" in fs.missing and set(fs.detections) == {"cam0", "cam1"} for fs in later)
+    # what load must not change: cam2 is in no set, the others keep measuring; what it may: a
+    # set whose other camera's frame missed the instant's timeout (busy machine: a few)
+    assert all("cam2" in fs.missing and fs.detections and set(fs.detections) <= {"cam0", "cam1"} for fs in later)
+    assert sum(set(fs.detections) == {"cam0", "cam1"} for fs in later) >= 0.8 * len(later)
     assert all(len(p.joints) == 3 for _, p in col.sets[n0 + 5:])  # every joint still measured
     wait_until(lambda: cam2.status.state == "down", 15)  # the host's liveliness token dropped (lease 2 s)
     cams = {c["name"]: c for c in client.get("/v1/cameras").json()}

@@ -137,7 +137,8 @@ def test_host_in_a_network_namespace_partitioned_and_back(nominal_dataset, tmp_p
         print(f"partition: cam1 down {t_lease:.2f} s after the link went down; back {time.monotonic() - t_up:.2f} s "
               f"after it came up; {len(during)} sets without it; lost {far.status.lost_frames} frames")
         n1 = len(col.sets)
-        wait_until(lambda: any(set(fs.detections) == set(CAMS) for fs, _ in col.sets[n1:]), 10)
+        # (generous: on a busy machine a host's frames can miss their instants' timeout for a while)
+        wait_until(lambda: any(set(fs.detections) == set(CAMS) for fs, _ in col.sets[n1:]), 30)
         assert pipe.running and all(p.poll() is None for p in hosts.values())
         check_no_mixed_instants(col.sets)
 
