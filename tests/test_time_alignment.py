@@ -305,3 +305,24 @@ def test_a_starved_camera_is_not_interpolated_over_its_dropped_frames():
         sets += al.ready({"a", "b"}, now=now)
     late = [s.frame_set for s in sets if s.frame_set.timestamp > 90 / 30]  # after b's interval is re-estimated
     assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 3 == 0) for fs in late)
+
+
+def test_slow_free_running_cameras_are_waited_for_one_period():
+    """10 fps free-running cameras (period 0.1 s = sync.timeout_s): an instant waits for the
+    other camera's next frame (up to 1.2 periods), instead of timing out just before it and
+    leaving that camera out of every set."""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    al = TimeAligner(["a", "b"], [1], timeout_s=0.1)
+    sets = []
+    for k in range(40):  # arrivals in order: a's frame k 5 ms after its capture, then b's frame k - 1
+        t = k / 10
+        al.add(CameraFrame("a", t, k, det("a", k)), now=t + 0.005, live={"a", "b"})
+        sets += al.ready({"a", "b"}, now=t + 0.005)
+        if k:  # b exposes 90 ms after a, its detections 25 ms later: 115 ms after the instant it serves
+            al.add(CameraFrame("b", t - 0.01, k - 1, det("b", k - 1)), now=t + 0.015, live={"a", "b"})
+            sets += al.ready({"a", "b"}, now=t + 0.015)
+    late = [s.frame_set for s in sets if s.frame_set.timestamp > 1.5]
+    assert late and all("b" in fs.detections for fs in late)

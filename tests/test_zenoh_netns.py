@@ -122,7 +122,10 @@ def test_host_in_a_network_namespace_partitioned_and_back(nominal_dataset, tmp_p
     anything, once the link is up."""
     with NetNamespace() as ns, far_rig(nominal_dataset, tmp_path, ns) as (pipe, col, hosts):
         far = pipe.workers["cam1"]
-        assert abs(far.status.clock_offset_s) < 0.005 and far.status.clock_uncertainty_s < 0.005  # one machine
+        # one machine: the offset is ~0 once a quick round trip has been seen (on a busy machine
+        # the first ones can take 10 ms: waited for, not asserted at once)
+        wait_until(lambda: far.status.clock_uncertainty_s is not None and far.status.clock_uncertainty_s < 0.005, 20)
+        assert abs(far.status.clock_offset_s) < 0.005
         ns.run("ip", "link", "set", ns.here, "down")
         t_down = time.monotonic()
         wait_until(lambda: far.status.state == "down", 15)

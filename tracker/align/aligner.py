@@ -148,6 +148,15 @@ class TimeAligner:
             return True
         return all(self.cameras[c].has_frame_at_or_after(t) for c in live if c in self.cameras)
 
+    def _timeout_s(self, live: set[str]) -> float:
+        """How long an instant waits for its cameras: timeout_s, but at least 1.2 periods of
+        the slowest live camera, so that a camera whose frame at the instant must be
+        interpolated (free-running, or a network camera's clock off by more than its
+        tolerance) can deliver its next frame: at 10 fps a 0.1 s timeout expired just before
+        it, and such a camera was left out of every set."""
+        periods = [self.cameras[c].period_s for c in live if c in self.cameras]
+        return max(self.timeout_s, 1.2 * max(periods, default=0.0))
+
     def ready(self, live: set[str], now: float) -> list[AlignedSet]:
         """Instants to fuse now, oldest first."""
         out: list[AlignedSet] = []
@@ -156,7 +165,7 @@ class TimeAligner:
             if t <= self.last_emitted_t + EXACT_S:
                 self.pending.popleft()
                 continue
-            if not (self._complete(t, live) or now - arrived >= self.timeout_s):
+            if not (self._complete(t, live) or now - arrived >= self._timeout_s(live)):
                 break
             self.pending.popleft()
             out.append(self._emit(t))
