@@ -94,6 +94,29 @@ def kabsch4(local, world, R, t):
 
 
 @njit(cache=True)
+def eliminate(Ab) -> bool:
+    """Forward Gaussian elimination with partial pivoting, in place, of an augmented (n, m)
+    matrix whose first n columns are the system; False (Ab part-reduced) if it is singular.
+    inverse() and square_gn's 6x6 solve share it."""
+    n, m = Ab.shape
+    for c in range(n):
+        p = c
+        for i in range(c + 1, n):
+            if abs(Ab[i, c]) > abs(Ab[p, c]):
+                p = i
+        if Ab[p, c] == 0.0 or not np.isfinite(Ab[p, c]):
+            return False
+        if p != c:
+            for j in range(m):
+                Ab[c, j], Ab[p, j] = Ab[p, j], Ab[c, j]
+        for i in range(c + 1, n):
+            f = Ab[i, c] / Ab[c, c]
+            for j in range(c, m):
+                Ab[i, j] -= f * Ab[c, j]
+    return True
+
+
+@njit(cache=True)
 def inverse(A, out) -> bool:
     """out = A^-1 (n, n) by Gauss-Jordan elimination with partial pivoting (np.linalg.inv:
     LAPACK gesv, LU with partial pivoting); False, out untouched, if A is singular."""
@@ -103,20 +126,8 @@ def inverse(A, out) -> bool:
         for j in range(n):
             Ab[i, j] = A[i, j]
         Ab[i, n + i] = 1.0
-    for c in range(n):
-        p = c
-        for i in range(c + 1, n):
-            if abs(Ab[i, c]) > abs(Ab[p, c]):
-                p = i
-        if Ab[p, c] == 0.0 or not np.isfinite(Ab[p, c]):
-            return False
-        if p != c:
-            for j in range(2 * n):
-                Ab[c, j], Ab[p, j] = Ab[p, j], Ab[c, j]
-        for i in range(c + 1, n):
-            f = Ab[i, c] / Ab[c, c]
-            for j in range(c, 2 * n):
-                Ab[i, j] -= f * Ab[c, j]
+    if not eliminate(Ab):
+        return False
     for i in range(n - 1, -1, -1):
         for j in range(i + 1, n):
             f = Ab[i, j]

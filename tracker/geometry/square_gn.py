@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tracker.geometry.small_linalg import eliminate
+
 
 @njit(cache=True)
 def _system(R, t, M, uv, local, scale, r, J):
@@ -90,21 +92,9 @@ def _solve6(A, b, x) -> bool:
         for j in range(n):
             Ab[i, j] = A[i, j]
         Ab[i, n] = b[i]
-    for c in range(n):
-        p = c
-        for i in range(c + 1, n):
-            if abs(Ab[i, c]) > abs(Ab[p, c]):
-                p = i
-        if Ab[p, c] == 0.0 or not np.isfinite(Ab[p, c]):
-            x[:] = np.nan
-            return False
-        if p != c:
-            for j in range(n + 1):
-                Ab[c, j], Ab[p, j] = Ab[p, j], Ab[c, j]
-        for i in range(c + 1, n):
-            f = Ab[i, c] / Ab[c, c]
-            for j in range(c, n + 1):
-                Ab[i, j] -= f * Ab[c, j]
+    if not eliminate(Ab):
+        x[:] = np.nan
+        return False
     ok = True
     for i in range(n - 1, -1, -1):
         acc = 0.0
