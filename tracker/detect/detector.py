@@ -9,6 +9,8 @@ was measured on rendered tags with exact truth (tests/test_detection.py pins it)
 
 from __future__ import annotations
 
+import ctypes
+import logging
 from dataclasses import dataclass
 
 import cv2
@@ -16,6 +18,8 @@ import numpy as np
 import pupil_apriltags
 
 from tracker.datatypes import TagDetection
+
+log = logging.getLogger("armtrack.detector")
 
 APRILTAG_TO_OPENCV_PX = -0.5
 NOMINAL_CONTRAST_DN = 200.0  # white - black of a well-lit print (the simulator's 25 / 225)
@@ -42,6 +46,48 @@ class DetectorSettings:
     adaptive_margin: bool = True
     # re-search a wanted tag missing near where it was predicted (tracker/detect/research.py)
     research: bool = True
+    # ROI crops (tracker/detect/roi.py) of tags whose contrast is known: AprilTag's
+    # min_white_black_diff (library 5 grey levels) set to this fraction of the tag's contrast
+    # (0: the library's value). See TagDetector.set_min_white_black_diff.
+    crop_contrast_fraction: float = 0.5
+    # the ROI tracker's full-frame searches (tags of unknown contrast): min_white_black_diff in
+    # grey levels, half the contrast under which a tag is "too dark" (research.MIN_CONTRAST_DN);
+    # 140 -> 10 ms a full-resolution search of a simulated frame (flat background, noise 2 DN)
+    search_min_white_black_dn: int = 15
+
+
+class _QuadThreshParams(ctypes.Structure):
+    """apriltag_quad_thresh_params (apriltag.h), which pupil-apriltags does not expose."""
+
+    _fields_ = [("min_cluster_pixels", ctypes.c_int), ("max_nmaxima", ctypes.c_int), ("critical_rad", ctypes.c_float),
+                ("cos_critical_rad", ctypes.c_float), ("max_line_fit_mse", ctypes.c_float),
+                ("min_white_black_diff", ctypes.c_int), ("deglitch", ctypes.c_int)]
+
+
+class _DetectorWithQtp(ctypes.Structure):
+    """apriltag_detector up to its quad threshold parameters (the fields pupil-apriltags
+    declares, then qtp, as in apriltag.h)."""
+
+    _fields_ = pupil_apriltags.bindings._ApriltagDetector._fields_ + [("qtp", _QuadThreshParams)]
+
+
+LIBRARY_MIN_WHITE_BLACK_DIFF = 5
+_LIBRARY_QTP = {"min_cluster_pixels": 5, "max_nmaxima": 10, "max_line_fit_mse": 10.0,
+                "min_white_black_diff": LIBRARY_MIN_WHITE_BLACK_DIFF, "deglitch": 0}
+
+
+def _quad_thresh_params(det: pupil_apriltags.Detector) -> _QuadThreshParams | None:
+    """The C detector's quad threshold parameters, or None when the struct read there does
+    not hold the library's defaults (another apriltag version: the layout is not ours)."""
+    try:
+        qtp = ctypes.cast(det.tag_detector_ptr, ctypes.POINTER(_DetectorWithQtp)).contents.qtp
+    except (AttributeError, TypeError, ValueError):
+        return None
+    if any(abs(getattr(qtp, k) - v) > 1e-6 for k, v in _LIBRARY_QTP.items()):
+        log.warning("apriltag detector: quad threshold parameters not where expected (pupil-apriltags %s); "
+                    "ROI crops keep the library's min_white_black_diff", getattr(pupil_apriltags, "__version__", "?"))
+        return None
+    return qtp
 
 
 class TagDetector:
@@ -57,12 +103,27 @@ class TagDetector:
             refine_edges=int(settings.refine_edges),
             decode_sharpening=settings.decode_sharpening,
         )
+        self._qtp = _quad_thresh_params(self._det)
+
+    def set_min_white_black_diff(self, grey_levels: int) -> bool:
+        """AprilTag's threshold step marks a pixel "unknown" where the grey levels of its
+        neighbourhood (3x3 tiles of 4x4 px) spread less than this, and only the others are
+        segmented into the edge clusters that quads are fitted to. Near a tag's edges the
+        spread is the tag's contrast; on a textured arm most of a crop's pixels spread less,
+        so a threshold of half the tag's contrast leaves the tag's clusters as they are (the
+        same corners, bit for bit, on the simulated arm in full and poor light) at 2.5x less
+        cost per crop. False if the parameter cannot be reached (nothing changed)."""
+        if self._qtp is None:
+            return False
+        self._qtp.min_white_black_diff = int(grey_levels)
+        return True
 
     def close(self) -> None:
         """Free the C detector. pupil-apriltags' own __del__ frees the tag families before the
         detector that still refers to them (a use-after-free that aborts the process once
         several detectors have lived and died); we free the detector first, then the
         families, as the AprilTag library's own example does, and disarm its __del__."""
+        self._qtp = None  # in the C detector about to be freed
         det = getattr(self, "_det", None)
         if det is None or getattr(det, "tag_detector_ptr", None) is None:
             return

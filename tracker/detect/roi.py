@@ -1,12 +1,18 @@
 """Region-of-interest tag tracking for live rates.
 
-A full-frame AprilTag search of a 1280x720 image costs ~25 ms at quad_decimate=2 on this
-class of machine; three cameras at 60 frame sets/s leave ~5 ms per image on two cores. Once
-the joint tags have been found, the next frame is searched only in boxes around their last
-corners (at full resolution, so corner accuracy is the same); a full-frame search runs when
-a wanted tag was lost (at most every ``retry_interval_s``) and, optionally, every
-``full_interval_s`` while all are tracked (off by default: with every wanted tag tracked a
-search finds nothing new, and its 25 ms bursts showed in the live latency tail).
+A full-frame AprilTag search of a 1280x720 image costs ~35 ms at quad_decimate=2 (140 ms at
+full resolution) at the library's thresholds on this class of machine; six cameras at 60
+frame sets/s leave ~5 ms per image on two cores. Once the joint tags have been found, the
+next frame is searched only in boxes around their last corners (at full resolution, so
+corner accuracy is the same); a full-frame search runs when a wanted tag was lost (with a
+back-off per tag, see _retry_due) and, optionally, every ``full_interval_s`` while all are
+tracked (off by default: with every wanted tag tracked a search finds nothing new, and its
+bursts showed in the live latency tail).
+
+Both kinds of search skip the pixels whose neighbourhood is too flat to hold a tag's edge
+(AprilTag's min_white_black_diff): crops at half the tag's own measured contrast, full-frame
+searches at 15 grey levels (DetectorSettings). The same tags and corners as the library's
+threshold (tests/test_roi.py), at 2.5x less cost per crop and ~10x less per search.
 """
 
 from __future__ import annotations
@@ -20,56 +26,60 @@ import cv2
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, DetectorSettings, TagDetector
 from tracker.detect.research import Researcher, TagDiagnostic, diagnose, tag_size_px
 
 TRACK_MAX_AGE = 3  # frames a lost tag's predicted position is searched again (its own track)
 DIAG_EVERY = 30  # frames between the diagnostics of tags that are found (cheap, but not on every frame)
+LOW_CONTRAST_FRAMES = 30  # a tag its crop's raised threshold missed: frames its crops keep the library's
 
 
 def _area(b) -> int:
     return (b[2] - b[0]) * (b[3] - b[1])
 
 
-def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float, min_pad_px: int) -> list[tuple[int, int, int, int]]:
-    """Expanded (x0, y0, x1, y1) boxes around the detections, clipped to the image; two boxes
-    are merged into their bounding box only where that reads no more pixels than the two (they
-    mostly overlap): the detector's cost grows with the pixels it reads, and the bounding box
-    of neighbouring joint tags is mostly arm. Measured on the simulated arm (all cameras, five
-    interleaved repeats): 3 tags 2.04 -> 1.63 ms, 6 tags 5.37 -> 2.92 ms per frame against
-    merging any boxes that touch, the same tags found; merging nothing is no faster. A tag
-    found in two boxes is one detection (RoiDetector._best)."""
+def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float,
+           min_pad_px: int) -> list[tuple[tuple[int, int, int, int], list[int]]]:
+    """Expanded (x0, y0, x1, y1) boxes around the detections, clipped to the image, each with
+    the tag ids it was made for; two boxes are merged into their bounding box only where that
+    reads no more pixels than the two (they mostly overlap): the detector's cost grows with
+    the pixels it reads, and the bounding box of neighbouring joint tags is mostly arm.
+    Measured on the simulated arm (all cameras, five interleaved repeats): 3 tags 2.04 ->
+    1.63 ms, 6 tags 5.37 -> 2.92 ms per frame against merging any boxes that touch, the same
+    tags found; merging nothing is no faster. A tag found in two boxes is one detection
+    (RoiDetector._best)."""
     h, w = shape
     boxes = []
     for d in dets:
         lo = d.corners_px.min(axis=0)
         hi = d.corners_px.max(axis=0)
         pad = np.maximum((hi - lo) * grow, min_pad_px)
-        boxes.append([int(max(lo[0] - pad[0], 0)), int(max(lo[1] - pad[1], 0)),
-                      int(min(hi[0] + pad[0] + 1, w)), int(min(hi[1] + pad[1] + 1, h))])
+        boxes.append(([int(max(lo[0] - pad[0], 0)), int(max(lo[1] - pad[1], 0)),
+                       int(min(hi[0] + pad[0] + 1, w)), int(min(hi[1] + pad[1] + 1, h))], [d.tag_id]))
     merged = True
     while merged and len(boxes) > 1:
         merged = False
         for i in range(len(boxes)):
             for j in range(i + 1, len(boxes)):
-                a, b = boxes[i], boxes[j]
+                (a, ids_a), (b, ids_b) = boxes[i], boxes[j]
                 u = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
                 if _area(u) <= _area(a) + _area(b):
-                    boxes[i] = u
+                    boxes[i] = (u, ids_a + ids_b)
                     del boxes[j]
                     merged = True
                     break
             if merged:
                 break
-    return [tuple(b) for b in boxes]
+    return [(tuple(b), ids) for b, ids in boxes]
 
 
 def _lower_priority(niceness: int = 10) -> None:
-    """Run this (background search) thread at a lower scheduling priority, so that on a small
-    machine its 25 ms bursts do not delay the frames in flight (Linux threads have their own
+    """Run this (background search) thread at a lower scheduling priority than its process,
+    so that on a small machine its bursts do not delay the frames in flight (Linux threads have their own
     nice value; elsewhere this does nothing)."""
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + niceness, 19))
     except (AttributeError, OSError):
         pass
 
@@ -93,6 +103,8 @@ class RoiDetector:
         self.full = TagDetector(settings)
         self.fine = TagDetector(replace(settings, quad_decimate=1.0)) if settings.quad_decimate > 1 else self.full
         self.crop = TagDetector(replace(settings, quad_decimate=1.0))
+        for searcher in {id(self.full): self.full, id(self.fine): self.fine}.values():
+            searcher.set_min_white_black_diff(settings.search_min_white_black_dn)
         self.wanted = set(wanted)
         self.full_interval_s = full_interval_s
         self.retry_interval_s = retry_interval_s
@@ -100,9 +112,8 @@ class RoiDetector:
         # to retry_max_s): a full-resolution search costs ~80 ms, and a camera that can never
         # see one joint's tag would otherwise pay it every second
         self.retry_max_s = max(retry_max_s, retry_interval_s)
-        self._retry_s = retry_interval_s
-        self._missing_last: frozenset[int] = frozenset()
-        self._retries = 0
+        self._losses: dict[int, list[float]] = {}  # missing tag id -> [next search due (s), interval (s)]
+        self._tracked_since: dict[int, float] = {}  # wanted tag id -> when it was last found again
         self.grow = grow
         self.min_pad_px = min_pad_px
         self.discover_async = discover_async
@@ -115,7 +126,6 @@ class RoiDetector:
         self._busy = threading.Event()
         # spread the cameras' background searches over the interval
         self._last_full = time.monotonic() - (full_interval_s or 0.0) * (1 - 0.01 * (phase % 10))
-        self._last_fine = -np.inf
         self.full_searches = 0
         self._closed = False
         # the second look for wanted tags lost where their track predicts them (research.py)
@@ -123,6 +133,9 @@ class RoiDetector:
         self._track: dict[int, tuple[TagDetection, np.ndarray, int]] = {}  # id -> (last, px/frame, frames lost)
         self.diagnostics: dict[int, TagDiagnostic] = {}
         self._frames = 0
+        self.crop_contrast_fraction = settings.crop_contrast_fraction
+        self._low_contrast_until: dict[int, int] = {}  # tag id -> frame its crops may raise the threshold again
+        self.crop_threshold_retries = 0  # crops searched again at the library's threshold
 
     def close(self) -> None:
         self._closed = True
@@ -148,7 +161,8 @@ class RoiDetector:
     def status(self) -> dict:
         """Counters and per-tag diagnostics, for the camera's status."""
         out = {"tags": {str(t): dg.as_dict() for t, dg in sorted(self.diagnostics.items())},
-               "hinted_finds": self.hinted_finds}
+               "hinted_finds": self.hinted_finds, "crop_threshold_retries": self.crop_threshold_retries,
+               "full_searches": self.full_searches}
         if self.researcher is not None:
             out.update(self.researcher.counters())
         return out
@@ -245,16 +259,15 @@ class RoiDetector:
             self._last_full = now
             dets = self._full_search(image, camera, frame)
             if self._retry_due(self.wanted - {d.tag_id for d in dets}, now):
-                self._last_fine = now
                 dets = self._full_search(image, camera, frame, fine=True)
             self._prev = self._best(dets)
             self._frames += 1
             self._second_look(image, camera, frame)
             return dets
         dets = []
-        for x0, y0, x1, y1 in _boxes(list(seeds.values()), image.shape[:2], self.grow, self.min_pad_px):
-            for d in self.crop.detect(np.ascontiguousarray(image[y0:y1, x0:x1]), camera, frame):
-                off = np.array([x0, y0], dtype=np.float64)
+        for (x0, y0, x1, y1), ids in _boxes(list(seeds.values()), image.shape[:2], self.grow, self.min_pad_px):
+            off = np.array([x0, y0], dtype=np.float64)
+            for d in self._detect_crop(np.ascontiguousarray(image[y0:y1, x0:x1]), ids, camera, frame):
                 dets.append(TagDetection(camera, frame, d.tag_id, d.corners_px + off, d.center_px + off,
                                          d.decision_margin, d.hamming))
         self._prev = self._best(dets)
@@ -265,10 +278,9 @@ class RoiDetector:
         if missing:
             due = not self._busy.is_set() and self._retry_due(missing, now)
         else:
+            self._note_losses(missing, now)
             due = self.full_interval_s is not None and now - self._last_full >= self.full_interval_s
         if due and not self._busy.is_set():
-            if missing:
-                self._last_fine = now
             self._last_full = now
             self._busy.set()
             if self.discover_async:
@@ -282,20 +294,66 @@ class RoiDetector:
                 self._prev = {**found, **self._prev}
         return list(self._prev.values())
 
+    def _crop_threshold(self, ids: list[int]) -> int:
+        """min_white_black_diff for a crop made for these tags: crop_contrast_fraction of the
+        lowest contrast among them (their diagnostics, refreshed every DIAG_EVERY frames), or
+        the library's when one has no recent contrast or was missed at a raised threshold."""
+        if self.crop_contrast_fraction <= 0:
+            return LIBRARY_MIN_WHITE_BLACK_DIFF
+        lowest = np.inf
+        for t in ids:
+            dg = self.diagnostics.get(t)
+            if dg is None or not dg.found or self._low_contrast_until.get(t, -1) > self._frames:
+                return LIBRARY_MIN_WHITE_BLACK_DIFF
+            lowest = min(lowest, dg.contrast_dn)
+        return max(int(self.crop_contrast_fraction * lowest), LIBRARY_MIN_WHITE_BLACK_DIFF)
+
+    def _detect_crop(self, crop: np.ndarray, ids: list[int], camera: str, frame: int) -> list[TagDetection]:
+        """The crop's tags (crop pixels). At a raised threshold first (2.5x cheaper); if a tag
+        the crop was made for is not found so, the crop again at the library's threshold, so
+        that nothing the library would find is lost to the speed-up; a tag found only then
+        (it went into shadow since its contrast was measured) keeps the library's threshold
+        for LOW_CONTRAST_FRAMES."""
+        threshold = self._crop_threshold(ids)
+        missed: set[int] = set()
+        if threshold > LIBRARY_MIN_WHITE_BLACK_DIFF and self.crop.set_min_white_black_diff(threshold):
+            out = self.crop.detect(crop, camera, frame)
+            missed = set(ids) - {d.tag_id for d in out}
+            if not missed:
+                return out
+            self.crop_threshold_retries += 1
+        self.crop.set_min_white_black_diff(LIBRARY_MIN_WHITE_BLACK_DIFF)
+        out = self.crop.detect(crop, camera, frame)
+        for d in out:  # missed only because of the raised threshold (not gone, not blurred away)
+            if d.tag_id in missed:
+                self._low_contrast_until[d.tag_id] = self._frames + LOW_CONTRAST_FRAMES
+        return out
+
+    def _note_losses(self, missing: set[int], now: float) -> None:
+        """Keep each wanted tag's search back-off: a tag lost gets one (due at once), which it
+        keeps until it has been tracked again for retry_max_s, so that a tag that flickers in
+        and out of view (grazing, at the image edge) is not searched for every time it goes."""
+        for t in self.wanted:
+            if t in missing:
+                self._tracked_since.pop(t, None)
+                self._losses.setdefault(t, [now, self.retry_interval_s])
+            else:
+                since = self._tracked_since.setdefault(t, now)
+                if t in self._losses and now - since >= self.retry_max_s:
+                    del self._losses[t]
+
     def _retry_due(self, missing: set[int], now: float) -> bool:
-        """Is a full-resolution search for the missing tags due? Its interval starts at
-        retry_interval_s whenever the set of missing tags changes and doubles with each search."""
-        if not missing:
+        """Is a full-resolution search for the missing tags due (and then counted as made)?
+        Each missing tag is due at once when lost, then retry_interval_s later, the interval
+        doubling with each search up to retry_max_s."""
+        self._note_losses(missing, now)
+        if not missing or all(self._losses[t][0] > now for t in missing):
             return False
-        if missing != self._missing_last:
-            self._missing_last = frozenset(missing)
-            self._retry_s = self.retry_interval_s
-            self._retries = 0
-        if now - self._last_fine < self._retry_s:
-            return False
-        if self._retries:  # the first search after a loss is at once, the next one retry_interval_s later
-            self._retry_s = min(self._retry_s * 2, self.retry_max_s)
-        self._retries += 1
+        for t in missing:
+            loss = self._losses[t]
+            if loss[0] <= now:  # (a tag not yet due keeps its own schedule)
+                loss[0] = now + loss[1]
+                loss[1] = min(2 * loss[1], self.retry_max_s)
         return True
 
     def _best(self, dets: list[TagDetection]) -> dict[int, TagDetection]:

@@ -157,6 +157,14 @@ class DetectorConfig(_Strict):
     adaptive_margin: bool = Field(default=True, description="the margin threshold scales with each tag's contrast")
     research: bool = Field(default=True, description="a wanted tag missing where it was predicted is searched for "
                            "again there with settings for weak tags (full resolution, sharpening 2, low margin)")
+    crop_contrast_fraction: float = Field(
+        default=0.5, ge=0.0, lt=1.0, description="ROI crops of tags whose contrast is known skip the pixels whose "
+        "neighbourhood spreads less than this fraction of it (AprilTag's min_white_black_diff; 2.5x cheaper crops, "
+        "the same corners); a tag missed so is searched again at the library's value; 0: always the library's")
+    search_min_white_black_dn: int = Field(
+        default=15, ge=0, le=255, description="the ROI tracker's full-frame searches skip pixels whose neighbourhood "
+        "spreads fewer grey levels than this (AprilTag's min_white_black_diff, library 5): half the contrast of a tag "
+        "too dark to read (30); 10x cheaper searches on a flat background")
 
 
 class FusionConfig(_Strict):

@@ -78,6 +78,8 @@ def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: 
                         conn, stop_flag, parent_pid: int, hints_conn=None) -> None:
     """The child process: run one CameraWorker until stopped."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent stops us
+    if os.environ.get("ARMTRACK_CAMERA_NICE"):
+        os.nice(int(os.environ["ARMTRACK_CAMERA_NICE"]))
     out = _PipeOut(conn)
     worker = CameraWorker(source, make_live_detector(settings, wanted, phase), out, expected_size, keep_images,
                           backoff_s, on_status=out.status)
