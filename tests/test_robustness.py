@@ -372,7 +372,7 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
     sim = SimCameras(world, 30.0, frames=frames, progress=False, for_processes=True)
     sim.sources[2].handle = threading.Lock()  # not picklable
     pipeline = LivePipeline(Tracker(world.rig, world.scene_spec()), sim.sources, detector_settings(DetectorConfig()),
-                            camera_workers="process")
+                            camera_workers="process", camera_nice=3)
     pipeline.sim = sim
     pipeline.start()
     try:
@@ -380,6 +380,9 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
         assert "cannot be sent to a camera process" in st["cam2"].last_error
         assert "camera_workers: thread" in st["cam2"].last_error
         wait_until(lambda: pipeline.stats.frame_sets > 20, 20)
+        # live.camera_nice: the camera processes that run are 3 steps below this one
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        assert [os.getpriority(os.PRIO_PROCESS, pipeline.workers[c].pid) for c in ("cam0", "cam1")] == [min(mine + 3, 19)] * 2
         (fs, poses, _), _ = pipeline.latest.get(0, timeout=2)
         assert "cam2" in fs.missing and poses.joints and all(set(j.views) <= {"cam0", "cam1"} for j in poses.joints)
     finally:

@@ -244,6 +244,10 @@ class LiveConfig(_Strict):
     camera_workers: Literal["process", "thread"] = Field(
         default="process", description="process: each camera's capture and detection in a process of its own "
         "(no interpreter lock shared with fusion and the server); thread: all in this process")
+    camera_nice: int = Field(
+        default=0, ge=0, le=19, description="camera processes run this many scheduling steps (nice) below the "
+        "tracking process, which every frame set passes through in turn (on a machine of its own, it then goes first "
+        "when all cameras want the CPU); other programs then win over the cameras too")
 
 
 class ZenohTlsConfig(_Strict):

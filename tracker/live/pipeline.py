@@ -98,10 +98,11 @@ class LivePipeline:
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  sync: SyncConfig = SyncConfig(), keep_images: bool = False,
                  queue_size: int = 2, roi_tracking: bool = True, stall_after_s: float = 0.5,
-                 camera_workers: str = "thread", startup_timeout_s: float = 10.0):
+                 camera_workers: str = "thread", startup_timeout_s: float = 10.0, camera_nice: int = 0):
         """camera_workers: "thread" (CameraWorker, sources are used in this process) or
         "process" (CameraProcess: each source is pickled to a camera process of its own).
-        sync: how frames are brought to common instants (the rig's time_offset_s applied)."""
+        sync: how frames are brought to common instants (the rig's time_offset_s applied).
+        camera_nice: camera processes run this many steps below this process's priority."""
         if camera_workers not in ("thread", "process"):
             raise ValueError(f"camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
         self.tracker = tracker
@@ -117,7 +118,8 @@ class LivePipeline:
             if make_worker is not None:
                 self.workers[s.name] = make_worker(self.queue, size)
             elif camera_workers == "process":
-                self.workers[s.name] = CameraProcess(s, detector, wanted, i * 3, self.queue, size, keep_images)
+                self.workers[s.name] = CameraProcess(s, detector, wanted, i * 3, self.queue, size, keep_images,
+                                                     nice=camera_nice)
             else:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
                                                     keep_images)

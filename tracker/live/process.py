@@ -75,11 +75,12 @@ def _read_hints(conn, worker: CameraWorker) -> None:
 
 def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: set[int], phase: int,
                         expected_size: tuple[int, int] | None, keep_images: bool, backoff_s: tuple[float, float],
-                        conn, stop_flag, parent_pid: int, hints_conn=None) -> None:
-    """The child process: run one CameraWorker until stopped."""
+                        conn, stop_flag, parent_pid: int, hints_conn=None, nice: int = 0) -> None:
+    """The child process: run one CameraWorker until stopped, `nice` steps below the parent's
+    scheduling priority."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent stops us
-    if os.environ.get("ARMTRACK_CAMERA_NICE"):
-        os.nice(int(os.environ["ARMTRACK_CAMERA_NICE"]))
+    if nice > 0:
+        os.nice(nice)
     out = _PipeOut(conn)
     worker = CameraWorker(source, make_live_detector(settings, wanted, phase), out, expected_size, keep_images,
                           backoff_s, on_status=out.status)
@@ -97,12 +98,20 @@ def camera_process_main(source: LiveSource, settings: DetectorSettings, wanted: 
 class CameraProcess:
     """The parent's side of one camera process: starts it, turns its messages into
     CameraFrames on `out` and its status into `status`, and restarts it with exponential
-    back-off (0.2 s doubling to 5 s) when it dies. Same interface as CameraWorker."""
+    back-off (0.2 s doubling to 5 s) when it dies. Same interface as CameraWorker.
+
+    nice: how many steps below this process's priority the child runs. Every frame set
+    passes through this (tracking) process one after another, while the cameras' frames are
+    detected side by side: when the cameras of a trigger all want the CPU at once, the frame
+    set they make should not wait behind them. But other programs on the machine then win
+    over the cameras too (3:1 at nice 5): under two busy loops a niced camera fell behind
+    and lost frames (tests/test_robustness.py's replay); hence 0 by default."""
 
     def __init__(self, source: LiveSource, settings: DetectorSettings, wanted: set[int], phase: int,
                  out: DropOldestQueue, expected_size: tuple[int, int] | None = None, keep_images: bool = False,
-                 backoff_s: tuple[float, float] = (0.2, 5.0)):
+                 backoff_s: tuple[float, float] = (0.2, 5.0), nice: int = 0):
         self.source = source
+        self.nice = nice
         self.name = source.name
         self._args = (settings, set(wanted), phase, expected_size, keep_images, backoff_s)
         self.out = out
@@ -175,7 +184,7 @@ class CameraProcess:
             hints_r, hints_w = MP_CONTEXT.Pipe(duplex=False)
             proc = MP_CONTEXT.Process(target=camera_process_main, name=f"armtrack-camera-{self.name}", daemon=True,
                                       args=(self.source, *self._args, send_conn, self._child_stop, os.getpid(),
-                                            hints_r))
+                                            hints_r, self.nice))
             try:
                 proc.start()
             except (TypeError, AttributeError, pickle.PicklingError) as exc:

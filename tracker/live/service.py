@@ -158,7 +158,8 @@ def build_pipeline(cfg: ArmtrackConfig, fps: float | None = None, progress: bool
     scene = cfg.scene_spec()
     tracker = Tracker(rig.subset([s.name for s in sources]), scene, cfg.detector, cfg.fusion)
     pipe = LivePipeline(tracker, sources, tracker.detector_settings, cfg.sync,
-                        keep_images=keep_images, camera_workers=cfg.live.camera_workers)
+                        keep_images=keep_images, camera_workers=cfg.live.camera_workers,
+                        camera_nice=cfg.live.camera_nice)
     pipe.sim = sim
     if node is not None:
         node.attach(pipe)

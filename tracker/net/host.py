@@ -167,7 +167,7 @@ class CameraHost:
             size = rig[name].image_size if rig is not None and name in rig.cameras else None
             if cfg.live.camera_workers == "process":
                 def factory(out, src=src, i=i, size=size):
-                    return CameraProcess(src, settings, wanted, i * 3, out, size, keep)
+                    return CameraProcess(src, settings, wanted, i * 3, out, size, keep, nice=cfg.live.camera_nice)
             else:
                 def factory(out, src=src, i=i, size=size):
                     return CameraWorker(src, make_live_detector(settings, wanted, i * 3), out, size, keep)
