@@ -307,6 +307,28 @@ def test_a_starved_camera_is_not_interpolated_over_its_dropped_frames():
     assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 3 == 0) for fs in late)
 
 
+def test_a_camera_starved_for_long_keeps_its_period():
+    """Starved for 400 frames (every second frame: each interval of its window is then two
+    periods, so the 10th percentile is too), the camera is still not interpolated over its
+    dropped frames: the period estimate rises 5% per refresh at most. (Found under two busy
+    loops: a replayed camera bridged 66 ms at 30 fps, 5.3 mm off.)"""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
+    sets = []
+    for k in range(430):
+        now = k / 30
+        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
+        if k < 30 or k % 2 == 0:
+            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
+        sets += al.ready({"a", "b"}, now=now)
+    late = [s.frame_set for s in sets if s.frame_set.timestamp > 300 / 30]  # b's window all starved since k ~270
+    assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 2 == 0) for fs in late)
+    assert al.cameras["b"].period_s < 1.5 / 30
+
+
 def test_slow_free_running_cameras_are_waited_for_one_period():
     """10 fps free-running cameras (period 0.1 s = sync.timeout_s): an instant waits for the
     other camera's next frame (up to 1.2 periods), instead of timing out just before it and

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 
 HISTORY = 16  # frames kept per camera: enough for timeout_s at up to ~100 fps
 JITTER_WINDOW = 120  # capture times per camera behind the running timestamp-noise estimate
+PERIOD_RISE = 1.05  # the most a camera's frame period estimate may grow per refresh (every 30 frames)
 
 
 @dataclass
@@ -76,7 +77,11 @@ class _Camera:
             # drops) delivers every second or third frame for a while, and a median of those
             # intervals would let max_gap_s (1.5 periods) bridge them, interpolating over
             # three frame periods of motion as if it were one
-            self.period_s = float(np.percentile(np.diff(rt), 10)) if rt.size >= 2 else 0.0
+            p10 = float(np.percentile(np.diff(rt), 10)) if rt.size >= 2 else 0.0
+            # and a starvation that lasts (every interval of the window two periods long)
+            # must not become the period either: it may rise only PERIOD_RISE per refresh
+            # (a rate that really fell is taken within ~15 refreshes, 450 frames)
+            self.period_s = min(p10, self.period_s * PERIOD_RISE) if self.period_s > 0 else p10
             if rt.size >= 10:
                 self.jitter_s = timestamp_jitter_s(rt)
         return t
