@@ -72,8 +72,12 @@ def latency_run(ds: Path, tmp: Path, seconds: float, fps: float = 30.0) -> dict:
              "Zenoh camera hosts": build_pipeline(load_config(tmp / "fusion.yaml"), progress=False)[0]}
     for p in pipes.values():
         p.start()
+    # one epoch for the three hosts (one machine: one CLOCK_MONOTONIC): they play the recording
+    # together, triggered like the local cameras, whenever each process comes up
+    epoch = time.monotonic()
     hosts = [subprocess.Popen([sys.executable, "-m", "tracker.cli", "camera", "--config", str(tmp / "host.yaml"),
-                               "--camera", c], cwd=REPO, stdout=subprocess.DEVNULL) for c in CAMS]
+                               "--camera", c, "--epoch", f"{epoch:.6f}"], cwd=REPO, stdout=subprocess.DEVNULL)
+             for c in CAMS]
     try:
         wait_for(lambda: all(st.state == "running" for p in pipes.values() for st in p.camera_status().values()), 120)
         time.sleep(2.0)  # warm-up
@@ -237,10 +241,8 @@ Machine: {machine_info()}. Load average {' '.join(load_before)} before, {' '.joi
 Latency capture -> fused, both fusion nodes running side by side on the same simulated recording
 (3 cameras 1280x720, {a.latency_fps:.0f} fps, ROI tracking; six detecting cameras in all): local camera processes (pipes) against
 three `armtrack camera` host processes publishing over Zenoh on loopback (clock offsets estimated).
-The local cameras play the recording from one epoch (triggered together); each host process plays it
-from its own start, so the hosts' cameras are free-running against each other (phases set by when
-each host started), and `interpolate` waits for every other camera's next frame (up to a period,
-{1e3 / a.latency_fps:.0f} ms here): most of the p50 gap is that wait, not the network.
+The local cameras play the recording from one epoch, and so do the three hosts (`armtrack camera
+--epoch`, one value for the three): both sets of cameras are triggered together.
 
 {md_table(["cameras", "sets/s", "p50 ms", "p99 ms", "capture -> detections ready p50 ms"], lat_rows)}
 

@@ -204,3 +204,50 @@ def test_late_frame_is_counted_and_joins_no_emitted_instant():
     late = al2.ready({"a", "b"}, now=1.3)
     assert all(abs(s.frame_set.timestamp - 0.2) > 1e-9 for s in late)  # instant 0.2 s was emitted without it
     assert all(all(d.frame != 99 for dets in s.frame_set.detections.values() for d in dets) for s in emitted)
+
+
+def test_hints_reach_a_host_cameras_roi_detector():
+    """The fusion node's cross-camera hints for a remote camera (tracker/live/hints.py) go
+    to its host over Zenoh (camera/<name>/hints) and into that camera's ROI detector, the
+    numbers as sent; a malformed message is refused without harm (real session pair)."""
+    from tracker.detect.detector import DetectorSettings
+    from tracker.live.handoff import DropOldestQueue
+    from tracker.live.worker import CameraWorker, make_live_detector
+    from tracker.net.encoding import decode_hints, encode_hints
+    from tracker.net.host import HostedCamera
+    from tracker.net.remote import RemoteCamera
+
+    with pytest.raises(DataError, match="edge px"):
+        decode_hints(b'{"2": [1.0]}')
+    assert decode_hints(encode_hints({2: (np.array([1.5, 2.25]), 30.0)}))[2][1] == 30.0
+    port = free_port()
+    fusion = open_session(ZenohConfig(rig="cell", listen=[f"tcp/127.0.0.1:{port}"]), "fusion")
+    host = open_session(ZenohConfig(rig="cell", connect=[f"tcp/127.0.0.1:{port}"]), "camera")
+    roi = make_live_detector(DetectorSettings(), {1, 2, 3}, 0)
+
+    class Source:  # never opened: the worker's loop is not run, only its hint() is reached
+        name = "cam0"
+
+    cfg = ArmtrackConfig(sim=default_sim_settings(frames=2))
+    hosted = HostedCamera(host, "cell", Source(), lambda out: CameraWorker(Source(), roi, out), cfg, {})
+    remote = RemoteCamera(fusion, "cam0", "cell", "cam0", DropOldestQueue(4))
+    remote.start()
+    try:
+        host.declare_publisher("armtrack/cell/camera/cam0/hints").put(b"not json")
+
+        def delivered() -> bool:
+            remote.hint({2: (np.array([640.25, 360.5]), 34.0)})
+            time.sleep(0.05)
+            return 2 in roi._hints
+
+        wait_until(delivered, 30, interval_s=0)
+        box = roi._hints[2]
+        assert np.allclose(box.center_px, [640.25, 360.5], atol=0) and hosted.hints_received >= 1
+        assert np.ptp(box.corners_px[:, 0]) == pytest.approx(34.0 * 1.4)  # the box of a 34 px tag at any rotation
+    finally:
+        remote.stop()
+        remote.join(2)
+        hosted.close()
+        roi.close()
+        host.close()
+        fusion.close()

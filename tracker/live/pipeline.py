@@ -123,7 +123,7 @@ class LivePipeline:
             else:
                 self.workers[s.name] = CameraWorker(s, make_live_detector(detector, wanted, i * 3), self.queue, size,
                                                     keep_images)
-        # cross-camera hints to the cameras' ROI detectors (remote cameras do not take them yet)
+        # cross-camera hints to the cameras' ROI detectors (a remote camera's go to its host)
         takes = [n for n, w in self.workers.items() if hasattr(w, "hint")] if roi_tracking else []
         self.hints = ViewHints({n: tracker.rig[n] for n in takes}, {j.tag_id: j.size_m for j in tracker.scene.joints})
         self.sim = None  # the simulated cameras (trigger, simulated cables) when the sources are simulated

@@ -77,3 +77,25 @@ def decode_frame(data: bytes, camera: str | None = None) -> WireFrame:
         dets.append(TagDetection(name, seq, v[0], np.array(v[5:13]).reshape(4, 2), np.array(v[3:5]), v[2], v[1]))
     return WireFrame(sender, seq, t_cap, None if math.isnan(t_ready) else t_ready, None if src < 0 else src,
                      (w, h), dets)
+
+
+def encode_hints(tags: dict[int, tuple[np.ndarray, float]]) -> bytes:
+    """Cross-camera hints (tracker/live/hints.py: tag id -> (centre (2,) distorted px, edge
+    px)) as JSON: a few a second per camera, so readable beats compact."""
+    import json
+
+    return json.dumps({str(int(t)): [float(uv[0]), float(uv[1]), float(size)] for t, (uv, size) in tags.items()}).encode()
+
+
+def decode_hints(data: bytes) -> dict[int, tuple[np.ndarray, float]]:
+    """encode_hints' bytes back; DataError naming what is wrong."""
+    import json
+
+    try:
+        raw = json.loads(data)
+        out = {int(t): (np.array(v[:2], dtype=np.float64), float(v[2])) for t, v in raw.items()}
+    except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
+        raise DataError(f"hints message: expected {{tag id: [u px, v px, edge px]}} JSON ({exc})") from None
+    if not all(np.all(np.isfinite(uv)) and np.isfinite(size) and size > 0 for uv, size in out.values()):
+        raise DataError("hints message: pixel positions and edges must be finite, edges > 0")
+    return out

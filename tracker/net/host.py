@@ -20,11 +20,11 @@ from dataclasses import asdict, replace
 
 import numpy as np
 
-from tracker.errors import ConfigError
+from tracker.errors import ConfigError, DataError
 from tracker.io.config import ArmtrackConfig, zenoh_source
 from tracker.live.worker import CameraFrame, CameraWorker, LiveSource, make_live_detector
 from tracker.net.clock import HOST_CLOCK
-from tracker.net.encoding import encode_frame
+from tracker.net.encoding import decode_hints, encode_frame
 from tracker.net.keys import camera_key
 from tracker.net.session import open_session
 
@@ -81,14 +81,28 @@ class HostedCamera:
                             keep_preview=self.preview_min_interval_s is not None)
         self.worker = worker_factory(self.out)
         self._state_pub = session.declare_publisher(self.key("state"))
-        self._queryables = [session.declare_queryable(self.key("clock"), self._on_clock),
-                            session.declare_queryable(self.key("info"), self._on_info),
-                            session.declare_queryable(self.key("preview"), self._on_preview)]
+        self.hints_received = 0
+        self._declared = [session.declare_queryable(self.key("clock"), self._on_clock),
+                          session.declare_queryable(self.key("info"), self._on_info),
+                          session.declare_queryable(self.key("preview"), self._on_preview),
+                          session.declare_subscriber(self.key("hints"), self._on_hints)]
         self._token = session.liveliness().declare_token(self.key("alive"))
 
     @staticmethod
     def _on_clock(query) -> None:
         query.reply(query.key_expr, HOST_CLOCK.pack(time.monotonic()))
+
+    def _on_hints(self, sample) -> None:
+        """The fusion node's cross-camera hints -> this camera's ROI detector."""
+        try:
+            tags = decode_hints(sample.payload.to_bytes())
+        except DataError as exc:
+            log.warning("camera %s: %s", self.name, exc)
+            return
+        self.hints_received += 1
+        take = getattr(self.worker, "hint", None)
+        if take is not None:
+            take(tags)
 
     def _on_info(self, query) -> None:
         query.reply(query.key_expr, json.dumps(self.info).encode())
@@ -110,11 +124,12 @@ class HostedCamera:
 
     def publish_state(self, hostname: str) -> None:
         st = asdict(self.worker.status)
-        st.update(host=hostname, sent_frames=self.out.sent, sent_bytes=self.out.bytes_sent)
+        st.update(host=hostname, sent_frames=self.out.sent, sent_bytes=self.out.bytes_sent,
+                  hints_received=self.hints_received)
         self._state_pub.put(json.dumps(st).encode())
 
     def close(self) -> None:
-        for q in self._queryables:
+        for q in self._declared:
             q.undeclare()
         self._token.undeclare()
 

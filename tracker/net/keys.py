@@ -6,6 +6,8 @@
     camera/<name>/clock        queryable: the host's capture clock now (8 bytes, float64 seconds)
     camera/<name>/preview      queryable: a downscaled JPEG of the newest frame, rate-limited
     camera/<name>/alive        liveliness token, held while the host runs the camera
+    camera/<name>/hints        where the fusion node puts joint tags this camera lost (JSON,
+                               encoding.encode_hints), published by the fusion node
     poses                      each fused frame set, the poses schema as JSON (the WebSocket's bytes)
 """
 

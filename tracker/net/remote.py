@@ -20,7 +20,7 @@ from collections import deque
 from tracker.errors import DataError
 from tracker.live.worker import CameraFrame, CameraStatus
 from tracker.net.clock import HOST_CLOCK, ClockFilter, ClockSample
-from tracker.net.encoding import decode_frame
+from tracker.net.encoding import decode_frame, encode_hints
 from tracker.net.keys import camera_key
 
 log = logging.getLogger("armtrack.net")
@@ -51,6 +51,7 @@ class RemoteCamera:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._decls: list = []
+        self._hints_pub = None
         self._clock_thread = threading.Thread(target=self._clock_loop, name=f"clock-{name}", daemon=True)
 
     # ------------------------------------------------------------------ worker interface
@@ -61,7 +62,20 @@ class RemoteCamera:
             s.declare_subscriber(self.key("state"), self._on_state),
             s.declare_subscriber(self.key("detections"), self._on_detections),
         ]
+        self._hints_pub = s.declare_publisher(self.key("hints"))
+        self._decls.append(self._hints_pub)
         self._clock_thread.start()
+
+    def hint(self, tags: dict) -> None:
+        """Where the other cameras put tags this one lost (tracker/live/hints.py): to the
+        host's ROI detector, over Zenoh (dropped, never waited for, when congested)."""
+        pub = self._hints_pub
+        if pub is None:
+            return
+        try:
+            pub.put(encode_hints(tags))
+        except Exception as exc:  # noqa: BLE001 - a closed session: hints are best effort
+            log.debug("camera %s: hint not sent (%s)", self.name, exc)
 
     def stop(self) -> None:
         self._stop.set()
@@ -74,6 +88,7 @@ class RemoteCamera:
             except Exception:  # noqa: BLE001 - the session may be closed already
                 pass
         self._decls = []
+        self._hints_pub = None
         self.status.state = "stopped"
 
     def is_alive(self) -> bool:
