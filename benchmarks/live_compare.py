@@ -27,11 +27,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
+# Warm-up before measuring: every camera process must be up and delivering. Six spawned
+# camera processes (each importing numpy, OpenCV, the detector, the service) take ~15 s of
+# a 2-core machine to start, and frame sets are not fused until all are up: with the old
+# 3 s warm-up the six-camera row measured the start-up (sets/s low, latency a backlog's).
 ROWS = {  # label: (cameras, tags, run() keyword arguments)
-    "3 cameras x 3 tags, 60 fps paced": (3, 3, {"lockstep": False, "fps": 60.0}),
-    "3 x 3, 60 fps paced + Rerun save": (3, 3, {"lockstep": False, "fps": 60.0, "rerun": True}),
-    "3 x 3, lockstep (maximum rate)": (3, 3, {"lockstep": True}),
-    "6 cameras x 6 tags, 60 fps paced": (6, 6, {"lockstep": False, "fps": 60.0}),
+    "3 cameras x 3 tags, 60 fps paced": (3, 3, {"lockstep": False, "fps": 60.0, "warmup_s": 8.0}),
+    "3 x 3, 60 fps paced + Rerun save": (3, 3, {"lockstep": False, "fps": 60.0, "rerun": True, "warmup_s": 8.0}),
+    "3 x 3, lockstep (maximum rate)": (3, 3, {"lockstep": True, "warmup_s": 8.0}),
+    "6 cameras x 6 tags, 60 fps paced": (6, 6, {"lockstep": False, "fps": 60.0, "warmup_s": 20.0}),
 }
 
 CHILD = r"""
@@ -115,7 +119,7 @@ def main() -> None:
     body = ["## Live service before and after (benchmarks/live_compare.py)", "",
             f"Machine: {machine_info()}", "",
             f"`{a.before}` (before) against this revision (after), each run of one followed by the same run of the other, "
-            f"{a.runs} runs, {a.seconds:.0f} s measured per run after 3 s of warm-up; medians. Simulated cameras 1280x720 "
+            f"{a.runs} runs, {a.seconds:.0f} s measured per run after a warm-up (8 s, six cameras 20 s: every camera process up); medians. Simulated cameras 1280x720 "
             "(pre-rendered, played forwards then backwards in a loop, triggered), camera processes, detection with ROI tracking, nview fusion, one "
             "WebSocket client in a process of its own; latency from capture to the client's receipt.", "",
             md_table(["run", "sets/s before", "sets/s after", "WS p50 ms before", "WS p50 ms after", "WS p99 ms before",
