@@ -123,15 +123,15 @@ class Researcher:
         # passes tried in turn until one finds the tag (measured on motion-blurred wrist tags:
         # each finds some the others miss): smoothed quads, plain, and the crop upsampled x2
         rs = rescue_settings(settings)
-        self.passes = [(TagDetector(rs), 1), (TagDetector(replace(rs, quad_sigma=0.0)), 1),
-                       (TagDetector(replace(rs, quad_sigma=0.0)), 2)]
+        plain = TagDetector(replace(rs, quad_sigma=0.0))  # one detector for both plain passes (~0.1 s to make)
+        self.passes = [(TagDetector(rs), 1), (plain, 1), (plain, 2)]
         self.detector = self.passes[0][0]
         self.searches = 0
         self.recovered = 0
         self.far_rejections = 0
 
     def close(self) -> None:
-        for det, _ in self.passes:
+        for det in {id(d): d for d, _ in self.passes}.values():
             det.close()
 
     def search(self, image: np.ndarray, tag_id: int, center_px: np.ndarray, size_px: float, camera: str,
