@@ -141,13 +141,16 @@ class RunningNoise:
                     d = self._res[name] = deque(maxlen=self.window)
                 d.append(residual_px**2 / (2.0 * LN2 * keep) - other_var_px2)
                 self._since += 1
-            # the medians are refreshed every 10 views while a camera is still learning, then every 30
+            # the medians are refreshed every 10 views while a camera is still learning, then every
+            # 30 views per camera (every frame set of 6 cameras x 6 joints, 6 medians of 600, was
+            # 0.4 ms of a 3 ms set; a median over 600 views does not move in 30)
             if self._since >= self._every:
                 self._refresh()
 
     def _refresh(self) -> None:
         self._since = 0
-        self._every = 30 if all(len(d) >= self.min_views for d in self._res.values()) else 10
+        learnt = all(len(d) >= self.min_views for d in self._res.values())
+        self._every = 30 * max(len(self._res), 1) if learnt else 10
         scales = dict(self.initial.scale_px)
         for name, d in self._res.items():
             if len(d) < self.min_views:
