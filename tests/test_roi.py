@@ -94,7 +94,8 @@ def _tracked(settings: DetectorSettings, frames: list[np.ndarray]) -> tuple[list
 def test_raised_thresholds_find_the_same_tags_with_the_same_corners():
     """Crops at half the tag's contrast and full-frame searches at 15 grey levels (AprilTag's
     min_white_black_diff, library 5) are what make 6 cameras x 6 tags fit 60 fps on 2 cores;
-    they must not change a detection: on the nominal scene and in a dark one (25% light,
+    (and second looks at a quarter of the contrast) must not change a detection: on the
+    nominal scene and in a dark one (25% light,
     noise 6 grey levels, motion blur: contrast ~50), the same tags, the same corners to the
     bit, as at the library's threshold everywhere."""
     from dataclasses import replace

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detect.detector import DetectorSettings, TagDetector, tag_contrast_dn
+from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, DetectorSettings, TagDetector, tag_contrast_dn
 
 RESCUE_SHARPENING = 2.0
 RESCUE_MARGIN = 5.0
@@ -135,9 +135,14 @@ class Researcher:
             det.close()
 
     def search(self, image: np.ndarray, tag_id: int, center_px: np.ndarray, size_px: float, camera: str,
-               frame: int, max_offset_px: float | None = None) -> TagDetection | None:
+               frame: int, max_offset_px: float | None = None,
+               min_white_black_dn: int = LIBRARY_MIN_WHITE_BLACK_DIFF) -> TagDetection | None:
         """The tag near center_px (distorted px), expected about size_px on a side, or None.
-        max_offset_px: how far from center_px its centre may be (default half its size + 6 px)."""
+        max_offset_px: how far from center_px its centre may be (default half its size + 6 px).
+        min_white_black_dn: AprilTag's min_white_black_diff for the passes (TagDetector.
+        set_min_white_black_diff), e.g. a quarter of the tag's last measured contrast."""
+        for det in {id(d): d for d, _ in self.passes}.values():
+            det.set_min_white_black_diff(min_white_black_dn)
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         max_off = max_offset_px if max_offset_px is not None else 0.5 * size_px + 6.0
         x0, y0, x1, y1 = _box(center_px, size_px * 1.2 + max_off, gray.shape[:2])
