@@ -123,7 +123,9 @@ def main() -> None:
         "## Detection per frame: library against raised AprilTag thresholds (benchmarks/roi_detect.py)", "",
         f"Machine: {machine_info()}", "",
         f"ROI tracking of every camera's {a.frames} rendered frames (1280x720): CPU time per frame of crops and "
-        "second looks (after the first frame's search; no further full-frame searches), medians of "
+        "second looks after the first frame's search, no retry searches (live, those run in a background thread and "
+        "back off); a frame on which no tag is tracked any more (the fast arm's blur) runs its own full-frame search, "
+        "as live. Medians of "
         f"{a.repeats} interleaved repeats. Library: min_white_black_diff 5 everywhere; raised (the defaults): crops at "
         f"{RAISED.crop_contrast_fraction:g} x the tag's contrast (again at 5 when a tag is missed), full-frame searches "
         f"at {RAISED.search_min_white_black_dn}, second looks at a quarter of the contrast.", "",
