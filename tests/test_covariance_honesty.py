@@ -1,7 +1,8 @@
 """The reported covariances against the actual errors (issue 12: "honest about what it did not
-see") for the two kinds of estimate that are not nview's: the paper's pairwise centroid and the
-one-view (mono) fallback. A 3-d error normalised by an honest covariance, sqrt(e' C^-1 e), has
-median 1.538 (sqrt of chi2_3's median) and p96 2.9. Frames come from the tests' render cache.
+see"): the paper's pairwise centroid, the one-view (mono) fallback and nview over calibration
+draws (its single-draw figures: tests/test_noise_model.py). A 3-d error normalised by an
+honest covariance, sqrt(e' C^-1 e), has median 1.538 (sqrt of chi2_3's median) and p96 2.9.
+Frames come from the tests' render cache.
 
 A rig's calibration error is one draw that every frame of a session shares (the errors of one
 session are correlated), so the centroid is judged over several draws of the realistic rig's
@@ -115,6 +116,36 @@ def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     assert len(z) >= 0.95 * DRAWS * N_SETS * 3
     assert Z_MEDIAN / 1.5 < np.median(z) < Z_MEDIAN * 1.5
     assert np.percentile(z, 96) < 2 * Z_P96
+
+
+NVIEW_DRAWS = 8
+
+
+@pytest.mark.parametrize("cams", [3, 4])
+def test_nview_covariance_not_over_confident_over_calibration_draws(realistic, cams):
+    """nview's square-fit covariance over eight calibration-error draws, the camera's scale
+    counted as a shift common to a tag's four corners (tracker/fuse/noise.py). Before (a
+    quarter of it on the centre, the corners taken as independent): pooled median 1.87 / 2.08
+    (3 / 4 cameras), p96 7.8 / 6.0, one draw's median 6.3. Now 0.97 / 1.11, p96 4.2 / 3.4,
+    draws 0.56-3.40. With each camera's true calibration shift at the tags as its scale
+    (instead of the learnt one; not a test: measured once) the medians were 1.12 / 1.30, p96
+    3.3 / 2.8 (the quarter: 2.04 / 2.31, p96 6.4 / 5.6), and over 40 draws 1.35 / 1.47, p96
+    2.93 / 2.91: the model is near honest, what is left is the learnt scales (some 1.5x the
+    true shift, the draws with the largest z under it: errors the residuals do not show).
+    Held: median within 1.538 / 2 and 1.538 x 1.1, p96 under 1.75 x 2.9 (the quarter failed
+    both)."""
+    world, _, sets = realistic
+    zs = []
+    for k in range(NVIEW_DRAWS):
+        sim = world.sim.model_copy(update={"realism": world.sim.realism.model_copy(update={"seed": k})})
+        rig = realistic_rig(sim, world.rig)
+        zs.append(_fused_z(world, rig, sets, rig.names[:cams], method="nview"))
+    z = np.concatenate(zs)
+    print(f"nview {cams} cams: median z {np.median(z):.2f}, p96 {np.percentile(z, 96):.2f}; per draw "
+          f"{', '.join(f'{np.median(x):.2f}' for x in zs)}")
+    assert len(z) >= 0.95 * NVIEW_DRAWS * N_SETS * 3
+    assert Z_MEDIAN / 2 < np.median(z) < Z_MEDIAN * 1.1
+    assert np.percentile(z, 96) < 1.75 * Z_P96
 
 
 def test_pairwise_centroid_covariance_sane_on_ideal_renders():

@@ -144,9 +144,9 @@ def test_kernel_equals_numpy_on_ideal_renders_and_parallel_rays(ideal):
         _compare(world, rig, sets, rig.names[:n], figures)
     _check(figures, "ideal")
     strict = _new_figures()  # estimates not confident enough: None from both
-    _compare(world, rig, sets, rig.names[:3], strict, replace(NUMPY, max_position_sigma_m=1.8e-4),
-             replace(COMPILED, max_position_sigma_m=1.8e-4))
-    _check(strict, "max_position_sigma_m 0.18 mm")
+    _compare(world, rig, sets, rig.names[:3], strict, replace(NUMPY, max_position_sigma_m=3.5e-4),
+             replace(COMPILED, max_position_sigma_m=3.5e-4))
+    _check(strict, "max_position_sigma_m 0.35 mm")
     assert strict["methods"][None] > 0 and strict["methods"]["nview"] > 0
     # near-parallel rays: a twin of cam1 0.5 mm beside it, given cam1's detections
     base = rig[rig.names[1]]

@@ -154,9 +154,13 @@ def test_reported_covariance_matches_the_scatter():
         covs.append(est.covariance_m2)
     emp = np.cov(np.array(pos).T)
     rep = np.mean(covs, axis=0)
-    # traces agree within a factor of 1.6 either way (the 0.1 px floor and robust loss bias it)
+    # traces agree within a factor of 1.6 either way (the 0.1 px floor and robust loss bias
+    # it), 2.2 on the cautious side: these cameras have no calibration figure, so each has the
+    # prior scale (0.15 px), which the covariance counts as a shift common to a tag's corners
+    # (tracker/fuse/noise.py) that this noise, independent per corner, does not have
+    # (measured 1.81; within 1.6 while the scale was counted as independent per corner)
     ratio = np.trace(rep) / np.trace(emp)
-    assert 1 / 1.6 < ratio < 1.6, ratio
+    assert 1 / 1.6 < ratio < 2.2, ratio
 
 
 @pytest.mark.parametrize("loss", ["linear", "huber"])

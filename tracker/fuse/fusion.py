@@ -122,10 +122,11 @@ def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, in
 
 def _centroid_sigmas(u: JointViews, noise: NoiseModel) -> np.ndarray:
     """(V,) each view's centre noise (px per axis) for the centroid's covariance, per camera:
-    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2. The camera's scale counts as nview's
-    square fit counts it (s_c on each of the four corners, taken as independent: a quarter of
-    it on their centre; tracker/fuse/noise.py says why), and the residuals raise it where
-    they show more (fuse_pairwise_centroid)."""
+    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2: a quarter of the camera's scale, as
+    nview's covariance counted it before it took s_c as common to a tag's corners
+    (tracker/fuse/noise.py); kept here, where it was already cautious over calibration
+    draws (tests/test_covariance_honesty.py), not re-measured with the full scale. The
+    residuals raise it where they show more (fuse_pairwise_centroid)."""
     s_c, side = noise.camera_scales(u.names), tag_side_px(u.corners_uv)
     return noise.center_sigma(s_c / 2.0, side, u.sigma_px)
 
@@ -176,6 +177,10 @@ class _Gated:
     # the centre's noise that is not its camera's own (detection, alignment)
     corner_sigma_px: np.ndarray | None = None
     other_var_px2: np.ndarray | None = None
+    # and the parts of the corners' noise: independent per corner (detection, alignment) and
+    # common to a view's four corners (its camera's scale s_c), px; for the covariance
+    independent_px: np.ndarray | None = None
+    common_px: np.ndarray | None = None
 
 
 def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
@@ -195,7 +200,7 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
         Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
         align = np.array([v.sigma_px for v in vs])
         gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # JointViews.gates_px, batched
-        corner_sig = other = None
+        corner_sig = other = indep = common = None
         if settings.gate == "chi2":  # every view's noise at once (noise.py): (B, V) arrays
             s_c = np.array([noise.camera_scales(v.names) for v in vs])
             side = tag_side_px(np.array([v.corners_uv for v in vs]))
@@ -208,6 +213,7 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
             pooled = (sv[rows, (n - 1) // 2] + sv[rows, n // 2])[:, None] / 2  # the median of the kept
             corner_sig = np.sqrt(pooled**2 + det2 + align**2)
+            indep, common = np.sqrt(det2 + align**2), np.broadcast_to(pooled, s_c.shape)
         else:
             inliers, X0 = select_views_batch(Ms, uvs, gates)
         angles = max_ray_angles_deg(unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
@@ -223,8 +229,8 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             if angles[k] < settings.min_ray_angle_deg:
                 out[i] = _mono(name, tag_id, u, cameras, local, settings, rejected)
             else:
-                out[i] = _Gated(u, rejected, X0[k], None if corner_sig is None else corner_sig[k, keep],
-                                None if other is None else other[k, keep])
+                out[i] = _Gated(u, rejected, X0[k], *(None if a is None else a[k, keep]
+                                                       for a in (corner_sig, other, indep, common)))
     return out
 
 
@@ -263,14 +269,17 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
     for idx in by_views.values():
         floor, f_scale = settings.pixel_sigma_px, settings.robust_f_scale_px
         extra = np.array([gated[i].views.sigma_px for i in idx])
+        split = None
         if settings.gate == "chi2":  # each view weighted by its noise model: scale floor / sigma_v
             sig = np.array([gated[i].corner_sigma_px for i in idx])
             floor = float(sig.min())
             extra, f_scale = np.sqrt(np.maximum(sig**2 - floor**2, 0.0)), settings.robust_k * floor
+            split = (np.array([gated[i].independent_px for i in idx]), np.array([gated[i].common_px for i in idx]))
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),
                                              np.array([gated[i].views.corners_uv for i in idx]),
                                              np.array([locals_[i] for i in idx]),
-                                             f_scale_px=f_scale, sigma_floor_px=floor, view_sigma_px=extra)
+                                             f_scale_px=f_scale, sigma_floor_px=floor, view_sigma_px=extra,
+                                             corner_noise_px=split)
         for k, i in enumerate(idx):
             if ok[k]:
                 out[i] = (R[k], t[k], cov[k], float(rms[k]))

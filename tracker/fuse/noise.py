@@ -18,13 +18,22 @@ standard deviation (px, per image axis)
   that make the centre (4 for a tag, 1 for a board corner).
 - sigma_align: what bringing a view to another instant added (tracker/align/timeline.py).
 
-The square fit uses the same model per corner, sigma^2 = s_c^2 + sigma_corner(L)^2 +
-sigma_align^2, the corners taken as independent. A calibration error moves a view's four
-corners together, which would make a view's centre as uncertain as one corner; but counted
-so (s_c four times per corner) the covariances of the realistic simulator came out 2.6x too
-large (its calibration errors are largely common to all cameras near the world tags, which
-the residuals cannot tell apart from noise), and the outlier corner's weight too high
-(measured, tests/test_noise_model.py: p96 1.66 -> 0.63 mm with a corner 5 px off, 3 cameras).
+The square fit weights each corner by sigma^2 = s_c^2 + sigma_corner(L)^2 + sigma_align^2
+(the weights only: they fix the fit's point). Its covariance counts s_c as what it mostly
+is, a shift common to the view's four corners (a calibration error moves a tag's image as a
+whole: on the realistic simulator 0.17-0.29 px per axis at the tags, varying 0.02 px over a
+tag), and the rest, raised by what the fit's residuals show beyond it, as independent per
+corner: the full s_c^2 on the centre, not a quarter (square_fit.fit_tag_squares' sandwich).
+Over eight calibration-error draws (tests/test_covariance_honesty.py) a quarter left the
+covariances over-confident (pooled median normalised error 1.87 / 2.08 with 3 / 4 cameras,
+honest 1.54; p96 7.8 / 6.0); now 0.97 / 1.11 (p96 4.2 / 3.4), and over 40 draws 2.14 /
+2.33 -> 1.11 / 1.20 (p96 7.9 / 5.9 -> 4.2 / 3.5). With each camera's true calibration
+shift at the tags as its scale, 40 draws give 1.35 / 1.47, p96 2.93 / 2.91 (8 draws: 1.12
+/ 1.30; a quarter there 2.04 / 2.31): the model is near honest, and what is left is the
+learnt scale, some cameras' ~1.5x their true shift and, in the draws with the largest
+errors, under it (errors the residuals do not show). Where s_c is not calibration error
+(ideal renders, true rig: the detector's noise beyond sigma_corner; or the prior, a guess)
+the covariances are cautious (four-camera scene, 3 cameras: median 0.79 -> 0.66).
 """
 
 from __future__ import annotations
@@ -88,8 +97,8 @@ class NoiseModel:
         return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 / n_corners + np.asarray(align_px) ** 2)
 
     def corner_sigma_eff(self, s_c: np.ndarray, side_px: np.ndarray, align_px: np.ndarray) -> np.ndarray:
-        """Per-corner sigma (px) for the square fit and its covariance: s_c per corner, as if
-        the corners' shares of it were independent (see the module doc for why)."""
+        """Per-corner sigma (px) for the square fit's weights (its covariance takes s_c as
+        common to a view's corners: see the module doc)."""
         return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 + np.asarray(align_px) ** 2)
 
 

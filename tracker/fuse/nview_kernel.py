@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from tracker.geometry.small_linalg import inverse, jacobi_svd, kabsch4, max_eigenvalue_sym3, quat_xyzw
-from tracker.geometry.square_gn import gauss_newton_squares
+from tracker.geometry.square_gn import gauss_newton_squares, noise_matrix
 
 # status of a joint, as returned by nview_set
 FITTED, MONO_ALL, MONO_USED, REJECTED, CENTRE_ONLY = 0, 1, 2, 3, 4
@@ -204,6 +204,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
     X0, R, t = np.full((J, 3), np.nan), np.zeros((J, 3, 3)), np.full((J, 3), np.nan)
     cov, rms, quat = np.full((J, 3, 3), np.inf), np.full(J, np.nan), np.full((J, 4), np.nan)
     corner_sig, other, det2 = np.zeros((J, V)), np.zeros((J, V)), np.zeros((J, V))
+    pooled = np.zeros(J)
     resid, pair = np.full((J, V), np.nan), np.full((J, V, V), np.nan)
     A, Q = np.empty((2 * V, 4)), np.empty((4, 4))
     sig, gates = np.empty(V), np.empty(V)
@@ -217,9 +218,9 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
             gates[v] = np.sqrt(gate_px ** 2 + (3.0 * align_px[j, v]) ** 2)
         if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, used[j], X0[j], A, Q):
             _gate(Ms[j], cuv[j], n, sig, gates, limits, False, used[j], X0[j], A, Q)
-        pooled = _median_used(scale_px[j], used[j], n)
+        pooled[j] = _median_used(scale_px[j], used[j], n)
         for v in range(n):
-            corner_sig[j, v] = np.sqrt(pooled ** 2 + det2[j, v] + align_px[j, v] ** 2)
+            corner_sig[j, v] = np.sqrt(pooled[j] ** 2 + det2[j, v] + align_px[j, v] ** 2)
         for v in range(n):
             n_used[j] += used[j, v]
         if n_used[j] < 2:
@@ -241,7 +242,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
     for j in range(J):
         if status[j] == -1:
             k = n_used[j]
-            status[j] = _fit(Ms[j], cuv[j], kuv[j], n_views[j], used[j], local[j], corner_sig[j], floors[k],
+            status[j] = _fit(Ms[j], cuv[j], kuv[j], n_views[j], used[j], local[j], corner_sig[j], pooled[j], floors[k],
                              extra_any[k], robust_k, max_iter, max_sigma, R[j], t[j], cov[j], rms[j:j + 1], quat[j],
                              resid[j], A, Q)
     both = np.empty(2, np.int64)
@@ -259,10 +260,12 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
 
 
 @njit(cache=True)
-def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, max_iter, max_sigma,
+def _fit(Ms, cuv, kuv, n, used, local, corner_sig, common, floor, extra_any, robust_k, max_iter, max_sigma,
          R, t, cov, rms, quat, resid, A, Q):
     """One joint's square fit (square_fit.fit_tag_squares) and its checks
-    (fusion._nview_finish); returns its status. Scalar loops: numba compiles them fast."""
+    (fusion._nview_finish); returns its status. common: the part (px) of each corner's noise
+    corner_sig shared by a view's four corners (the pooled camera scale). Scalar loops:
+    numba compiles them fast."""
     k = 0
     views = np.empty(n, np.int64)
     for v in range(n):
@@ -272,6 +275,7 @@ def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, m
     N = 4 * k
     Mu, ku = np.empty((1, k, 3, 4)), np.empty((1, k, 4, 2))
     scale, uvp, ones, order = np.ones((1, N)), np.empty((k, 2)), np.ones(k), np.arange(k)
+    ind2, common2 = np.empty(N), np.full(k, common ** 2)
     fl = max(floor, 1e-6)
     for i in range(k):
         v = views[i]
@@ -312,11 +316,25 @@ def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, m
         finite = finite and np.isfinite(t[i])
         for j in range(3):
             R[i, j] = Rb[0, i, j]
-    inv = np.empty((6, 6))
+    inv, mid = np.empty((6, 6)), np.empty((6, 6))
     if inverse(An[0], inv):
+        # the sandwich inv mid inv (square_gn.noise_matrix); the residuals' excess over the
+        # floor raises the independent part (square_fit.fit_tag_squares)
+        for i in range(k):
+            c2 = corner_sig[views[i]] ** 2
+            shown = sigma2 / fl ** 2 * (fl ** 2 + max(c2 - floor ** 2, 0.0))
+            for p in range(4):
+                ind2[4 * i + p] = max(shown - common ** 2, c2 - common ** 2)
+        noise_matrix(Mu[0], ku[0], loc[0], scale[0], Rb[0], tb[0], True, f_scale, ind2, common2, mid)
         for i in range(3):
             for j in range(3):
-                cov[i, j] = sigma2 * inv[3 + i, 3 + j]
+                acc = 0.0
+                for a in range(6):
+                    row = 0.0
+                    for b in range(6):
+                        row += mid[a, b] * inv[b, 3 + j]
+                    acc += inv[3 + i, a] * row
+                cov[i, j] = acc
                 finite = finite and np.isfinite(cov[i, j])
     else:
         finite = False

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracker.geometry.square_gn import gauss_newton_squares
+from tracker.geometry.square_gn import gauss_newton_squares, noise_matrices
 from tracker.geometry.transforms import rotvec_to_matrix
 from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous
 
@@ -54,6 +54,7 @@ def fit_tag_squares(
     sigma_floor_px: float = 0.1,
     max_iter: int = 20,
     view_sigma_px: np.ndarray | None = None,
+    corner_noise_px: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """B squares of known size, each fitted to its corners seen in the same number V of
     views (multi-view PnP), all at once.
@@ -73,6 +74,13 @@ def fit_tag_squares(
     tracker/align/timeline.py), or None: each view's residuals are weighted by
     sigma_floor / sqrt(sigma_floor^2 + view_sigma^2), so a view brought from another
     instant counts less and the covariance says so; rms_px stays unweighted.
+
+    corner_noise_px: (independent (B, V), common (B, V)) px per axis, or None. None: the
+    covariance takes every corner's noise (sigma_floor, view_sigma) as independent,
+    sigma2 A^-1. Given: each view's corners have independent noise plus a shift common to
+    the four (a calibration error moves the whole tag's image), and the covariance is the
+    sandwich A^-1 (J^T W Cov W J) A^-1 (square_gn.noise_matrix), raised by the same factor
+    sigma2 / sigma_floor^2 when the residuals show more noise than the floor.
     """
     B, V = Ms.shape[:2]
     scale = np.ones((B, 4 * V))
@@ -99,14 +107,31 @@ def fit_tag_squares(
     rms = np.sqrt(np.mean(np.sum(r_px * r_px, axis=2), axis=1))
     cov = np.full((B, 6, 6), np.inf)
     b_ok = np.flatnonzero(ok)
+    inv = np.full((B, 6, 6), np.inf)
     try:
-        cov[b_ok] = sigma2[b_ok, None, None] * np.linalg.inv(A[b_ok])
+        inv[b_ok] = np.linalg.inv(A[b_ok])
     except np.linalg.LinAlgError:  # one singular system: the others one by one
         for b in b_ok:
             try:
-                cov[b] = sigma2[b] * np.linalg.inv(A[b])
+                inv[b] = np.linalg.inv(A[b])
             except np.linalg.LinAlgError:
                 pass
+    if corner_noise_px is None:
+        cov[b_ok] = sigma2[b_ok, None, None] * inv[b_ok]
+    else:
+        # what the residuals show beyond the floor raises the independent part: a shift common
+        # to a view's corners hardly shows in them
+        ind, common = (np.asarray(a, dtype=np.float64) for a in corner_noise_px)
+        fl = max(sigma_floor_px, 1e-6)
+        vs2 = np.zeros((B, V)) if view_sigma_px is None else np.asarray(view_sigma_px, dtype=np.float64) ** 2
+        shown = (sigma2 / fl**2)[:, None] * (fl**2 + vs2)  # (B, V) px^2: the old model's corner variance
+        ind2 = np.maximum(shown - common**2, ind**2)
+        mid = noise_matrices(np.ascontiguousarray(Ms, dtype=np.float64),
+                             np.ascontiguousarray(corners_uv, dtype=np.float64),
+                             np.ascontiguousarray(np.broadcast_to(local, (B, 4, 3)), dtype=np.float64),
+                             scale, R, t, ok, loss == "huber", float(f_scale_px),
+                             np.ascontiguousarray(np.repeat(ind2, 4, axis=1)), np.ascontiguousarray(common**2))
+        cov[b_ok] = inv[b_ok] @ mid[b_ok] @ inv[b_ok]
     return R, t, cov[:, 3:, 3:], rms, ok
 
 

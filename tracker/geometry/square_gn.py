@@ -181,3 +181,45 @@ def gauss_newton_squares(Ms, corners_uv, local, scale, R, t, active, huber, f_sc
         A_out[b] = A
         r_out[b] = r
     return A_out, r_out
+
+
+@njit(cache=True)
+def noise_matrix(M, uv, local, scale, R, t, huber, f_scale, ind_px2, common_px2, out):
+    """The middle of one fit's sandwich covariance, J^T W Cov W J (6, 6) into out, at (R, t):
+    M (V, 3, 4), uv (V, 4, 2), local (4, 3), scale (N,) as gauss_newton_squares; Cov the
+    corners' pixel noise, independent per corner (ind_px2 (N,), px^2 per axis) plus a shift
+    common to a view's four corners (common_px2 (V,)): a calibration error moves a tag's
+    image as a whole. cov = A^-1 out A^-1 (A the normal matrix at the same state)."""
+    V = M.shape[0]
+    N = 4 * V
+    r, J, wts = np.empty((N, 2)), np.empty((N, 2, 6)), np.empty(N)
+    _system(R, t, M, uv, local, scale, r, J)
+    _robust(r, huber, f_scale, wts)
+    out[:] = 0.0
+    G = np.empty((2, 6))
+    for v in range(V):
+        G[:] = 0.0
+        for p in range(4):
+            n = 4 * v + p
+            ws = wts[n] * scale[n]  # d(scaled, weighted residual) / d(pixel)
+            for k in range(2):
+                for i in range(6):
+                    G[k, i] += ws * J[n, k, i]
+                    for j in range(6):
+                        out[i, j] += ws * ws * ind_px2[n] * J[n, k, i] * J[n, k, j]
+        for k in range(2):
+            for i in range(6):
+                for j in range(6):
+                    out[i, j] += common_px2[v] * G[k, i] * G[k, j]
+
+
+@njit(cache=True)
+def noise_matrices(Ms, corners_uv, local, scale, R, t, active, huber, f_scale, ind_px2, common_px2):
+    """noise_matrix of B fits (shapes of gauss_newton_squares; ind_px2 (B, N), common_px2
+    (B, V)) -> (B, 6, 6), zero where not active."""
+    out = np.zeros((Ms.shape[0], 6, 6))
+    for b in range(Ms.shape[0]):
+        if active[b]:
+            noise_matrix(Ms[b], corners_uv[b], local[b], scale[b], R[b], t[b], huber, f_scale, ind_px2[b],
+                         common_px2[b], out[b])
+    return out
