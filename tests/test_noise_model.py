@@ -12,6 +12,7 @@ from tracker.datatypes import FrameSet
 from tracker.fuse.fusion import FusionSettings
 from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.fuse.pipeline import fuse_frameset
+from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
 from tracker.io.config import default_sim_settings
 from tracker.io.rig import CameraRig
@@ -32,13 +33,16 @@ def _nview(world, rig, sets, cams, settings=FusionSettings()):
     """nview through the noise model as the Tracker runs it (learnt while measuring):
     (errors m, normalised errors |e| / sqrt(e' C^-1 e) per estimate)."""
     noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, settings.pixel_sigma_px))
+    tracks = JointTracks()  # the joints' predictions, with settings.track_tiebreak (as Tracker.fuse)
     sub = rig.subset(cams)
     errs, z = [], []
     for fs in sets:
         truth = world.true_centers(fs.frame)
         fs2 = FrameSet(fs.frame, fs.timestamp, {c: fs.detections[c] for c in cams})
-        est = fuse_frameset(fs2, sub, world.scene_spec(), "nview", settings, noise.model())
+        est = fuse_frameset(fs2, sub, world.scene_spec(), "nview", settings, noise.model(),
+                            tracks.predict_all(fs.timestamp) if settings.track_tiebreak else None)
         noise.add_estimates(est)
+        tracks.update(fs.timestamp, est)
         for e in est:
             d = e.position_w - truth[e.tag_id]
             errs.append(np.linalg.norm(d))
@@ -79,9 +83,11 @@ def draw0_z_bounds(z: np.ndarray) -> None:
     assert 1.538 / 4 < np.median(z) < 1.538 * 1.25
 
 
-NOT_MET = pytest.mark.xfail(strict=True, reason="not met: with three views, a whole tag 5 px off along an epipolar "
-                             "line leaves two pairs that agree, and the gate cannot tell which (measured p96 9.3 mm, "
-                             "DLT 8.9 mm; with four cameras 0.42 vs 5.3 mm)")
+NOT_MET = pytest.mark.xfail(strict=True, reason="not met: with three views, a whole tag 5 px off: in 35 of 72 "
+                             "estimates the gate keeps all three views (the learnt scales climb to 0.9-1.4 px, "
+                             "fed by the accepted outlier views, and the 3-view test at gate_tail 2 passes); no wrong "
+                             "pair is ever chosen, so the track tie-break has nothing to break (measured p96 8.8 mm, "
+                             "DLT 8.9 mm; with it 9.7 mm; four cameras 0.42 vs 5.3 mm). See the tie-break test below")
 KINDS = ["5px_corner", "5px_tag", "wrong_place", "bumped"]
 
 
@@ -102,6 +108,28 @@ def test_realistic_genuine_outlier_nview_20pct_better_at_p96(realistic, cams, ki
     assert np.percentile(nv, 96) <= 0.8 * np.percentile(dlt, 96)
     assert np.median(nv) <= np.median(dlt)
     draw0_z_bounds(z)
+
+
+def test_track_tiebreak_mends_three_views_where_the_gate_rejects_the_full_set(realistic):
+    """The NOT_MET case, gate_tail 1 (a test on each view's learnt scale itself): the full
+    three-view set no longer passes with the 5 px view, and in 7 of 72 estimates the gate
+    kept the wrong pair (the two pairs with a view on the other's epipolar line agree); the
+    joints' track predictions pick the right one (fusion.track_tiebreak). Measured p96: 15.53
+    mm without, 0.86 mm with (DLT 8.85). Not the default: tail 1 cost caliscope's board
+    distances 0.75 -> 1.40 mm (stat_gate.DEFAULT_TAIL), and at tail 2 the tie-break makes
+    this case worse (median 0.89 -> 3.1 mm: the prediction, extrapolated from estimates
+    8 mm off, is 8-24 mm off itself)."""
+    world, rig, sets = realistic
+    names = rig.names[:3]
+    bad = spoilt_views(sets, "5px_tag", names, seed=3)
+    dlt = dlt_center_errors(world, rig, bad, names)
+    without, _ = _nview(world, rig, bad, names, FusionSettings(gate_tail=1.0))
+    nv, z = _nview(world, rig, bad, names, FusionSettings(gate_tail=1.0, track_tiebreak=True))
+    print(f"3 cams 5px_tag, tail 1: dlt p96 {1e3 * np.percentile(dlt, 96):.2f} mm, without the tie-break "
+          f"{1e3 * np.percentile(without, 96):.2f} mm, with {1e3 * np.percentile(nv, 96):.2f} mm, "
+          f"median z {np.median(z):.2f}")
+    assert np.percentile(without, 96) > np.percentile(dlt, 96)
+    assert np.percentile(nv, 96) <= 0.2 * np.percentile(dlt, 96) and np.median(nv) <= np.median(dlt)
 
 
 def test_ideal_nominal_scene_keeps_its_accuracy_with_honest_covariances(nominal_dataset, tmp_path):

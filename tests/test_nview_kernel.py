@@ -31,6 +31,7 @@ import pytest
 from tracker.datatypes import FrameSet, TagDetection
 from tracker.fuse.fusion import FusionSettings, fuse_joints
 from tracker.fuse.noise import NoiseModel, RunningNoise
+from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
 from tracker.io.rig import CameraRig
 from tracker.sim.evaluate import four_camera_scene
@@ -67,11 +68,15 @@ def _compare(world, rig: CameraRig, sets: list[FrameSet], cams, figures: dict, n
     (so that the cameras' scales differ); asserts what must be equal, keeps the largest
     differences in figures."""
     noise = RunningNoise(NoiseModel.from_cameras(rig.cameras, NUMPY.pixel_sigma_px))
+    tracks = JointTracks()  # the gate's tie-break, with track_tiebreak (as Tracker.fuse)
     for fs in sets:
         joints = _joints(fs, world.scene_spec(), cams)
-        ref = fuse_joints(joints, rig.cameras, "nview", numpy_settings, noise.model())
-        new = fuse_joints(joints, rig.cameras, "nview", compiled_settings, noise.model())
+        pred = tracks.predict_all(fs.timestamp) if numpy_settings.track_tiebreak else {}
+        priors = [pred.get(j[0]) for j in joints]
+        ref = fuse_joints(joints, rig.cameras, "nview", numpy_settings, noise.model(), priors)
+        new = fuse_joints(joints, rig.cameras, "nview", compiled_settings, noise.model(), priors)
         noise.add_estimates([e for e in ref if e is not None])
+        tracks.update(fs.timestamp, [e for e in ref if e is not None])
         for a, b in zip(ref, new):
             assert (a is None) == (b is None), (a, b)
             figures["methods"][None if a is None else a.method] += 1
@@ -135,6 +140,21 @@ def test_kernel_equals_numpy_on_realistic_renders_with_outliers(realistic):
     _compare(world, rig, _one_view_wrong(sets, rig.names[:2]), rig.names[:2], figures)  # two that disagree: mono
     _check(figures, "realistic")
     assert figures["methods"]["nview"] > 700 and figures["methods"]["mono"] > 50 and figures["rejected"] > 100
+
+
+def test_kernel_equals_numpy_with_the_track_tiebreak(realistic):
+    """fusion.track_tiebreak: the gate's choice among passing subsets by the joints' track
+    predictions, in both paths (gate tails 2 and 1, where ties are common)."""
+    world, rig, sets = realistic
+    figures = _new_figures()
+    for tail in (2.0, 1.0):
+        ns = replace(NUMPY, track_tiebreak=True, gate_tail=tail)
+        cs = replace(COMPILED, track_tiebreak=True, gate_tail=tail)
+        for n in (3, 4):
+            _compare(world, rig, sets, rig.names[:n], figures, ns, cs)
+            _compare(world, rig, spoilt_views(sets, "5px_tag", rig.names[:n], seed=n), rig.names[:n], figures, ns, cs)
+    _check(figures, "track tie-break")
+    assert figures["methods"]["nview"] > 500 and figures["rejected"] > 50
 
 
 def test_kernel_equals_numpy_on_ideal_renders_and_parallel_rays(ideal):

@@ -25,7 +25,7 @@ from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
 from tracker.fuse.nview_compiled import fuse_nview_compiled
 from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
-from tracker.fuse.stat_gate import DEFAULT_TAIL, select_views_chi2
+from tracker.fuse.stat_gate import DEFAULT_TAIL, prior_arrays, select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
@@ -72,6 +72,12 @@ class FusionSettings:
     # nview with gate chi2 and the corners through the compiled per-set kernel
     # (tracker/fuse/nview_kernel.py); False: the numpy path, its reference
     compiled: bool = True
+    # the Tracker passes each joint's track prediction to the gate, which then prefers, among
+    # passing subsets of one size, the one nearest it (stat_gate.py). Off: on the realistic
+    # simulator (3 cameras, a whole tag 5 px off) it turned p96 15.5 -> 0.86 mm with
+    # gate_tail 1 but made the default tail 2 worse (median 0.89 -> 3.1 mm): there the 5 px
+    # view passes with all three, and the prediction (8-24 mm off) is no guide
+    track_tiebreak: bool = False
 
     def __post_init__(self) -> None:
         if self.gate not in GATES:
@@ -184,10 +190,12 @@ class _Gated:
 
 
 def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                cameras: dict[str, Camera], noise: NoiseModel) -> list[JointEstimate | _Gated | None]:
+                cameras: dict[str, Camera], noise: NoiseModel,
+                priors: tuple[np.ndarray, np.ndarray]) -> list[JointEstimate | _Gated | None]:
     """Gate every joint's views on its centre's DLT residuals (joints with the same number of
     views in one batch); too few views or rays too parallel end in the mono fallback (a
-    JointEstimate or None), else the views go on to the fit."""
+    JointEstimate or None), else the views go on to the fit. priors: each joint's predicted
+    position and its information (stat_gate.prior_arrays), the gate's tie-break."""
     out: list[JointEstimate | _Gated | None] = [None] * len(joints)
     by_views: dict[int, list[int]] = {}
     for i, (name, tag_id, v, local) in enumerate(joints):
@@ -207,7 +215,8 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             det2 = noise.corner_sigma(side) ** 2
             other = det2 / 4 + align**2
             inliers, X0, _ = select_views_chi2(Ms, uvs, np.sqrt(s_c**2 + other), gates, settings.false_rejection_rate,
-                                               tail=settings.gate_tail)
+                                               tail=settings.gate_tail, prior_pos=priors[0][idx],
+                                               prior_info=priors[1][idx])
             # the fit's weights: the kept views' scales pooled (see JointViews.noise_sigmas)
             kept = inliers | ~inliers.any(axis=1, keepdims=True)
             sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
@@ -287,12 +296,14 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
 
 
 def fuse_nview_joints(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                      cameras: dict[str, Camera], noise: NoiseModel | None = None) -> list[JointEstimate | None]:
+                      cameras: dict[str, Camera], noise: NoiseModel | None = None,
+                      priors: list | None = None) -> list[JointEstimate | None]:
     """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
     set, gated and fitted in batches; one result (or None) per joint, in order. noise: the
-    rig's noise model (default: from the cameras' calibration figures)."""
+    rig's noise model (default: from the cameras' calibration figures); priors: per joint,
+    its track's prediction (position (3,) m, covariance (3, 3) m^2) or None."""
     noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
-    gated = _nview_gate(joints, settings, cameras, noise)
+    gated = _nview_gate(joints, settings, cameras, noise, prior_arrays(priors, len(joints)))
     out: list[JointEstimate | None] = [None if isinstance(g, _Gated) else g for g in gated]
     pending = [i for i, g in enumerate(gated) if isinstance(g, _Gated)]
     if pending:
@@ -311,10 +322,11 @@ def _check_method(method: str) -> None:
 
 def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
                 method: str = "nview", settings: FusionSettings = FusionSettings(),
-                noise: NoiseModel | None = None) -> list[JointEstimate | None]:
+                noise: NoiseModel | None = None, priors: list | None = None) -> list[JointEstimate | None]:
     """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
     every joint seen by at least one camera; one JointEstimate or None per joint, in order
-    (nview gates and fits them in batches)."""
+    (nview gates and fits them in batches). priors: per joint, None or its track's predicted
+    (position (3,) m, covariance (3, 3) m^2): nview's gate breaks ties with it (stat_gate.py)."""
     _check_method(method)
     views = undistorted_joint_views([dets for _, _, _, dets in joints], cameras)
     prepared = [(name, tag_id, v, tag_corners_local(size)) for (name, tag_id, size, _), v in zip(joints, views)]
@@ -324,12 +336,12 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
                for name, tag_id, v, local in prepared]
     elif settings.compiled and settings.gate == "chi2" and settings.use_corners:
         noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
-        return fuse_nview_compiled(prepared, settings, noise,
+        return fuse_nview_compiled(prepared, settings, noise, prior_arrays(priors, len(prepared)),
                                    lambda n, t, v, local, rej: _mono(n, t, v, cameras, local, settings, rej),
                                    lambda n, t, u, rej, X0, corner_sig, other, local: _nview_finish(
                                        n, t, _Gated(u, rej, X0, corner_sig, other), local, settings, None, noise))
     else:
-        out = fuse_nview_joints(prepared, settings, cameras, noise)
+        out = fuse_nview_joints(prepared, settings, cameras, noise, priors)
     return _with_pair_residuals(out, views)
 
 

@@ -52,10 +52,12 @@ def kernel_params(settings: FusionSettings, noise: NoiseModel) -> np.ndarray:
 
 
 def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                        noise: NoiseModel, mono: Callable, centre_only: Callable) -> list[JointEstimate | None]:
+                        noise: NoiseModel, priors: tuple[np.ndarray, np.ndarray], mono: Callable,
+                        centre_only: Callable) -> list[JointEstimate | None]:
     """fusion.fuse_nview_joints followed by fusion._with_pair_residuals, for gate chi2 and
     use_corners: one JointEstimate (or None) per joint (name, tag_id, views, local corners
-    (4, 3) m), in order. mono(name, tag_id, views, local, rejected) is the one-view fallback;
+    (4, 3) m), in order; priors: (positions (J, 3) m, NaN where none; information (J, 3, 3))
+    of the joints' tracks (stat_gate.prior_arrays). mono(name, tag_id, views, local, rejected) is the one-view fallback;
     centre_only(name, tag_id, used_views, rejected, X0, corner_sigma_px, other_var_px2, local)
     the estimate from the centre alone where the corners could not be triangulated."""
     out: list[JointEstimate | None] = [None] * len(joints)
@@ -69,7 +71,8 @@ def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], s
         raise ValueError(f"select_views_chi2: at most {MAX_VIEWS} views")
     args = kernel_inputs([joints[i][2] for i in multi], [joints[i][3] for i in multi], noise)
     status, used, X0, R, t, cov, rms, quat, corner_sig, other, resid, pair = nview_set(
-        *args, kernel_params(settings, noise), chi2_limits(float(settings.false_rejection_rate)))
+        *args, np.ascontiguousarray(priors[0][multi]), np.ascontiguousarray(priors[1][multi]),
+        kernel_params(settings, noise), chi2_limits(float(settings.false_rejection_rate)))
     # as Python lists: indexing numpy arrays element by element costs more than the kernel
     status_l, used_l, rms_l, resid_l, other_l, pair_l = (a.tolist() for a in (status, used, rms, resid, other, pair))
     for k, i in enumerate(multi):

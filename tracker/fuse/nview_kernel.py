@@ -85,14 +85,16 @@ def _next_subset(idx, k, n) -> bool:
 
 
 @njit(cache=True)
-def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, used, X, A, Q):
+def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, prior, info, used, X, A, Q):
     """The largest subset passing the chi2 test (chi2_test: sigma the views' tail x noise,
-    limit[k] the k-view limit; the lowest chi2 of its size) or, with chi2_test False, the
-    fixed pixel gate (every view within gates, the lowest RMS): used (V,) bool, X (3,).
-    False when no subset of two or more views passes."""
+    limit[k] the k-view limit; the lowest chi2 of its size, or with a prediction prior (3,)
+    m (NaN: none) of information info (3, 3), the point nearest it) or, with chi2_test
+    False, the fixed pixel gate (every view within gates, the lowest RMS): used (V,) bool,
+    X (3,). False when no subset of two or more views passes."""
     idx, best = np.empty(n, np.int64), np.empty(n, np.int64)
     Xs = np.empty(3)
     ones = np.ones(n)
+    near = chi2_test and np.isfinite(prior[0])
     for k in range(n, 1, -1):
         for i in range(k):
             idx[i] = i
@@ -113,6 +115,11 @@ def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, used, X, A, Q):
                 stat = np.sqrt(stat / k)
             elif not stat <= limit[k]:
                 ok = False
+            if ok and near:  # stat_gate.select_views_chi2's tie-break
+                stat = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        stat += (Xs[a] - prior[a]) * info[a, b] * (Xs[b] - prior[b])
             if ok and stat < low:
                 low = stat
                 for i in range(k):
@@ -180,13 +187,15 @@ def _min_ray_angle_deg(rays, cuv, used, n) -> float:
 
 
 @njit(cache=True)
-def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params, limits):
+def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, prior_pos, prior_info, params, limits):
     """Every joint of a frame set, nview with the chi2 gate and the square fit.
 
     Ms: (J, V, 3, 4); cuv: (J, V, 2) centres, ideal px; kuv: (J, V, 4, 2) corners, ideal px;
     align_px: (J, V) time-alignment noise; scale_px: (J, V) each view's camera residual scale
     s_c; ray_mats: (J, V, 3, 3) ideal pixel -> world ray; n_views: (J,) int64, >= 2 each;
-    local: (J, 4, 3) m tag corners in the tag frame; params: (8,) as PARAM_NAMES; limits:
+    local: (J, 4, 3) m tag corners in the tag frame; prior_pos: (J, 3) m each joint's
+    predicted position (NaN: none), prior_info: (J, 3, 3) m^-2 its information (the gate's
+    tie-break, stat_gate.prior_arrays); params: (8,) as PARAM_NAMES; limits:
     (17,) the chi2 limit of a k-view subset at index k (stat_gate.chi2_limits).
 
     Returns (status (J,) int64 (FITTED, MONO_ALL, MONO_USED, REJECTED, CENTRE_ONLY), used
@@ -216,8 +225,8 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
             other[j, v] = det2[j, v] / 4.0 + align_px[j, v] ** 2
             sig[v] = tail * np.sqrt(scale_px[j, v] ** 2 + other[j, v])
             gates[v] = np.sqrt(gate_px ** 2 + (3.0 * align_px[j, v]) ** 2)
-        if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, used[j], X0[j], A, Q):
-            _gate(Ms[j], cuv[j], n, sig, gates, limits, False, used[j], X0[j], A, Q)
+        if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, prior_pos[j], prior_info[j], used[j], X0[j], A, Q):
+            _gate(Ms[j], cuv[j], n, sig, gates, limits, False, prior_pos[j], prior_info[j], used[j], X0[j], A, Q)
         pooled[j] = _median_used(scale_px[j], used[j], n)
         for v in range(n):
             corner_sig[j, v] = np.sqrt(pooled[j] ** 2 + det2[j, v] + align_px[j, v] ** 2)

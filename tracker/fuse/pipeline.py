@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,13 +35,15 @@ def fusion_settings(cfg: FusionConfig) -> FusionSettings:
         gate_px=cfg.gate_px, min_ray_angle_deg=cfg.min_ray_angle_deg, max_position_sigma_m=cfg.max_position_sigma_m,
         use_corners=cfg.use_corners, allow_mono=cfg.allow_mono, pixel_sigma_px=cfg.pixel_sigma_px,
         gate=cfg.gate, false_rejection_rate=cfg.false_rejection_rate, compiled=cfg.compiled,
+        track_tiebreak=cfg.track_tiebreak,
     )
 
 
 def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, settings: FusionSettings,
-                  noise: NoiseModel | None = None) -> list[JointEstimate]:
+                  noise: NoiseModel | None = None, priors: Mapping[str, tuple] | None = None) -> list[JointEstimate]:
     """Every joint of the scene that at least one camera saw, in scene order (noise: the rig's
-    noise model, default from its calibration figures)."""
+    noise model, default from its calibration figures; priors: joint name -> its track's
+    predicted (position (3,) m, covariance (3, 3) m^2) at fs.timestamp, for the gate's tie-break)."""
     by_tag: dict[int, dict[str, TagDetection]] = {}
     for cam, dets in fs.detections.items():
         if cam not in rig.cameras:
@@ -51,7 +54,8 @@ def fuse_frameset(fs: FrameSet, rig: CameraRig, scene: SceneSpec, method: str, s
             if ids.count(d.tag_id) == 1:
                 by_tag.setdefault(d.tag_id, {})[cam] = d
     seen = [(j.name, j.tag_id, j.size_m, by_tag[j.tag_id]) for j in scene.joints if by_tag.get(j.tag_id)]
-    return [est for est in fuse_joints(seen, rig.cameras, method, settings, noise) if est is not None]
+    p = [priors.get(s[0]) for s in seen] if priors else None
+    return [est for est in fuse_joints(seen, rig.cameras, method, settings, noise, p) if est is not None]
 
 
 @dataclass
@@ -133,7 +137,8 @@ class Tracker:
         # track and link priors), else the joint's track
         fs = FrameSet(frame, timestamp, dets)
         now = {e.tag_id: e for e in self._with_priors(fuse_frameset(fs, self.rig, self.scene, self.methods[0],
-                                                                     self.fusion, self.noise.model()), timestamp)}
+                                                                     self.fusion, self.noise.model(),
+                                                                     self._predicted(timestamp)), timestamp)}
         preds = {}
         for tid in wanted:
             p = self.tracks.predict(names[tid], timestamp)
@@ -153,6 +158,10 @@ class Tracker:
                 if d is not None:
                     out[cam].append(d)
         return out
+
+    def _predicted(self, timestamp: float) -> dict | None:
+        """The joints' track predictions for the gate's tie-break (fusion.track_tiebreak)."""
+        return self.tracks.predict_all(timestamp) if self.fusion.track_tiebreak else None
 
     def _with_priors(self, est: list[JointEstimate], timestamp: float) -> list[JointEstimate]:
         """Mono estimates combined with the joint's track and its rigid links to neighbours
@@ -178,8 +187,9 @@ class Tracker:
     def fuse(self, fs: FrameSet) -> dict[str, PosesFrame]:
         t0 = time.perf_counter()
         out = {}
+        predicted = self._predicted(fs.timestamp)
         for m in self.methods:
-            est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion, self.noise.model())
+            est = fuse_frameset(fs, self.rig, self.scene, m, self.fusion, self.noise.model(), predicted)
             est = self._with_priors(est, fs.timestamp)
             if m == self.methods[0]:
                 self.tracks.update(fs.timestamp, est)

@@ -6,7 +6,12 @@ chi2_S = sum_v |r_v|^2 / sigma_v^2 follow a chi-square law with 2k - 3 degrees o
 when every view in S is good. The views kept are the largest subset whose chi2 passes the
 test at the false-rejection rate alpha (the lowest chi2 among subsets of that size): all V
 views whenever they pass, so a view is dropped only when the views agree significantly
-worse with it than without it. Where no subset of two or more views passes (two views that
+worse with it than without it. Among the passing subsets of that size, a point given a
+predicted position (the joint's track, tracker/fuse/track_prior.py; only with
+fusion.track_tiebreak, off by default: see FusionSettings) takes the subset whose point is
+nearest the prediction (Mahalanobis) instead: with three views and one tag off along an
+epipolar line two pairs pass, and their chi2 cannot tell which is right. Where no
+subset of two or more views passes (two views that
 disagree: nothing says which is wrong; or a noise model far too optimistic), the fixed
 pixel gate of tracker/geometry/triangulation.py decides, as before.
 
@@ -60,12 +65,29 @@ def weighted_dlt(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray) -> np.nd
     return dehomogenise(np.linalg.svd(A)[2][:, -1])
 
 
+def prior_arrays(priors: list | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """priors: n entries, each (position (3,) m, covariance (3, 3) m^2) or None (or priors
+    None) -> (positions (n, 3) m, NaN where none; information matrices (n, 3, 3) m^-2)."""
+    pos, info = np.full((n, 3), np.nan), np.zeros((n, 3, 3))
+    idx = [i for i, p in enumerate(priors or ()) if p is not None]
+    if idx:
+        try:
+            info[idx] = np.linalg.inv(np.array([priors[i][1] for i in idx], dtype=np.float64))
+            pos[idx] = np.array([priors[i][0] for i in idx], dtype=np.float64)
+        except np.linalg.LinAlgError:  # a singular prediction: no tie-break for any of them
+            info[idx] = 0.0
+    return pos, info
+
+
 def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fallback_gate_px: np.ndarray,
-                      alpha: float = DEFAULT_ALPHA, min_views: int = 2, tail: float = DEFAULT_TAIL
+                      alpha: float = DEFAULT_ALPHA, min_views: int = 2, tail: float = DEFAULT_TAIL,
+                      prior_pos: np.ndarray | None = None, prior_info: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms: (B, V, 3, 4); uvs: (B, V, 2) ideal pixels; sigma_px: (B, V) each view's noise (px
     per axis); fallback_gate_px: (B, V) the fixed gate for points where no subset passes;
-    tail: the test is on residuals / (tail x sigma) (see DEFAULT_TAIL).
+    tail: the test is on residuals / (tail x sigma) (see DEFAULT_TAIL); prior_pos (B, 3) m,
+    NaN where none, and prior_info (B, 3, 3) m^-2: each point's predicted position and its
+    inverse covariance (prior_arrays), the tie-break among passing subsets of one size.
 
     Returns (inliers (B, V) bool, X (B, 3) metres, chi2 (B,) of the kept subset, NaN where
     the fixed gate decided); no inliers and NaN where nothing passes either test."""
@@ -90,6 +112,12 @@ def select_views_chi2(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, fal
             ok = np.all(h[..., 2] > 0, axis=2) & (c2 <= limits[k])
         c2 = np.where(ok, c2, np.inf)
         best = np.argmin(c2, axis=1)
+        if prior_pos is not None:
+            has = np.isfinite(prior_pos[rows, 0])
+            if has.any():
+                d = np.where(ok[..., None], Xs - np.nan_to_num(prior_pos[rows])[:, None], 0.0)  # (n, n_sub, 3)
+                m2 = np.where(ok, np.einsum("bsi,bij,bsj->bs", d, prior_info[rows], d), np.inf)
+                best = np.where(has, np.argmin(m2, axis=1), best)
         t = np.flatnonzero(ok.any(axis=1))  # positions in rows
         b = rows[t]
         inliers[b[:, None], S[best[t]]] = True

@@ -58,6 +58,15 @@ class JointTracks:
         cov = (1 + r) ** 2 * c1 + r**2 * c0 + np.eye(3) * (0.5 * ACCEL_M_S2 * (dt + (t1 - t0)) ** 2) ** 2
         return pos, cov
 
+    def predict_all(self, timestamp: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """joint name -> predict(name, timestamp), for every joint that has a prediction."""
+        out = {}
+        for name in self._hist:
+            p = self.predict(name, timestamp)
+            if p is not None:
+                out[name] = p
+        return out
+
 
 def with_track_prior(e: JointEstimate, prior: tuple[np.ndarray, np.ndarray] | None) -> JointEstimate:
     """A mono estimate combined with the joint's predicted position (information fusion);

@@ -190,6 +190,9 @@ class FusionConfig(_Strict):
     compiled: bool = Field(default=True, description="nview with gate chi2 and the corners runs as one compiled call "
                            "per frame set (numba, tracker/fuse/nview_kernel.py); false: the numpy path, the same maths "
                            "(its reference, kept for comparison)")
+    track_tiebreak: bool = Field(default=False, description="nview's chi2 gate: among passing view subsets of one "
+                                 "size, the one whose point is nearest the joint's track prediction (experimental: "
+                                 "helps only where the gate already rejects the full set; see FusionSettings)")
 
 
 class CameraSourceConfig(_Strict):
