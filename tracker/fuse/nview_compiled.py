@@ -57,9 +57,10 @@ def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], s
     """fusion.fuse_nview_joints followed by fusion._with_pair_residuals, for gate chi2 and
     use_corners: one JointEstimate (or None) per joint (name, tag_id, views, local corners
     (4, 3) m), in order; priors: (positions (J, 3) m, NaN where none; information (J, 3, 3))
-    of the joints' tracks (stat_gate.prior_arrays). mono(name, tag_id, views, local, rejected) is the one-view fallback;
-    centre_only(name, tag_id, used_views, rejected, X0, corner_sigma_px, other_var_px2, local)
-    the estimate from the centre alone where the corners could not be triangulated."""
+    of the joints' tracks (stat_gate.prior_arrays). mono(name, tag_id, views, local,
+    rejected) is the one-view fallback; centre_only(name, tag_id, used_views, rejected, X0,
+    corner_sigma_px, other_var_px2, local) the estimate from the centre alone where the
+    corners could not be triangulated."""
     out: list[JointEstimate | None] = [None] * len(joints)
     multi = [i for i, j in enumerate(joints) if len(j[2].names) >= 2]
     for i, (name, tag_id, v, local) in enumerate(joints):

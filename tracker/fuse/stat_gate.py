@@ -10,10 +10,10 @@ worse with it than without it. Among the passing subsets of that size, a point g
 predicted position (the joint's track, tracker/fuse/track_prior.py; only with
 fusion.track_tiebreak, off by default: see FusionSettings) takes the subset whose point is
 nearest the prediction (Mahalanobis) instead: with three views and one tag off along an
-epipolar line two pairs pass, and their chi2 cannot tell which is right. Where no
-subset of two or more views passes (two views that
-disagree: nothing says which is wrong; or a noise model far too optimistic), the fixed
-pixel gate of tracker/geometry/triangulation.py decides, as before.
+epipolar line two pairs pass, and their chi2 cannot tell which is right. Where no subset of
+two or more views passes (two views that disagree: nothing says which is wrong; or a noise
+model far too optimistic), the fixed pixel gate of tracker/geometry/triangulation.py
+decides, as before.
 
 Shapes: B points, V views each, batched over all points and all subsets of one size.
 """
