@@ -25,7 +25,7 @@ from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
 from tracker.fuse.nview_compiled import fuse_nview_compiled
 from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
-from tracker.fuse.stat_gate import DEFAULT_TAIL, select_views_chi2
+from tracker.fuse.stat_gate import DEFAULT_TAIL, prior_arrays, select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
@@ -72,6 +72,12 @@ class FusionSettings:
     # nview with gate chi2 and the corners through the compiled per-set kernel
     # (tracker/fuse/nview_kernel.py); False: the numpy path, its reference
     compiled: bool = True
+    # the Tracker passes each joint's track prediction to the gate, which then prefers, among
+    # passing subsets of one size, the one nearest it (stat_gate.py). Off: on the realistic
+    # simulator (3 cameras, a whole tag 5 px off) it turned p96 15.5 -> 0.86 mm with
+    # gate_tail 1 but made the default tail 2 worse (median 0.89 -> 3.1 mm): there the 5 px
+    # view passes with all three, and the prediction (8-24 mm off) is no guide
+    track_tiebreak: bool = False
 
     def __post_init__(self) -> None:
         if self.gate not in GATES:
@@ -122,10 +128,11 @@ def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, in
 
 def _centroid_sigmas(u: JointViews, noise: NoiseModel) -> np.ndarray:
     """(V,) each view's centre noise (px per axis) for the centroid's covariance, per camera:
-    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2. The camera's scale counts as nview's
-    square fit counts it (s_c on each of the four corners, taken as independent: a quarter of
-    it on their centre; tracker/fuse/noise.py says why), and the residuals raise it where
-    they show more (fuse_pairwise_centroid)."""
+    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2: a quarter of the camera's scale, as
+    nview's covariance counted it before it took s_c as common to a tag's corners
+    (tracker/fuse/noise.py); kept here, where it was already cautious over calibration
+    draws (tests/test_covariance_honesty.py), not re-measured with the full scale. The
+    residuals raise it where they show more (fuse_pairwise_centroid)."""
     s_c, side = noise.camera_scales(u.names), tag_side_px(u.corners_uv)
     return noise.center_sigma(s_c / 2.0, side, u.sigma_px)
 
@@ -176,13 +183,19 @@ class _Gated:
     # the centre's noise that is not its camera's own (detection, alignment)
     corner_sigma_px: np.ndarray | None = None
     other_var_px2: np.ndarray | None = None
+    # and the parts of the corners' noise: independent per corner (detection, alignment) and
+    # common to a view's four corners (its camera's scale s_c), px; for the covariance
+    independent_px: np.ndarray | None = None
+    common_px: np.ndarray | None = None
 
 
 def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                cameras: dict[str, Camera], noise: NoiseModel) -> list[JointEstimate | _Gated | None]:
+                cameras: dict[str, Camera], noise: NoiseModel,
+                priors: tuple[np.ndarray, np.ndarray]) -> list[JointEstimate | _Gated | None]:
     """Gate every joint's views on its centre's DLT residuals (joints with the same number of
     views in one batch); too few views or rays too parallel end in the mono fallback (a
-    JointEstimate or None), else the views go on to the fit."""
+    JointEstimate or None), else the views go on to the fit. priors: each joint's predicted
+    position and its information (stat_gate.prior_arrays), the gate's tie-break."""
     out: list[JointEstimate | _Gated | None] = [None] * len(joints)
     by_views: dict[int, list[int]] = {}
     for i, (name, tag_id, v, local) in enumerate(joints):
@@ -195,19 +208,21 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
         Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
         align = np.array([v.sigma_px for v in vs])
         gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # JointViews.gates_px, batched
-        corner_sig = other = None
+        corner_sig = other = indep = common = None
         if settings.gate == "chi2":  # every view's noise at once (noise.py): (B, V) arrays
             s_c = np.array([noise.camera_scales(v.names) for v in vs])
             side = tag_side_px(np.array([v.corners_uv for v in vs]))
             det2 = noise.corner_sigma(side) ** 2
             other = det2 / 4 + align**2
             inliers, X0, _ = select_views_chi2(Ms, uvs, np.sqrt(s_c**2 + other), gates, settings.false_rejection_rate,
-                                               tail=settings.gate_tail)
+                                               tail=settings.gate_tail, prior_pos=priors[0][idx],
+                                               prior_info=priors[1][idx])
             # the fit's weights: the kept views' scales pooled (see JointViews.noise_sigmas)
             kept = inliers | ~inliers.any(axis=1, keepdims=True)
             sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
             pooled = (sv[rows, (n - 1) // 2] + sv[rows, n // 2])[:, None] / 2  # the median of the kept
             corner_sig = np.sqrt(pooled**2 + det2 + align**2)
+            indep, common = np.sqrt(det2 + align**2), np.broadcast_to(pooled, s_c.shape)
         else:
             inliers, X0 = select_views_batch(Ms, uvs, gates)
         angles = max_ray_angles_deg(unit_rays(np.array([v.ray_mats for v in vs]), np.array([v.centers_uv for v in vs])),
@@ -223,8 +238,8 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             if angles[k] < settings.min_ray_angle_deg:
                 out[i] = _mono(name, tag_id, u, cameras, local, settings, rejected)
             else:
-                out[i] = _Gated(u, rejected, X0[k], None if corner_sig is None else corner_sig[k, keep],
-                                None if other is None else other[k, keep])
+                out[i] = _Gated(u, rejected, X0[k], *(None if a is None else a[k, keep]
+                                                       for a in (corner_sig, other, indep, common)))
     return out
 
 
@@ -263,14 +278,17 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
     for idx in by_views.values():
         floor, f_scale = settings.pixel_sigma_px, settings.robust_f_scale_px
         extra = np.array([gated[i].views.sigma_px for i in idx])
+        split = None
         if settings.gate == "chi2":  # each view weighted by its noise model: scale floor / sigma_v
             sig = np.array([gated[i].corner_sigma_px for i in idx])
             floor = float(sig.min())
             extra, f_scale = np.sqrt(np.maximum(sig**2 - floor**2, 0.0)), settings.robust_k * floor
+            split = (np.array([gated[i].independent_px for i in idx]), np.array([gated[i].common_px for i in idx]))
         R, t, cov, rms, ok = fit_tag_squares(np.array([gated[i].views.Ms for i in idx]),
                                              np.array([gated[i].views.corners_uv for i in idx]),
                                              np.array([locals_[i] for i in idx]),
-                                             f_scale_px=f_scale, sigma_floor_px=floor, view_sigma_px=extra)
+                                             f_scale_px=f_scale, sigma_floor_px=floor, view_sigma_px=extra,
+                                             corner_noise_px=split)
         for k, i in enumerate(idx):
             if ok[k]:
                 out[i] = (R[k], t[k], cov[k], float(rms[k]))
@@ -278,12 +296,14 @@ def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: Fusio
 
 
 def fuse_nview_joints(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                      cameras: dict[str, Camera], noise: NoiseModel | None = None) -> list[JointEstimate | None]:
+                      cameras: dict[str, Camera], noise: NoiseModel | None = None,
+                      priors: list | None = None) -> list[JointEstimate | None]:
     """nview for several joints (name, tag_id, views, local corners (4, 3) m) of one frame
     set, gated and fitted in batches; one result (or None) per joint, in order. noise: the
-    rig's noise model (default: from the cameras' calibration figures)."""
+    rig's noise model (default: from the cameras' calibration figures); priors: per joint,
+    its track's prediction (position (3,) m, covariance (3, 3) m^2) or None."""
     noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
-    gated = _nview_gate(joints, settings, cameras, noise)
+    gated = _nview_gate(joints, settings, cameras, noise, prior_arrays(priors, len(joints)))
     out: list[JointEstimate | None] = [None if isinstance(g, _Gated) else g for g in gated]
     pending = [i for i, g in enumerate(gated) if isinstance(g, _Gated)]
     if pending:
@@ -302,10 +322,11 @@ def _check_method(method: str) -> None:
 
 def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], cameras: dict[str, Camera],
                 method: str = "nview", settings: FusionSettings = FusionSettings(),
-                noise: NoiseModel | None = None) -> list[JointEstimate | None]:
+                noise: NoiseModel | None = None, priors: list | None = None) -> list[JointEstimate | None]:
     """Several joints of one frame set: (name, tag_id, size_m, camera -> detection) each,
     every joint seen by at least one camera; one JointEstimate or None per joint, in order
-    (nview gates and fits them in batches)."""
+    (nview gates and fits them in batches). priors: per joint, None or its track's predicted
+    (position (3,) m, covariance (3, 3) m^2): nview's gate breaks ties with it (stat_gate.py)."""
     _check_method(method)
     views = undistorted_joint_views([dets for _, _, _, dets in joints], cameras)
     prepared = [(name, tag_id, v, tag_corners_local(size)) for (name, tag_id, size, _), v in zip(joints, views)]
@@ -315,12 +336,12 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
                for name, tag_id, v, local in prepared]
     elif settings.compiled and settings.gate == "chi2" and settings.use_corners:
         noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
-        return fuse_nview_compiled(prepared, settings, noise,
+        return fuse_nview_compiled(prepared, settings, noise, prior_arrays(priors, len(prepared)),
                                    lambda n, t, v, local, rej: _mono(n, t, v, cameras, local, settings, rej),
                                    lambda n, t, u, rej, X0, corner_sig, other, local: _nview_finish(
                                        n, t, _Gated(u, rej, X0, corner_sig, other), local, settings, None, noise))
     else:
-        out = fuse_nview_joints(prepared, settings, cameras, noise)
+        out = fuse_nview_joints(prepared, settings, cameras, noise, priors)
     return _with_pair_residuals(out, views)
 
 

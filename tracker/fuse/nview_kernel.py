@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from tracker.geometry.small_linalg import inverse, jacobi_svd, kabsch4, max_eigenvalue_sym3, quat_xyzw
-from tracker.geometry.square_gn import gauss_newton_squares
+from tracker.geometry.square_gn import gauss_newton_squares, noise_matrix
 
 # status of a joint, as returned by nview_set
 FITTED, MONO_ALL, MONO_USED, REJECTED, CENTRE_ONLY = 0, 1, 2, 3, 4
@@ -85,14 +85,16 @@ def _next_subset(idx, k, n) -> bool:
 
 
 @njit(cache=True)
-def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, used, X, A, Q):
+def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, prior, info, used, X, A, Q):
     """The largest subset passing the chi2 test (chi2_test: sigma the views' tail x noise,
-    limit[k] the k-view limit; the lowest chi2 of its size) or, with chi2_test False, the
-    fixed pixel gate (every view within gates, the lowest RMS): used (V,) bool, X (3,).
-    False when no subset of two or more views passes."""
+    limit[k] the k-view limit; the lowest chi2 of its size, or with a prediction prior (3,)
+    m (NaN: none) of information info (3, 3), the point nearest it) or, with chi2_test
+    False, the fixed pixel gate (every view within gates, the lowest RMS): used (V,) bool,
+    X (3,). False when no subset of two or more views passes."""
     idx, best = np.empty(n, np.int64), np.empty(n, np.int64)
     Xs = np.empty(3)
     ones = np.ones(n)
+    near = chi2_test and np.isfinite(prior[0])
     for k in range(n, 1, -1):
         for i in range(k):
             idx[i] = i
@@ -113,6 +115,11 @@ def _gate(Ms, uv, n, sigma, gates, limit, chi2_test, used, X, A, Q):
                 stat = np.sqrt(stat / k)
             elif not stat <= limit[k]:
                 ok = False
+            if ok and near:  # stat_gate.select_views_chi2's tie-break
+                stat = 0.0
+                for a in range(3):
+                    for b in range(3):
+                        stat += (Xs[a] - prior[a]) * info[a, b] * (Xs[b] - prior[b])
             if ok and stat < low:
                 low = stat
                 for i in range(k):
@@ -180,13 +187,15 @@ def _min_ray_angle_deg(rays, cuv, used, n) -> float:
 
 
 @njit(cache=True)
-def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params, limits):
+def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, prior_pos, prior_info, params, limits):
     """Every joint of a frame set, nview with the chi2 gate and the square fit.
 
     Ms: (J, V, 3, 4); cuv: (J, V, 2) centres, ideal px; kuv: (J, V, 4, 2) corners, ideal px;
     align_px: (J, V) time-alignment noise; scale_px: (J, V) each view's camera residual scale
     s_c; ray_mats: (J, V, 3, 3) ideal pixel -> world ray; n_views: (J,) int64, >= 2 each;
-    local: (J, 4, 3) m tag corners in the tag frame; params: (8,) as PARAM_NAMES; limits:
+    local: (J, 4, 3) m tag corners in the tag frame; prior_pos: (J, 3) m each joint's
+    predicted position (NaN: none), prior_info: (J, 3, 3) m^-2 its information (the gate's
+    tie-break, stat_gate.prior_arrays); params: (8,) as PARAM_NAMES; limits:
     (17,) the chi2 limit of a k-view subset at index k (stat_gate.chi2_limits).
 
     Returns (status (J,) int64 (FITTED, MONO_ALL, MONO_USED, REJECTED, CENTRE_ONLY), used
@@ -204,6 +213,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
     X0, R, t = np.full((J, 3), np.nan), np.zeros((J, 3, 3)), np.full((J, 3), np.nan)
     cov, rms, quat = np.full((J, 3, 3), np.inf), np.full(J, np.nan), np.full((J, 4), np.nan)
     corner_sig, other, det2 = np.zeros((J, V)), np.zeros((J, V)), np.zeros((J, V))
+    pooled = np.zeros(J)
     resid, pair = np.full((J, V), np.nan), np.full((J, V, V), np.nan)
     A, Q = np.empty((2 * V, 4)), np.empty((4, 4))
     sig, gates = np.empty(V), np.empty(V)
@@ -215,11 +225,11 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
             other[j, v] = det2[j, v] / 4.0 + align_px[j, v] ** 2
             sig[v] = tail * np.sqrt(scale_px[j, v] ** 2 + other[j, v])
             gates[v] = np.sqrt(gate_px ** 2 + (3.0 * align_px[j, v]) ** 2)
-        if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, used[j], X0[j], A, Q):
-            _gate(Ms[j], cuv[j], n, sig, gates, limits, False, used[j], X0[j], A, Q)
-        pooled = _median_used(scale_px[j], used[j], n)
+        if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, prior_pos[j], prior_info[j], used[j], X0[j], A, Q):
+            _gate(Ms[j], cuv[j], n, sig, gates, limits, False, prior_pos[j], prior_info[j], used[j], X0[j], A, Q)
+        pooled[j] = _median_used(scale_px[j], used[j], n)
         for v in range(n):
-            corner_sig[j, v] = np.sqrt(pooled ** 2 + det2[j, v] + align_px[j, v] ** 2)
+            corner_sig[j, v] = np.sqrt(pooled[j] ** 2 + det2[j, v] + align_px[j, v] ** 2)
         for v in range(n):
             n_used[j] += used[j, v]
         if n_used[j] < 2:
@@ -241,7 +251,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
     for j in range(J):
         if status[j] == -1:
             k = n_used[j]
-            status[j] = _fit(Ms[j], cuv[j], kuv[j], n_views[j], used[j], local[j], corner_sig[j], floors[k],
+            status[j] = _fit(Ms[j], cuv[j], kuv[j], n_views[j], used[j], local[j], corner_sig[j], pooled[j], floors[k],
                              extra_any[k], robust_k, max_iter, max_sigma, R[j], t[j], cov[j], rms[j:j + 1], quat[j],
                              resid[j], A, Q)
     both = np.empty(2, np.int64)
@@ -259,10 +269,12 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, params
 
 
 @njit(cache=True)
-def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, max_iter, max_sigma,
+def _fit(Ms, cuv, kuv, n, used, local, corner_sig, common, floor, extra_any, robust_k, max_iter, max_sigma,
          R, t, cov, rms, quat, resid, A, Q):
     """One joint's square fit (square_fit.fit_tag_squares) and its checks
-    (fusion._nview_finish); returns its status. Scalar loops: numba compiles them fast."""
+    (fusion._nview_finish); returns its status. common: the part (px) of each corner's noise
+    corner_sig shared by a view's four corners (the pooled camera scale). Scalar loops:
+    numba compiles them fast."""
     k = 0
     views = np.empty(n, np.int64)
     for v in range(n):
@@ -272,6 +284,7 @@ def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, m
     N = 4 * k
     Mu, ku = np.empty((1, k, 3, 4)), np.empty((1, k, 4, 2))
     scale, uvp, ones, order = np.ones((1, N)), np.empty((k, 2)), np.ones(k), np.arange(k)
+    ind2, common2 = np.empty(N), np.full(k, common ** 2)
     fl = max(floor, 1e-6)
     for i in range(k):
         v = views[i]
@@ -312,11 +325,25 @@ def _fit(Ms, cuv, kuv, n, used, local, corner_sig, floor, extra_any, robust_k, m
         finite = finite and np.isfinite(t[i])
         for j in range(3):
             R[i, j] = Rb[0, i, j]
-    inv = np.empty((6, 6))
+    inv, mid = np.empty((6, 6)), np.empty((6, 6))
     if inverse(An[0], inv):
+        # the sandwich inv mid inv (square_gn.noise_matrix); the residuals' excess over the
+        # floor raises the independent part (square_fit.fit_tag_squares)
+        for i in range(k):
+            c2 = corner_sig[views[i]] ** 2
+            shown = sigma2 / fl ** 2 * (fl ** 2 + max(c2 - floor ** 2, 0.0))
+            for p in range(4):
+                ind2[4 * i + p] = max(shown - common ** 2, c2 - common ** 2)
+        noise_matrix(Mu[0], ku[0], loc[0], scale[0], Rb[0], tb[0], True, f_scale, ind2, common2, mid)
         for i in range(3):
             for j in range(3):
-                cov[i, j] = sigma2 * inv[3 + i, 3 + j]
+                acc = 0.0
+                for a in range(6):
+                    row = 0.0
+                    for b in range(6):
+                        row += mid[a, b] * inv[b, 3 + j]
+                    acc += inv[3 + i, a] * row
+                cov[i, j] = acc
                 finite = finite and np.isfinite(cov[i, j])
     else:
         finite = False
