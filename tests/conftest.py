@@ -32,3 +32,14 @@ def nominal_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("nominal")
     write_dataset(default_sim_settings(frames=60, seed=1), out, with_calib=True, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def live_sim_frames() -> dict:
+    """live_helpers.LIVE_SIM's frames, pre-rendered (the simulated cameras of the live-server tests)."""
+    from live_helpers import LIVE_SIM
+
+    from tracker.sim.live import prerender
+    from tracker.sim.scene import SimWorld
+
+    return prerender(SimWorld(LIVE_SIM), progress=False)

@@ -8,6 +8,12 @@ import time
 
 import httpx
 
+from tracker.io.config import default_sim_settings
+
+# the simulated rig of the live-server tests (test_server.py, test_web_page.py), its frames
+# rendered once per session (conftest.py's live_sim_frames)
+LIVE_SIM = default_sim_settings(frames=30, seed=4)
+
 
 def free_port() -> int:
     with socket.socket() as s:

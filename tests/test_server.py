@@ -11,29 +11,23 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from live_helpers import ServerProcess, ServerThread, free_port, wait_until
+from live_helpers import LIVE_SIM, ServerProcess, ServerThread, free_port, wait_until
 from websockets.sync.client import connect
 
 from server.app import create_app
-from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.io.config import ArmtrackConfig, ServerConfig
 from tracker.live.service import build_pipeline
-from tracker.sim.live import prerender
 from tracker.sim.scene import SimWorld
 
-SIM = default_sim_settings(frames=30, seed=4)
-
-
-@pytest.fixture(scope="module")
-def sim_frames():
-    return prerender(SimWorld(SIM), progress=False)
+SIM = LIVE_SIM
 
 
 @pytest.fixture()
-def live(sim_frames, request):
+def live(live_sim_frames, request):
     """The service on loopback: uvicorn in a thread of this process, or (param "process")
     in a process of its own as `serve` runs it."""
     cfg = ArmtrackConfig(sim=SIM)
-    pipeline, world = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    pipeline, world = build_pipeline(cfg, fps=30.0, sim_images=live_sim_frames, progress=False)
     settings = ServerConfig(history_s=30.0, port=free_port())
     if getattr(request, "param", "thread") == "process":
         server = ServerProcess(settings, pipeline)
@@ -171,9 +165,9 @@ def test_killed_camera_process_is_restarted_while_the_others_measure(live):
     assert after["failures"] >= 1  # counters carry on across the restart
 
 
-def test_token_is_required_when_set(sim_frames):
+def test_token_is_required_when_set(live_sim_frames):
     cfg = ArmtrackConfig(sim=SIM)
-    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=live_sim_frames, progress=False)
     app = create_app(ServerConfig(token="s3cret-token"), pipeline)
     with ServerThread(app, free_port(), token="s3cret-token") as srv:
         assert httpx.get(srv.base + "/v1/joints").status_code == 401
@@ -234,7 +228,7 @@ def test_watch_reports_an_unreachable_server():
     assert r.returncode == 2 and "cannot connect" in r.stderr
 
 
-def test_a_bumped_camera_is_reported_by_the_api(sim_frames, tmp_path):
+def test_a_bumped_camera_is_reported_by_the_api(live_sim_frames, tmp_path):
     """The service measuring with a rig file in which cam2 is 0.5 degrees off (as if it had
     been knocked after calibration): /v1/cameras names it, /v1/health is degraded and says why."""
     from tracker.geometry.camera import Camera
@@ -246,7 +240,7 @@ def test_a_bumped_camera_is_reported_by_the_api(sim_frames, tmp_path):
     write_rig(tmp_path / "rig.yaml", CameraRig({**rig.cameras, "cam2": Camera(
         "cam2", c2.intrinsics, rotvec_to_matrix([0, np.radians(0.5), 0]) @ c2.R, c2.t)}))
     cfg = ArmtrackConfig(sim=SIM, rig=str(tmp_path / "rig.yaml"))
-    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=sim_frames, progress=False)
+    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=live_sim_frames, progress=False)
     with ServerThread(create_app(ServerConfig(), pipeline), free_port()) as srv:
         cams = wait_until(lambda: (c := {x["name"]: x for x in httpx.get(srv.base + "/v1/cameras").json()})["cam2"][
             "calibration_suspect"] and c, 20)

@@ -11,16 +11,14 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from live_helpers import ServerThread, free_port, wait_until
+from live_helpers import LIVE_SIM, ServerThread, free_port, wait_until
 from stream_log import StreamLog
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.app import create_app
-from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
+from tracker.io.config import ArmtrackConfig, ServerConfig
 from tracker.live.service import build_pipeline
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
 
 from cdp import Browser
 
@@ -28,7 +26,7 @@ CHROMIUM = Browser.find()
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium not found: the page is tested in a real browser "
                                 "(Debian: apt-get install -y chromium)")
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-SIM = default_sim_settings(frames=30, seed=4)
+SIM = LIVE_SIM
 TOKEN = "tok-web-5d1e/with+odd=chars"  # '/', '+', '=' are not allowed in a subprotocol: base64url carries them
 
 # what the page shows, read from its DOM
@@ -57,18 +55,13 @@ READ_JS = """(() => {
 
 
 @pytest.fixture(scope="module")
-def sim_frames():
-    return prerender(SimWorld(SIM), progress=False)
-
-
-@pytest.fixture(scope="module")
 def browser():
     with Browser(CHROMIUM) as b:
         yield b
 
 
-def serve(sim_frames, token=None):
-    pipeline, world = build_pipeline(ArmtrackConfig(sim=SIM), fps=30.0, sim_images=sim_frames, progress=False)
+def serve(live_sim_frames, token=None):
+    pipeline, world = build_pipeline(ArmtrackConfig(sim=SIM), fps=30.0, sim_images=live_sim_frames, progress=False)
     srv = ServerThread(create_app(ServerConfig(history_s=30.0, token=token), pipeline), free_port(), token=token)
     srv.world = world
     return srv
@@ -116,9 +109,9 @@ def check_joints_as_streamed(shown: dict, log: StreamLog, world) -> dict[str, np
     return out
 
 
-def test_page_shows_the_live_joints_cameras_and_stats(sim_frames, browser):
+def test_page_shows_the_live_joints_cameras_and_stats(live_sim_frames, browser):
     page = browser.page
-    with serve(sim_frames) as srv:
+    with serve(live_sim_frames) as srv:
         log = StreamLog(srv.port, {})
         try:
             assert httpx.get(srv.base + "/").headers["content-type"].startswith("text/html")
@@ -182,9 +175,9 @@ def b64url(text: str) -> str:
     return base64.urlsafe_b64encode(text.encode()).decode().rstrip("=")
 
 
-def test_page_asks_for_the_token_and_streams_with_it(sim_frames, browser):
+def test_page_asks_for_the_token_and_streams_with_it(live_sim_frames, browser):
     page = browser.page
-    with serve(sim_frames, token=TOKEN) as srv:
+    with serve(live_sim_frames, token=TOKEN) as srv:
         # the page is served to anyone; the data only with the token
         assert httpx.get(srv.base + "/").status_code == 200
         assert httpx.get(srv.base + "/static/app.js").status_code == 200
