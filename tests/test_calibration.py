@@ -200,9 +200,9 @@ def test_fisheye_lens_model(tmp_path):
     assert abs(r.intrinsics.fx / 620.0 - 1) < 0.01 and r.rms_px < 0.3
 
 
-def test_joint_tag_bundle_adjustment_improves_camera_poses(nominal_dataset):
+def test_joint_tag_bundle_adjustment_improves_camera_poses(calibrated, nominal_dataset):
     true = read_rig(nominal_dataset / "rig_true.yaml")
-    plain, _ = calibrate_dataset(nominal_dataset, progress=False, refine=False)
+    plain, _ = calibrated  # calibrate_dataset's default: refine=False
     refined, _ = calibrate_dataset(nominal_dataset, progress=False, refine=True)
     assert refined.refinement is not None and refined.refinement.joint_observations > 100
 
