@@ -243,7 +243,18 @@ def test_fixed_output_rate_reports_at_its_own_instants(offset_dataset, tmp_path)
 
 
 # ---------------------------------------------------------------------------- live
-def _live_run(mode: str, n_sets: int = 90):
+LIVE_SIM = default_sim_settings(free_running=True, frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
+
+
+@pytest.fixture(scope="module")
+def live_frames():
+    """LIVE_SIM's frames, rendered once for both sync modes."""
+    from tracker.sim.live import prerender
+
+    return prerender(SimWorld(LIVE_SIM), progress=False)
+
+
+def _live_run(mode: str, frames: dict, n_sets: int = 90):
     """The simulated demo's free-running cameras (phases 0 / 11 / 22 ms, 0.5 ms noise) in
     camera processes, on a periodic trajectory of 40 frames; (frame sets, poses) and the
     world."""
@@ -252,8 +263,9 @@ def _live_run(mode: str, n_sets: int = 90):
     from tracker.io.config import ArmtrackConfig
     from tracker.live.service import build_pipeline
 
-    sim = default_sim_settings(free_running=True, frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
-    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False)
+    sim = LIVE_SIM
+    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False,
+                                     sim_images=frames)
     got = []
     pipeline.add_sink(lambda fs, poses, images: got.append((fs, poses)))
     pipeline.start()
@@ -266,8 +278,8 @@ def _live_run(mode: str, n_sets: int = 90):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["interpolate", "predict"])
-def test_live_free_running_cameras_make_trinocular_sets(mode):
-    got, world, t0, sim = _live_run(mode)
+def test_live_free_running_cameras_make_trinocular_sets(mode, live_frames):
+    got, world, t0, sim = _live_run(mode, live_frames)
     period_s = sim.frames / sim.fps  # the simulated cameras loop over the trajectory
     trinocular = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
     # > 95% on an idle machine; a loaded one delays camera processes past the aligner's
