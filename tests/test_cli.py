@@ -1,9 +1,12 @@
 """The armtrack command as a user runs it (a real subprocess)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 BIN = Path(sys.executable).parent / "armtrack"
 
@@ -19,10 +22,23 @@ def test_help_lists_every_subcommand():
         assert cmd in r.stdout
 
 
-def test_sim_then_track_prints_error_against_truth(tmp_path):
-    r = run("sim", "--out", tmp_path / "ds", "--frames", 6, "--no-calib")
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """`armtrack sim` of 6 frame sets (its result, the data set), run once for this file's tests."""
+    ds = tmp_path_factory.mktemp("cli_sim") / "ds"
+    return run("sim", "--out", ds, "--frames", 6, "--no-calib"), ds
+
+
+def _copy_of(simulated, tmp_path) -> Path:
+    """The simulated data set, copied for a test that spoils it."""
+    r, ds = simulated
     assert r.returncode == 0, r.stderr
-    ds = tmp_path / "ds"
+    return Path(shutil.copytree(ds, tmp_path / "ds"))
+
+
+def test_sim_then_track_prints_error_against_truth(simulated, tmp_path):
+    r, ds = simulated
+    assert r.returncode == 0, r.stderr
     assert (ds / "scene.json").is_file() and (ds / "gt.csv").is_file()
     assert len(list((ds / "frames" / "cam0").glob("*.png"))) == 6
     r = run("track", "--dataset", ds, "--rig", ds / "rig_true.yaml", "--out", tmp_path / "p.jsonl", "--quiet")
@@ -32,9 +48,8 @@ def test_sim_then_track_prints_error_against_truth(tmp_path):
     assert [json.loads(x)["frame"] for x in lines] == list(range(6))
 
 
-def test_track_skips_an_unreadable_frame_and_goes_on(tmp_path):
-    r = run("sim", "--out", tmp_path / "ds", "--frames", 4, "--no-calib")
-    assert r.returncode == 0
+def test_track_skips_an_unreadable_frame_and_goes_on(simulated, tmp_path):
+    _copy_of(simulated, tmp_path)
     bad = tmp_path / "ds" / "frames" / "cam1" / "000002.png"
     bad.write_bytes(b"not a png")
     r = run("track", "--dataset", tmp_path / "ds", "--rig", tmp_path / "ds" / "rig_true.yaml", "--out", tmp_path / "p.jsonl",
@@ -42,7 +57,7 @@ def test_track_skips_an_unreadable_frame_and_goes_on(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "000002.png: unreadable image, skipped" in r.stderr
     frames = [json.loads(x) for x in (tmp_path / "p.jsonl").read_text().splitlines()]
-    assert len(frames) == 4
+    assert len(frames) == 6
     assert frames[2]["missing_cameras"] == ["cam1"] and all("cam1" not in j["views"] for j in frames[2]["joints"])
     assert len(frames[2]["joints"]) == 3
 
@@ -59,9 +74,8 @@ def test_user_errors_are_one_clear_line(tmp_path):
     assert "rendering" not in r.stderr
 
 
-def test_a_joint_tag_that_never_appears_is_named(tmp_path):
-    r = run("sim", "--out", tmp_path / "ds", "--frames", 3, "--no-calib")
-    assert r.returncode == 0
+def test_a_joint_tag_that_never_appears_is_named(simulated, tmp_path):
+    _copy_of(simulated, tmp_path)
     scene = tmp_path / "ds" / "scene.json"
     d = json.loads(scene.read_text())
     d["joints"].append({"name": "wrist", "tag_id": 42, "size_m": 0.06})
