@@ -15,6 +15,17 @@ from tracker.io.config import default_sim_settings
 LIVE_SIM = default_sim_settings(frames=30, seed=4)
 
 
+def serve_cache_args() -> list[str]:
+    """`--cache-dir` for the `armtrack serve`/`demo` subprocesses of the tests: a folder of
+    their own in the render cache, holding only their two sim configs (configs/sim.yaml at 10
+    frame sets, and test_rerun_live.py's triggered 20). In the shared default folder, with
+    test_recall.py's entries and the demo's, they evicted each other (the cache keeps 3
+    entries) and were rendered again on every run."""
+    from tracker.sim.cache import cache_root
+
+    return ["--cache-dir", str(cache_root() / "tests-serve")]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from live_helpers import serve_cache_args
 from rerun.chunk import RrdReader
 
 BIN = Path(sys.executable).parent / "armtrack"
@@ -67,10 +68,10 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     rec = tmp_path / "rec"
     cfg = tmp_path / "sim.yaml"
     src = (Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text()
-    cfg.write_text(src.replace("frames: 120 ", "frames: 12 "))
+    cfg.write_text(src.replace("frames: 120 ", "frames: 10 "))  # the serve tests' config: frames from the cache
     # a count of frame sets, not a duration: on a busy machine the cameras take seconds to come up
     r = subprocess.run([str(BIN), "demo", "--config", cfg, "--frame-sets", "70", "--rerun", "save", rrd, "--record", rec,
-                        "--rerun-images"],
+                        "--rerun-images", *serve_cache_args()],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"rerun {rrd}" in r.stdout

@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 import yaml
-from live_helpers import free_port, wait_until
+from live_helpers import free_port, serve_cache_args, wait_until
 from rerun.chunk import RrdReader
 from stream_log import StreamLog
 
@@ -104,7 +104,7 @@ def test_serve_rerun_web_stream_read_back_with_the_rerun_cli(tmp_path):
     cfg, world = sim_config(tmp_path)
     port, grpc_port, web_port = free_port(), free_port(), free_port()
     proc = subprocess.Popen([str(ARMTRACK), "serve", "--config", str(cfg), "--port", str(port),
-                             "--rerun", "web", f"{grpc_port}:{web_port}"],
+                             "--rerun", "web", f"{grpc_port}:{web_port}", *serve_cache_args()],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{port}"
     puller = None
@@ -151,7 +151,7 @@ def test_serve_rerun_connect_to_a_headless_rerun_server(tmp_path):
         wait_until(lambda: socket.create_connection(("127.0.0.1", grpc_port), timeout=1).close() is None, 30)
         url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         proc = subprocess.Popen([str(ARMTRACK), "serve", "--config", str(cfg), "--port", str(port),
-                                 "--rerun", "connect", url, "--record", str(tmp_path / "rec")],
+                                 "--rerun", "connect", url, "--record", str(tmp_path / "rec"), *serve_cache_args()],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         base = f"http://127.0.0.1:{port}"
         info = wait_until(lambda: httpx.get(base + "/v1/info", timeout=2).json(), 90)["rerun"]

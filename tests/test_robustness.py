@@ -21,6 +21,7 @@ from live_helpers import (
     FaultySource,
     ServerThread,
     free_port,
+    serve_cache_args,
     sim_pipeline,
     wait_until,
 )
@@ -220,8 +221,8 @@ def test_recording_survives_sigkill(tmp_path):
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
     rec = tmp_path / "rec"
-    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec),
+                             *serve_cache_args()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=2).json()["frame_sets"] > 40, 180)
         n_before = httpx.get(f"http://127.0.0.1:{port}/v1/stats").json()["frame_sets"]

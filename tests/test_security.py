@@ -13,7 +13,7 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import settings
-from live_helpers import ServerThread, free_port, sim_pipeline, wait_until
+from live_helpers import ServerThread, free_port, serve_cache_args, sim_pipeline, wait_until
 from schemathesis.checks import not_a_server_error
 
 from server.app import create_app
@@ -78,7 +78,7 @@ def test_token_is_never_logged(tmp_path, frames):
 
     token = "tok-8f3e1c-never-log-me"
     d = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text())
-    d["sim"]["frames"] = 6
+    d["sim"]["frames"] = 10  # the other serve tests' sim config: its frames come from the cache (serve_cache_args)
     d["server"]["token"] = token
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump(d))
@@ -87,7 +87,7 @@ def test_token_is_never_logged(tmp_path, frames):
     # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine);
     # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging)
     log = open(tmp_path / "serve.log", "w+")
-    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
+    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port), *serve_cache_args()],
                             stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         h = {"Authorization": f"Bearer {token}"}

@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from live_helpers import LIVE_SIM, ServerProcess, ServerThread, free_port, wait_until
+from live_helpers import LIVE_SIM, ServerProcess, ServerThread, free_port, serve_cache_args, wait_until
 from websockets.sync.client import connect
 
 from server.app import create_app
@@ -189,8 +189,8 @@ def test_serve_shuts_down_cleanly_on_signal(tmp_path, sig):
     cfg.write_text("sim:\n  frames: 10\n" + "\n".join("  " + line for line in _sim_block().splitlines()) + "\n")
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
-    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(tmp_path / "rec")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(tmp_path / "rec"),
+                             *serve_cache_args()], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=2).json()["frame_sets"] > 10, 180)
         proc.send_signal(sig)
