@@ -43,3 +43,23 @@ def live_sim_frames() -> dict:
     from tracker.sim.scene import SimWorld
 
     return prerender(SimWorld(LIVE_SIM), progress=False)
+
+
+FOUR_CAMERA_SETS = 24  # frame sets of tracker.sim.evaluate.four_camera_scene in the fixtures below
+
+
+@pytest.fixture(scope="session")
+def four_camera_realistic():
+    """(world, rig given to the tracker, detections per frame set) of the realistic four-camera
+    scene, detected once for test_nview_kernel.py and test_covariance_honesty.py (read-only)."""
+    from tracker.sim.evaluate import four_camera_scene
+
+    return four_camera_scene(FOUR_CAMERA_SETS, realistic=True)
+
+
+@pytest.fixture(scope="session")
+def four_camera_ideal():
+    """The same scene rendered ideally, with the true rig."""
+    from tracker.sim.evaluate import four_camera_scene
+
+    return four_camera_scene(FOUR_CAMERA_SETS, realistic=False)

@@ -30,7 +30,6 @@ from tracker.geometry.triangulation import (
 )
 from tracker.io.config import DetectorConfig, FusionConfig, SimOcclusion, default_sim_settings, poor_light
 from tracker.sim.cache import cache_root, cached_sim_frames
-from tracker.sim.evaluate import four_camera_scene
 from tracker.sim.realism import realistic_rig
 from tracker.sim.scene import SimWorld
 
@@ -92,8 +91,9 @@ def _fused_z(world, rig, sets, cams, method="pairwise_centroid") -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def realistic():
-    return four_camera_scene(N_SETS, realistic=True)
+def realistic(four_camera_realistic):
+    assert len(four_camera_realistic[2]) == N_SETS
+    return four_camera_realistic
 
 
 @pytest.mark.parametrize("cams", [3, 4])
@@ -117,9 +117,10 @@ def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     assert np.percentile(z, 96) < 2 * Z_P96
 
 
-def test_pairwise_centroid_covariance_sane_on_ideal_renders():
+def test_pairwise_centroid_covariance_sane_on_ideal_renders(four_camera_ideal):
     """The true rig: within a factor of 2 (measured 1.27 and 1.41, sim seed 7: 0.85, 1.05)."""
-    world, rig, sets = four_camera_scene(N_SETS, realistic=False)
+    world, rig, sets = four_camera_ideal
+    assert len(sets) == N_SETS
     for cams in (3, 4):
         z = _fused_z(world, rig, sets, rig.names[:cams])
         print(f"ideal, {cams} cams: median z {np.median(z):.2f}, p96 {np.percentile(z, 96):.2f}")

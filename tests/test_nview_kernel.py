@@ -33,7 +33,6 @@ from tracker.fuse.fusion import FusionSettings, fuse_joints
 from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.geometry.camera import Camera
 from tracker.io.rig import CameraRig
-from tracker.sim.evaluate import four_camera_scene
 from tracker.sim.realism import knocked, spoilt_detection, spoilt_views
 
 N_SETS = 24
@@ -44,13 +43,15 @@ RESIDUAL_PX = 1e-6  # view_noise_px's centre residuals: 1e-9 m of position is ~1
 
 
 @pytest.fixture(scope="module")
-def realistic():
-    return four_camera_scene(N_SETS, realistic=True)
+def realistic(four_camera_realistic):
+    assert len(four_camera_realistic[2]) == N_SETS
+    return four_camera_realistic
 
 
 @pytest.fixture(scope="module")
-def ideal():
-    return four_camera_scene(N_SETS, realistic=False)
+def ideal(four_camera_ideal):
+    assert len(four_camera_ideal[2]) == N_SETS
+    return four_camera_ideal
 
 
 def _joints(fs: FrameSet, scene, cams) -> list:
