@@ -4,7 +4,7 @@ estimate puts it, instead of at its next full-frame search (seconds later)."""
 
 import numpy as np
 import pytest
-from live_helpers import wait_until
+from live_helpers import LIVE_SIM, wait_until
 
 from tracker.datatypes import FrameSet
 from tracker.detect.detector import DetectorSettings, TagDetector
@@ -79,14 +79,18 @@ def test_a_tag_lost_behind_an_occluder_is_found_again_where_the_others_put_it(oc
 
 
 @pytest.mark.timeout(180)
-def test_live_camera_processes_take_hints():
+def test_live_camera_processes_take_hints(live_sim_frames):
     """The hint's way to a camera process (pipe, reader thread, detector): in a live run in
     which cam0 loses joint 2 behind a card every loop of the simulated trajectory, its
     detector reports finds in hinted boxes."""
     sim = default_sim_settings(frames=30, seed=4, occlusions=[{"camera": "cam0", "tag_id": 2, "start_s": 0.2,
                                                                "end_s": 0.6}])
+    # the card is in cam0's view only: cam1's and cam2's frames are LIVE_SIM's, rendered once per session
+    assert sim.model_copy(update={"occlusions": LIVE_SIM.occlusions}) == LIVE_SIM
+    cam0 = SimRenderer(SimWorld(sim))
+    frames = {**live_sim_frames, "cam0": [cam0.render("cam0", f) for f in range(sim.frames)]}
     cfg = ArmtrackConfig(sim=sim, live={"camera_workers": "process"})
-    pipeline, _ = build_pipeline(cfg, progress=False)
+    pipeline, _ = build_pipeline(cfg, progress=False, sim_images=frames)
     pipeline.start()
     try:
         def hinted():
