@@ -4,13 +4,11 @@ stopped reading, and a server process that dies."""
 import threading
 
 import httpx
-from live_helpers import free_port, sim_pipeline, wait_until
+from live_helpers import LIVE_SIM, free_port, sim_pipeline, wait_until
 
-from tracker.io.config import ServerConfig, default_sim_settings
+from tracker.io.config import ServerConfig
 from tracker.live.handoff import PipeWriter
 from tracker.live.worker import MP_CONTEXT
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
 
 
 def test_pipe_writer_drops_instead_of_blocking_and_keeps_messages_whole():
@@ -38,11 +36,10 @@ def test_pipe_writer_drops_instead_of_blocking_and_keeps_messages_whole():
     writer.close()
 
 
-def test_tracking_goes_on_when_the_server_process_dies():
+def test_tracking_goes_on_when_the_server_process_dies(live_sim_frames):
     from server.process import ServerProcess
 
-    sim = default_sim_settings(frames=20, seed=3)
-    pipeline, world, _ = sim_pipeline(sim, prerender(SimWorld(sim), progress=False), fps=30.0)
+    pipeline, world, _ = sim_pipeline(LIVE_SIM, live_sim_frames, fps=30.0)
     srv = ServerProcess(ServerConfig(port=free_port()), pipeline)
     srv.start()
     pipeline.start()

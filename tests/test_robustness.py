@@ -17,6 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from live_helpers import (
+    LIVE_SIM,
     BusyCores,
     FaultySource,
     ServerThread,
@@ -27,16 +28,15 @@ from live_helpers import (
 )
 
 from server.app import create_app
-from tracker.io.config import ServerConfig, default_sim_settings
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
+from tracker.io.config import ServerConfig
 
-SIM = default_sim_settings(frames=20, seed=8)
+SIM = LIVE_SIM
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return prerender(SimWorld(SIM), progress=False)
+def frames(live_sim_frames):
+    """SIM's frames, rendered once per session (conftest.py)."""
+    return live_sim_frames
 
 
 def collect(pipeline, n, timeout_s=60.0, until=None):

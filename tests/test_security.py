@@ -13,25 +13,18 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import settings
-from live_helpers import ServerThread, free_port, serve_cache_args, sim_pipeline, wait_until
+from live_helpers import LIVE_SIM, ServerThread, free_port, serve_cache_args, sim_pipeline, wait_until
 from schemathesis.checks import not_a_server_error
 
 from server.app import create_app
-from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
+from tracker.io.config import ArmtrackConfig, ServerConfig
 
-SIM = default_sim_settings(frames=8, seed=9)
+SIM = LIVE_SIM  # its frames rendered once per session (conftest.py live_sim_frames)
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return prerender(SimWorld(SIM), progress=False)
-
-
-@pytest.fixture(scope="module")
-def api(frames):
-    pipeline, _, _ = sim_pipeline(SIM, frames)
+def api(live_sim_frames):
+    pipeline, _, _ = sim_pipeline(SIM, live_sim_frames)
     app = create_app(ServerConfig(cors_origins=["http://cell-dashboard.local"]), pipeline)
     with ServerThread(app, free_port()) as srv:
         wait_until(lambda: httpx.get(srv.base + "/v1/joints").status_code == 200, 20)
@@ -73,7 +66,7 @@ def test_no_endpoint_takes_a_path_or_writes(api):
                 assert not any(w in p["name"].lower() for w in ("path", "file", "dir")), (path, p["name"])
 
 
-def test_token_is_never_logged(tmp_path, frames):
+def test_token_is_never_logged(tmp_path):
     import yaml
 
     token = "tok-8f3e1c-never-log-me"
