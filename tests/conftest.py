@@ -36,7 +36,7 @@ def nominal_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def live_sim_frames() -> dict:
-    """live_helpers.LIVE_SIM's frames, pre-rendered (the simulated cameras of the live-server tests)."""
+    """live_helpers.LIVE_SIM's frames, pre-rendered (the simulated cameras of the live-service tests)."""
     from live_helpers import LIVE_SIM
 
     from tracker.sim.live import prerender

@@ -10,8 +10,9 @@ import httpx
 
 from tracker.io.config import default_sim_settings
 
-# the simulated rig of the live-server tests (test_server.py, test_web_page.py), its frames
-# rendered once per session (conftest.py's live_sim_frames)
+# the simulated rig of the in-process live-service tests (test_server, test_web_page,
+# test_security, test_robustness, test_handoff, test_view_hints), its frames rendered once
+# per session (conftest.py's live_sim_frames)
 LIVE_SIM = default_sim_settings(frames=30, seed=4)
 
 
