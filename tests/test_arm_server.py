@@ -9,20 +9,24 @@ import pytest
 from live_helpers import ServerProcess, ServerThread, free_port, wait_until
 
 from server.app import create_app
-from tests.arm_data import arm_sim
+from tests.arm_data import arm_sim, cached_dataset
 from tracker.io.config import ArmtrackConfig, LiveConfig, ServerConfig
 from tracker.live.service import build_pipeline
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
 from tracker.sim.urdf import sim_arm_spec, write_sim_urdf
 
 pytestmark = pytest.mark.slow
-SIM = arm_sim(frames=20, seed=4)
+SIM = arm_sim()
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return prerender(SimWorld(SIM), progress=False)
+def frames(tmp_path_factory):
+    """SIM's frames, read from the arm tests' nominal data set (rendered once per session, the
+    same renderer as the live simulator's)."""
+    import cv2
+
+    ds = cached_dataset(tmp_path_factory, "nominal", SIM)
+    return {c.name: [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted((ds / "frames" / c.name).glob("*.png"))]
+            for c in SIM.cameras}
 
 
 def _serve(cfg, frames, process: bool = False):
