@@ -32,3 +32,34 @@ def nominal_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("nominal")
     write_dataset(default_sim_settings(frames=60, seed=1), out, with_calib=True, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def live_sim_frames() -> dict:
+    """live_helpers.LIVE_SIM's frames, pre-rendered (the simulated cameras of the live-service tests)."""
+    from live_helpers import LIVE_SIM
+
+    from tracker.sim.live import prerender
+    from tracker.sim.scene import SimWorld
+
+    return prerender(SimWorld(LIVE_SIM), progress=False)
+
+
+FOUR_CAMERA_SETS = 24  # frame sets of tracker.sim.evaluate.four_camera_scene in the fixtures below
+
+
+@pytest.fixture(scope="session")
+def four_camera_realistic():
+    """(world, rig given to the tracker, detections per frame set) of the realistic four-camera
+    scene, detected once for test_nview_kernel.py and test_covariance_honesty.py (read-only)."""
+    from tracker.sim.evaluate import four_camera_scene
+
+    return four_camera_scene(FOUR_CAMERA_SETS, realistic=True)
+
+
+@pytest.fixture(scope="session")
+def four_camera_ideal():
+    """The same scene rendered ideally, with the true rig."""
+    from tracker.sim.evaluate import four_camera_scene
+
+    return four_camera_scene(FOUR_CAMERA_SETS, realistic=False)

@@ -8,6 +8,24 @@ import time
 
 import httpx
 
+from tracker.io.config import default_sim_settings
+
+# the simulated rig of the in-process live-service tests (test_server, test_web_page,
+# test_security, test_robustness, test_handoff, test_view_hints), its frames rendered once
+# per session (conftest.py's live_sim_frames)
+LIVE_SIM = default_sim_settings(frames=30, seed=4)
+
+
+def serve_cache_args() -> list[str]:
+    """`--cache-dir` for the `armtrack serve`/`demo` subprocesses of the tests: a folder of
+    their own in the render cache, holding only their two sim configs (configs/sim.yaml at 10
+    frame sets, and test_rerun_live.py's triggered 20). In the shared default folder, with
+    test_recall.py's entries and the demo's, they evicted each other (the cache keeps 3
+    entries) and were rendered again on every run."""
+    from tracker.sim.cache import cache_root
+
+    return ["--cache-dir", str(cache_root() / "tests-serve")]
+
 
 def free_port() -> int:
     with socket.socket() as s:

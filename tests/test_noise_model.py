@@ -16,7 +16,7 @@ from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
 from tracker.io.config import default_sim_settings
 from tracker.io.rig import CameraRig
-from tracker.sim.evaluate import dlt_center_errors, four_camera_scene
+from tracker.sim.evaluate import dlt_center_errors
 from tracker.sim.realism import knocked, reprojection_rms_px, spoilt_views, working_volume
 from tracker.sim.scene import SimWorld
 
@@ -24,9 +24,11 @@ N_SETS = 24
 
 
 @pytest.fixture(scope="module")
-def realistic():
-    """(world, rig given to the tracker, detections per frame set) of the realistic 4-camera scene."""
-    return four_camera_scene(N_SETS, realistic=True)
+def realistic(four_camera_realistic):
+    """(world, rig given to the tracker, detections per frame set) of the realistic 4-camera
+    scene (rendered and detected once per session: conftest.py)."""
+    assert len(four_camera_realistic[2]) == N_SETS
+    return four_camera_realistic
 
 
 def _nview(world, rig, sets, cams, settings=FusionSettings()):

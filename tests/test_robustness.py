@@ -17,25 +17,26 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from live_helpers import (
+    LIVE_SIM,
     BusyCores,
     FaultySource,
     ServerThread,
     free_port,
+    serve_cache_args,
     sim_pipeline,
     wait_until,
 )
 
 from server.app import create_app
-from tracker.io.config import ServerConfig, default_sim_settings
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
+from tracker.io.config import ServerConfig
 
-SIM = default_sim_settings(frames=20, seed=8)
+SIM = LIVE_SIM
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return prerender(SimWorld(SIM), progress=False)
+def frames(live_sim_frames):
+    """SIM's frames, rendered once per session (conftest.py)."""
+    return live_sim_frames
 
 
 def collect(pipeline, n, timeout_s=60.0, until=None):
@@ -220,8 +221,8 @@ def test_recording_survives_sigkill(tmp_path):
     port = free_port()
     exe = Path(sys.executable).parent / "armtrack"
     rec = tmp_path / "rec"
-    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([str(exe), "serve", "--config", str(cfg), "--port", str(port), "--record", str(rec),
+                             *serve_cache_args()], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_until(lambda: httpx.get(f"http://127.0.0.1:{port}/v1/stats", timeout=2).json()["frame_sets"] > 40, 180)
         n_before = httpx.get(f"http://127.0.0.1:{port}/v1/stats").json()["frame_sets"]

@@ -13,25 +13,18 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import settings
-from live_helpers import ServerThread, free_port, sim_pipeline, wait_until
+from live_helpers import LIVE_SIM, ServerThread, free_port, serve_cache_args, sim_pipeline, wait_until
 from schemathesis.checks import not_a_server_error
 
 from server.app import create_app
-from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings
-from tracker.sim.live import prerender
-from tracker.sim.scene import SimWorld
+from tracker.io.config import ArmtrackConfig, ServerConfig
 
-SIM = default_sim_settings(frames=8, seed=9)
+SIM = LIVE_SIM  # its frames rendered once per session (conftest.py live_sim_frames)
 
 
 @pytest.fixture(scope="module")
-def frames():
-    return prerender(SimWorld(SIM), progress=False)
-
-
-@pytest.fixture(scope="module")
-def api(frames):
-    pipeline, _, _ = sim_pipeline(SIM, frames)
+def api(live_sim_frames):
+    pipeline, _, _ = sim_pipeline(SIM, live_sim_frames)
     app = create_app(ServerConfig(cors_origins=["http://cell-dashboard.local"]), pipeline)
     with ServerThread(app, free_port()) as srv:
         wait_until(lambda: httpx.get(srv.base + "/v1/joints").status_code == 200, 20)
@@ -73,12 +66,12 @@ def test_no_endpoint_takes_a_path_or_writes(api):
                 assert not any(w in p["name"].lower() for w in ("path", "file", "dir")), (path, p["name"])
 
 
-def test_token_is_never_logged(tmp_path, frames):
+def test_token_is_never_logged(tmp_path):
     import yaml
 
     token = "tok-8f3e1c-never-log-me"
     d = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").read_text())
-    d["sim"]["frames"] = 6
+    d["sim"]["frames"] = 10  # the other serve tests' sim config: its frames come from the cache (serve_cache_args)
     d["server"]["token"] = token
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump(d))
@@ -87,7 +80,7 @@ def test_token_is_never_logged(tmp_path, frames):
     # stopped by Ctrl-C once every check has run (a fixed --duration raced them on a busy machine);
     # the log goes to a file (a pipe nobody reads fills up and blocks the server's logging)
     log = open(tmp_path / "serve.log", "w+")
-    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port)],
+    proc = subprocess.Popen([str(exe), "-v", "serve", "--config", str(cfg), "--port", str(port), *serve_cache_args()],
                             stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         h = {"Authorization": f"Bearer {token}"}
