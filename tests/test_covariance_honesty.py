@@ -97,6 +97,20 @@ def realistic(four_camera_realistic):
     return four_camera_realistic
 
 
+def _z_over_draws(world, sets, cams: int, draws: int, method: str) -> np.ndarray:
+    """Normalised errors of the first `cams` cameras, pooled over `draws` calibration-error
+    draws of the realistic rig (seeds 0..draws-1)."""
+    zs = []
+    for k in range(draws):
+        sim = world.sim.model_copy(update={"realism": world.sim.realism.model_copy(update={"seed": k})})
+        rig = realistic_rig(sim, world.rig)
+        zs.append(_fused_z(world, rig, sets, rig.names[:cams], method=method))
+    z = np.concatenate(zs)
+    print(f"{method} {cams} cams: median z {np.median(z):.2f}, p96 {np.percentile(z, 96):.2f}; per draw "
+          f"{', '.join(f'{np.median(x):.2f}' for x in zs)}")
+    return z
+
+
 @pytest.mark.parametrize("cams", [3, 4])
 def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     """Realistic mode (rig 0.5 px RMS off, bowed tags), six draws of the calibration error:
@@ -105,14 +119,7 @@ def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     another rendered scene, sim seed 7); before (the DLT point's covariance of the centres)
     0.64 and 0.54 on draw 0 alone, 2.4-2.8x too large there."""
     world, _, sets = realistic
-    zs = []
-    for k in range(DRAWS):
-        sim = world.sim.model_copy(update={"realism": world.sim.realism.model_copy(update={"seed": k})})
-        rig = realistic_rig(sim, world.rig)
-        zs.append(_fused_z(world, rig, sets, rig.names[:cams]))
-    z = np.concatenate(zs)
-    print(f"{cams} cams: median z {np.median(z):.2f}, p96 {np.percentile(z, 96):.2f}; per draw "
-          f"{', '.join(f'{np.median(x):.2f}' for x in zs)}")
+    z = _z_over_draws(world, sets, cams, DRAWS, "pairwise_centroid")
     assert len(z) >= 0.95 * DRAWS * N_SETS * 3
     assert Z_MEDIAN / 1.5 < np.median(z) < Z_MEDIAN * 1.5
     assert np.percentile(z, 96) < 2 * Z_P96
@@ -135,14 +142,7 @@ def test_nview_covariance_not_over_confident_over_calibration_draws(realistic, c
     Held: median within 1.538 / 2 and 1.538 x 1.1, p96 under 1.75 x 2.9 (the quarter failed
     both)."""
     world, _, sets = realistic
-    zs = []
-    for k in range(NVIEW_DRAWS):
-        sim = world.sim.model_copy(update={"realism": world.sim.realism.model_copy(update={"seed": k})})
-        rig = realistic_rig(sim, world.rig)
-        zs.append(_fused_z(world, rig, sets, rig.names[:cams], method="nview"))
-    z = np.concatenate(zs)
-    print(f"nview {cams} cams: median z {np.median(z):.2f}, p96 {np.percentile(z, 96):.2f}; per draw "
-          f"{', '.join(f'{np.median(x):.2f}' for x in zs)}")
+    z = _z_over_draws(world, sets, cams, NVIEW_DRAWS, "nview")
     assert len(z) >= 0.95 * NVIEW_DRAWS * N_SETS * 3
     assert Z_MEDIAN / 2 < np.median(z) < Z_MEDIAN * 1.1
     assert np.percentile(z, 96) < 1.75 * Z_P96
