@@ -12,7 +12,9 @@ bursts showed in the live latency tail).
 Both kinds of search skip the pixels whose neighbourhood is too flat to hold a tag's edge
 (AprilTag's min_white_black_diff): crops at half the tag's own measured contrast, full-frame
 searches at 15 grey levels (DetectorSettings). The same tags and corners as the library's
-threshold (tests/test_roi.py), at 2.5x less cost per crop and ~10x less per search.
+threshold (tests/test_roi.py), at 2.5x less cost per crop (1.6x less detection per frame on
+the six-camera rig) and 12-16x less per full search (benchmarks/results.md roi_detect); in
+poor light the sensor noise spreads as much as the thresholds and little is skipped.
 """
 
 from __future__ import annotations
@@ -109,8 +111,9 @@ class RoiDetector:
         self.full_interval_s = full_interval_s
         self.retry_interval_s = retry_interval_s
         # a tag that stays out of view is searched for less and less often (x2 per search, up
-        # to retry_max_s): a full-resolution search costs ~80 ms, and a camera that can never
-        # see one joint's tag would otherwise pay it every second
+        # to retry_max_s): a full-resolution search costs ~120 ms at the library's threshold
+        # (~8 ms at search_min_white_black_dn on a flat background), and a camera that can
+        # never see one joint's tag would otherwise pay it every second
         self.retry_max_s = max(retry_max_s, retry_interval_s)
         self._losses: dict[int, list[float]] = {}  # missing tag id -> [next search due (s), interval (s)]
         self._tracked_since: dict[int, float] = {}  # wanted tag id -> when it was last found again
