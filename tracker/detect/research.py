@@ -123,15 +123,17 @@ class Researcher:
         # passes tried in turn until one finds the tag (measured on motion-blurred wrist tags:
         # each finds some the others miss): smoothed quads, plain, and the crop upsampled x2
         rs = rescue_settings(settings)
+        smoothed = TagDetector(rs)
         plain = TagDetector(replace(rs, quad_sigma=0.0))  # one detector for both plain passes (~0.1 s to make)
-        self.passes = [(TagDetector(rs), 1), (plain, 1), (plain, 2)]
-        self.detector = self.passes[0][0]
+        self._detectors = (smoothed, plain)
+        self.passes = [(smoothed, 1), (plain, 1), (plain, 2)]
+        self.detector = smoothed
         self.searches = 0
         self.recovered = 0
         self.far_rejections = 0
 
     def close(self) -> None:
-        for det in {id(d): d for d, _ in self.passes}.values():
+        for det in self._detectors:
             det.close()
 
     def search(self, image: np.ndarray, tag_id: int, center_px: np.ndarray, size_px: float, camera: str,
@@ -141,7 +143,7 @@ class Researcher:
         max_offset_px: how far from center_px its centre may be (default half its size + 6 px).
         min_white_black_dn: AprilTag's min_white_black_diff for the passes (TagDetector.
         set_min_white_black_diff), e.g. a quarter of the tag's last measured contrast."""
-        for det in {id(d): d for d, _ in self.passes}.values():
+        for det in self._detectors:
             det.set_min_white_black_diff(min_white_black_dn)
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         max_off = max_offset_px if max_offset_px is not None else 0.5 * size_px + 6.0
