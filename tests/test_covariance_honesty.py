@@ -117,7 +117,9 @@ def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     the pooled median within a factor 1.5 of 1.538, p96 within 2x of 2.9. Measured: 3 cameras
     1.18 / p96 4.9, 4 cameras 1.41 / 3.5 over eight draws (and 1.27 / 4.3, 1.48 / 3.7 on
     another rendered scene, sim seed 7); before (the DLT point's covariance of the centres)
-    0.64 and 0.54 on draw 0 alone, 2.4-2.8x too large there."""
+    0.64 and 0.54 on draw 0 alone, 2.4-2.8x too large there. With the centre's noise carried
+    through the diagonals and the corners' residuals in the scale (eighth session), these six
+    draws: 1.36 / p96 5.4 and 1.40 / 4.3 (before: 1.27 / 5.3, 1.40 / 4.2)."""
     world, _, sets = realistic
     z = _z_over_draws(world, sets, cams, DRAWS, "pairwise_centroid")
     assert len(z) >= 0.95 * DRAWS * N_SETS * 3

@@ -265,6 +265,14 @@ def _cams(centres, target):
     return {f"c{i}": Camera(f"c{i}", Intrinsics(K, [], (1280, 720)), *look_at(c, target)) for i, c in enumerate(centres)}
 
 
+def _detector_centre(corners_px: np.ndarray) -> np.ndarray:
+    """(4, 2) -> (2,): where the diagonals cross, as the AprilTag detector's centre (its
+    homography's image of the tag centre) is made from the corners it found."""
+    a, b, c, d = corners_px
+    s = np.linalg.solve(np.array([c - a, b - d]).T, b - a)[0]
+    return a + s * (c - a)
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(2, 5), seed=st.integers(0, 10_000), baseline=st.sampled_from([1e-4, 1e-3, 0.3, 1.0]),
        noise=st.sampled_from([0.0, 0.1, 0.3]), method=st.sampled_from(["nview", "pairwise_centroid"]))
@@ -281,8 +289,8 @@ def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, 
         px = c.project(corners_w)
         if not np.all(np.isfinite(px)):
             continue
-        dets[name] = TagDetection(name, 0, 1, px + rng.normal(0, noise + 1e-9, px.shape),
-                                  c.project(T[:3, 3][None])[0] + rng.normal(0, noise + 1e-9, 2))
+        noisy = px + rng.normal(0, noise + 1e-9, px.shape)
+        dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
     est = fuse_joint("j", 1, 0.06, dets, cams, method)
     if est is None:
         return
@@ -292,6 +300,30 @@ def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, 
     # confident means: the reported uncertainty covers the actual error (6 sigma, 1 mm floor),
     # for pixel noise up to the 0.3 px the covariances assume (FusionSettings.pixel_sigma_px)
     assert err <= max(6 * sigma, 0.001), (err, sigma, est.method)
+
+
+def test_a_tag_seen_edge_on_is_not_a_confident_point():
+    """Found by the property test's sweep (seed 3): two cameras 0.1 mm apart see a tag nearly
+    edge-on (its image 6 px high); 0.3 px of corner noise moves the centre, where the
+    diagonals cross, by 60 px in one camera, so the two centres' rays meet at 4 degrees near
+    the cameras: pairwise_centroid reported a point 1.65 m off at a sigma of 1.2 mm. The
+    centre's noise now follows the diagonals (quad_center_jacobian)."""
+    rng = np.random.default_rng(3)
+    target = rng.uniform(-0.2, 0.2, 3)
+    cams = _cams([np.array([0.0, -1.5, 1.0]) + 1e-4 * rng.normal(size=3) for _ in range(2)], target)
+    T = make_transform(rotvec_to_matrix(rng.normal(0, 0.3, 3)) @ rotvec_to_matrix([np.pi / 2, 0, 0]), target)
+    corners_w = transform_points(T, tag_corners_local(0.06))
+    dets = {}
+    for name, c in cams.items():
+        noisy = c.project(corners_w) + rng.normal(0, 0.3, (4, 2))
+        rng.normal(0, 0.3, 2)
+        dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
+    assert np.ptp(dets["c1"].corners_px[:, 1]) < 8 and np.linalg.norm(dets["c1"].center_px - [640, 360]) > 50
+    for method in ("pairwise_centroid", "nview"):
+        est = fuse_joint("j", 1, 0.06, dets, cams, method)
+        if est is not None:
+            err = np.linalg.norm(est.position_w - target)
+            assert err <= max(6 * np.sqrt(np.linalg.eigvalsh(est.covariance_m2).max()), 0.001), (method, err)
 
 
 @given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=8, max_size=8))

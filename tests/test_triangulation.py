@@ -10,6 +10,7 @@ from tracker.fuse.fusion import FusionSettings, fuse_joint
 from tracker.geometry.transforms import (
     make_transform,
     matrix_to_quat_xyzw,
+    quad_center_jacobian,
     rotvec_to_matrix,
     tag_corners_local,
     transform_points,
@@ -75,6 +76,32 @@ def test_pairwise_centroid_is_mean_of_pair_points():
         expected.append(np.linalg.lstsq(np.array(A), np.array(b), rcond=None)[0])
     assert np.allclose(P, expected, atol=1e-9)
     assert np.allclose(X, np.mean(expected, axis=0), atol=1e-9)
+
+
+def _diagonals_crossing(c: np.ndarray) -> np.ndarray:
+    s = np.linalg.solve(np.array([c[2] - c[0], c[1] - c[3]]).T, c[1] - c[0])[0]
+    return c[0] + s * (c[2] - c[0])
+
+
+def test_quad_center_jacobian_is_the_diagonals_crossings_derivative():
+    """Against finite differences on skewed quads; a square image gives J J^T = I / 2; a quad
+    flattened towards a line (a tag seen edge-on) a centre ~100x more sensitive than that."""
+    rng = np.random.default_rng(1)
+    square = np.array([[0.0, 0], [40, 0], [40, 40], [0, 40]]) + 300
+    quads = np.array([square + rng.normal(0, 5, (4, 2)) for _ in range(6)])
+    J = quad_center_jacobian(quads)
+    assert J.shape == (6, 2, 8)
+    eps = 1e-6
+    for q, Jq in zip(quads, J):
+        Jn = np.array([(_diagonals_crossing(q + eps * np.eye(8)[k].reshape(4, 2)) - _diagonals_crossing(q)) / eps
+                       for k in range(8)]).T
+        assert np.abs(Jq - Jn).max() < 1e-6
+    Js = quad_center_jacobian(square)
+    assert np.allclose(Js @ Js.T, np.eye(2) / 2, atol=1e-12)
+    flat = square * [1.0, 0.01] + [0, 300]
+    flat[1, 1] += 0.2  # not quite a parallelogram: the diagonals meet, far along
+    Jf = quad_center_jacobian(flat)
+    assert np.linalg.eigvalsh(Jf @ Jf.T).max() > 100 * 0.5
 
 
 @pytest.mark.parametrize("method", ["nview", "pairwise_centroid"])

@@ -20,7 +20,7 @@ import numpy as np
 from tracker.datatypes import JointEstimate, TagDetection
 from tracker.geometry.camera import Camera
 from tracker.geometry.mono import mono_position
-from tracker.geometry.transforms import matrix_to_quat_xyzw, tag_corners_local
+from tracker.geometry.transforms import matrix_to_quat_xyzw, quad_center_jacobian, tag_corners_local
 from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
 from tracker.fuse.nview_compiled import fuse_nview_compiled
@@ -33,6 +33,7 @@ from tracker.geometry.triangulation import (
     pairwise_centroid,
     pairwise_centroid_covariance,
     point_covariance,
+    project_points_views,
     refine_point,
     reprojection_residuals,
     select_views_batch,
@@ -126,15 +127,39 @@ def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, in
             if max_ray_angle_deg(rays[[i, j]]) >= settings.min_ray_angle_deg]
 
 
-def _centroid_sigmas(u: JointViews, noise: NoiseModel) -> np.ndarray:
-    """(V,) each view's centre noise (px per axis) for the centroid's covariance, per camera:
-    s_c^2 / 4 + sigma_corner(L)^2 / 4 + sigma_align^2: a quarter of the camera's scale, as
-    nview's covariance counted it before it took s_c as common to a tag's corners
-    (tracker/fuse/noise.py); kept here, where it was already cautious over calibration
-    draws (tests/test_covariance_honesty.py), not re-measured with the full scale. The
-    residuals raise it where they show more (fuse_pairwise_centroid)."""
+def _centroid_view_covariances(u: JointViews, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
+    """Each view's centre noise for the centroid's covariance: (V, 2, 2) px^2, and the noise
+    of one of its corners, (V,) px per axis. Per camera, s_c^2 / 4 + sigma_align^2 common to
+    the tag's image (a quarter of the camera's scale, as nview's covariance counted it before
+    it took s_c as common to a tag's corners, tracker/fuse/noise.py; kept here, where it was
+    already cautious over calibration draws, tests/test_covariance_honesty.py), plus each
+    corner's detection noise sigma_corner(L)^2 carried to the centre through the crossing of
+    the diagonals (quad_center_jacobian): for a square image half a corner's variance, for a
+    tag seen edge-on without bound (a centre 60 px off its true place from 0.3 px corners is
+    then not a confident point)."""
     s_c, side = noise.camera_scales(u.names), tag_side_px(u.corners_uv)
-    return noise.center_sigma(s_c / 2.0, side, u.sigma_px)
+    shared = (s_c / 2.0) ** 2 + u.sigma_px**2
+    corner_var = noise.corner_sigma(side) ** 2
+    J = quad_center_jacobian(u.corners_uv)
+    cov = shared[:, None, None] * np.eye(2) + corner_var[:, None, None] * (J @ np.swapaxes(J, -1, -2))
+    return cov, np.sqrt(shared + corner_var)
+
+
+def _residual_scale(u: JointViews, X: np.ndarray, centre_cov: np.ndarray, corner_sigma: np.ndarray) -> float:
+    """By how much (variance ratio, >= 1) the views disagree beyond the noise assumed: the
+    centres' residuals at the centroid X and the four corners' at their own DLT points, each
+    against its own noise (chi-square over 5 (2V - 3) degrees of freedom). The corners are
+    there for the degrees of freedom: two views' centres alone have one, and could not tell
+    0.3 px pixels from the 0.1 px assumed (tests/test_robustness.py's property test)."""
+    if not np.all(np.isfinite(centre_cov)):
+        return 1.0
+    r_c = project_points_views(u.Ms, X[None])[:, 0] - u.centers_uv  # (V, 2)
+    chi2 = float(np.einsum("vi,vij,vj->", r_c, np.linalg.inv(centre_cov), r_c))
+    Xk = triangulate_points_dlt(u.Ms, u.corners_uv)  # (4, 3)
+    if np.all(np.isfinite(Xk)):
+        r_k = project_points_views(u.Ms, Xk) - u.corners_uv  # (V, 4, 2)
+        chi2 += float(np.sum((r_k / corner_sigma[:, None, None]) ** 2))
+    return max(1.0, chi2 / (5.0 * max(2 * len(u.names) - 3, 1)))
 
 
 def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndarray, settings: FusionSettings,
@@ -153,17 +178,22 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
     # the covariance of the centroid itself (pairwise_centroid_covariance: not that of a point
     # fitted to all views), each view's centre noise from the noise model, raised by the factor
     # the residuals show beyond it (as nview's square fit is); gate "threshold": the residuals'
-    # own scale, at least pixel_sigma_px, with each view's alignment noise added
+    # own scale, at least pixel_sigma_px, as a square tag's centre noise, carried through the
+    # view's diagonals (2 J J^T is I for a square image), with each view's alignment noise added
     idx = {k: n for n, k in enumerate(used)}
     upairs = [(idx[i], idx[j]) for i, j in pairs]
     r = reprojection_residuals(u.Ms, u.centers_uv, X)
-    dof = max(2 * len(u.names) - 3, 1)
     if settings.gate == "chi2" and noise is not None:
-        sig = _centroid_sigmas(u, noise)
-        sig = sig * np.sqrt(max(1.0, float(np.sum((r / sig) ** 2)) / dof))
+        centre_cov, corner_sigma = _centroid_view_covariances(u, noise)
+        view_cov = centre_cov * _residual_scale(u, X, centre_cov, corner_sigma)
     else:
-        sig = np.sqrt(max(float(r @ r) / dof, settings.pixel_sigma_px**2) + u.sigma_px**2)
-    cov = pairwise_centroid_covariance(u.Ms, u.centers_uv, upairs, sig)
+        dof = max(2 * len(u.names) - 3, 1)
+        J = quad_center_jacobian(u.corners_uv)
+        view_cov = (max(float(r @ r) / dof, settings.pixel_sigma_px**2) * 2.0 * (J @ np.swapaxes(J, -1, -2))
+                    + (u.sigma_px**2)[:, None, None] * np.eye(2))
+    if not np.all(np.isfinite(view_cov)):  # a view's diagonals parallel: its centre says nothing
+        return None
+    cov = pairwise_centroid_covariance(u.Ms, u.centers_uv, upairs, view_cov)
     rms = float(np.sqrt(np.mean(r**2)))
     if not _confident(cov, settings):
         return None

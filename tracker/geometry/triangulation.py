@@ -80,10 +80,10 @@ def pairwise_centroid_covariance(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tu
     """First-order covariance (3, 3) m^2 of pairwise_centroid's point: the centroid is the
     mean of the pair points, each a function of its two views' pixels, so its Jacobian is
     the mean of theirs (every view's columns summed over the pairs it is in), and the
-    covariance J diag(sigma^2) J^T with sigma_px (V,) each view's independent pixel noise
-    (px per image axis). It is not the covariance of a point fitted to all views at once
-    (point_covariance): the centroid weights every pair alike, and a view in several pairs
-    moves all of them together.
+    covariance J Sigma J^T with Sigma each view's independent pixel noise: sigma_px (V,) px
+    per image axis, or (V, 2, 2) px^2 each view's own covariance. It is not the covariance
+    of a point fitted to all views at once (point_covariance): the centroid weights every
+    pair alike, and a view in several pairs moves all of them together.
 
     Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; pairs: the index pairs that were used."""
     V = len(Ms)
@@ -93,8 +93,11 @@ def pairwise_centroid_covariance(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tu
         J[:, 2 * i:2 * i + 2] += Jk[:, :2]
         J[:, 2 * j:2 * j + 2] += Jk[:, 2:]
     J /= len(pairs)
-    var = np.repeat(np.asarray(sigma_px, dtype=np.float64) ** 2, 2)
-    return (J * var) @ J.T
+    sigma = np.asarray(sigma_px, dtype=np.float64)
+    if sigma.ndim == 1:
+        return (J * np.repeat(sigma**2, 2)) @ J.T
+    Jv = J.reshape(3, V, 2).transpose(1, 0, 2)  # (V, 3, 2)
+    return np.einsum("vij,vjk,vlk->il", Jv, sigma, Jv)
 
 
 def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
@@ -158,6 +161,12 @@ def project_points(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """M: (3, 4); X: (P, 3) metres -> (P, 2) ideal pixels."""
     h = X @ M[:, :3].T + M[:, 3]
     return h[:, :2] / h[:, 2:3]
+
+
+def project_points_views(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Ms: (V, 3, 4); X: (P, 3) metres -> (V, P, 2) ideal pixels: every point in every view."""
+    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], X) + Ms[:, None, :, 3]
+    return h[..., :2] / h[..., 2:3]
 
 
 def reprojection_residuals(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> np.ndarray:
