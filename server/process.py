@@ -19,7 +19,6 @@ import math
 import struct
 import threading
 import time
-from dataclasses import asdict
 from types import SimpleNamespace
 
 import orjson
@@ -37,12 +36,14 @@ _LATENCY = struct.Struct("<d")
 
 # ---------------------------------------------------------------------------- tracking side
 def pipeline_snapshot(pipeline) -> dict:
-    """What the endpoints read of the pipeline, as plain values."""
+    """What the endpoints read of the pipeline, for orjson: plain values and dataclasses."""
     check = pipeline.tracker.calibration_check
     s = pipeline.stats
     bad, whole_rig = check.suspects()
     return {
-        "cameras": [asdict(st) for st in pipeline.camera_status().values()],
+        # the dataclasses themselves: orjson writes them (and their nested dicts) in C, where
+        # asdict's deep copy cost ~2 ms of the tracking process's interpreter lock 5 times a second
+        "cameras": list(pipeline.camera_status().values()),
         "frame_sets": s.frame_sets, "fps": s.fps(), "latency_ms": s.latency_ms(),
         "detect_latency_ms": s.detect_latency_ms(), "window_s": s.window_s, "sets_with_missing": s.sets_with_missing,
         "fuse_ms": s.fuse_ms, "last_set_time": s.set_times[-1] if s.set_times else None,

@@ -18,6 +18,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from itertools import takewhile
 
 import numpy as np
 
@@ -67,11 +68,16 @@ class LoopStats:
         return (len(self.set_times) - 1) / max(max(self.set_times) - min(self.set_times), 1e-9)
 
     def _window(self, column: int) -> np.ndarray:
-        recent = list(self.recent)
+        """One column of the sets fused in the last window_s seconds, ms. Read from the newest
+        backwards (the deque holds up to 4000 sets; a window is ~600 at 60 fps): the status
+        snapshot reads it in the tracking process, where every millisecond holding the
+        interpreter lock delays a frame set."""
+        recent = self.recent
         if not recent:
             return np.empty(0)
-        a = np.array(recent)
-        return a[a[:, 0] >= max(a[-1, 0], time.monotonic()) - self.window_s, column] * 1e3
+        cut = max(recent[-1][0], time.monotonic()) - self.window_s
+        rows = list(takewhile(lambda r: r[0] >= cut, reversed(recent)))
+        return np.array([r[column] for r in rows], dtype=np.float64) * 1e3
 
     @staticmethod
     def _percentiles(a: np.ndarray) -> dict[str, float]:
