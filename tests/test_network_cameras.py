@@ -125,6 +125,30 @@ def _in_one_hold(world: SimWorld, capture_times: dict[str, float], t0s: dict[str
     return first_frames.pop() if len(first_frames) == 1 else None
 
 
+def _read_poses(path) -> list[dict]:
+    """The recording's frame sets so far (a line being written is left for the next read)."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return out
+
+
+def _sets_in_holds(world: SimWorld, poses: list[dict], t0s: dict[str, float]) -> list[tuple[dict, int]]:
+    """The frame sets of all three cameras whose every frame was certainly inside one hold,
+    each with that hold's first frame."""
+    out = []
+    for p in poses:
+        ct = p.get("capture_times", {})
+        if set(ct) == {"cam0", "cam1", "cam2"} and (first := _in_one_hold(world, ct, t0s)) is not None:
+            out.append((p, first))
+    return out
+
+
 @pytest.mark.slow
 def test_rtsp_and_mjpeg_cameras_measure_stall_and_come_back(dataset, tmp_path):
     from mjpeg_server import MjpegCamera
@@ -147,7 +171,12 @@ def test_rtsp_and_mjpeg_cameras_measure_stall_and_come_back(dataset, tmp_path):
         try:
             wait_until(lambda: all(c["state"] == "running" for c in _get(base, "/v1/cameras")), 90)
             wait_until(lambda: _get(base, "/v1/stats")["frame_sets"] >= 100, 90)
-            measured_until = _get(base, "/v1/stats")["frame_sets"]
+            # measured until 20 sets certainly inside holds are recorded (under load the
+            # cameras' arrival jitter leaves fewer of the first 100 certain: once 1)
+            t0s = {"cam0": rtsp.t0, "cam1": rtsp.t0, "cam2": mjpeg.t0}
+            rec = tmp_path / "rec" / "poses.jsonl"
+            measured_until = wait_until(lambda: (lambda p: len(p) if len(_sets_in_holds(world, p, t0s)) >= 20 else None)(
+                _read_poses(rec)), 120)
 
             # a stream that stalls (connection open, no frames): stalled, the others measure, then back
             rtsp.pause("cam1", 3.0)
@@ -187,16 +216,8 @@ def test_rtsp_and_mjpeg_cameras_measure_stall_and_come_back(dataset, tmp_path):
     assert "Traceback" not in stderr and "Warning" not in stderr, stderr
 
     # accuracy: frame sets before the stall whose every frame was certainly inside one hold
-    t0s = {"cam0": rtsp.t0, "cam1": rtsp.t0, "cam2": mjpeg.t0}
-    poses = [json.loads(x) for x in (tmp_path / "rec" / "poses.jsonl").read_text().splitlines()]
     errors_mm, used = [], 0
-    for p in poses[:measured_until]:
-        ct = p.get("capture_times", {})
-        if set(ct) != {"cam0", "cam1", "cam2"}:
-            continue
-        first = _in_one_hold(world, ct, t0s)
-        if first is None:
-            continue
+    for p, first in _sets_in_holds(world, _read_poses(rec)[:measured_until], t0s):
         used += 1
         truth = world.true_centers(first)
         errors_mm += [1e3 * np.linalg.norm(np.array(j["position_m"]) - truth[j["tag_id"]])

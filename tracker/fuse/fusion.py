@@ -33,9 +33,9 @@ from tracker.geometry.triangulation import (
     pairwise_centroid,
     pairwise_centroid_covariance,
     point_covariance,
-    project_points_views,
     refine_point,
     reprojection_residuals,
+    residual_variance_ratio,
     select_views_batch,
     triangulate_points_dlt,
     two_view_residuals,
@@ -145,23 +145,6 @@ def _centroid_view_covariances(u: JointViews, noise: NoiseModel) -> tuple[np.nda
     return cov, np.sqrt(shared + corner_var)
 
 
-def _residual_scale(u: JointViews, X: np.ndarray, centre_cov: np.ndarray, corner_sigma: np.ndarray) -> float:
-    """By how much (variance ratio, >= 1) the views disagree beyond the noise assumed: the
-    centres' residuals at the centroid X and the four corners' at their own DLT points, each
-    against its own noise (chi-square over 5 (2V - 3) degrees of freedom). The corners are
-    there for the degrees of freedom: two views' centres alone have one, and could not tell
-    0.3 px pixels from the 0.1 px assumed (tests/test_robustness.py's property test)."""
-    if not np.all(np.isfinite(centre_cov)):
-        return 1.0
-    r_c = project_points_views(u.Ms, X[None])[:, 0] - u.centers_uv  # (V, 2)
-    chi2 = float(np.einsum("vi,vij,vj->", r_c, np.linalg.inv(centre_cov), r_c))
-    Xk = triangulate_points_dlt(u.Ms, u.corners_uv)  # (4, 3)
-    if np.all(np.isfinite(Xk)):
-        r_k = project_points_views(u.Ms, Xk) - u.corners_uv  # (V, 4, 2)
-        chi2 += float(np.sum((r_k / corner_sigma[:, None, None]) ** 2))
-    return max(1.0, chi2 / (5.0 * max(2 * len(u.names) - 3, 1)))
-
-
 def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndarray, settings: FusionSettings,
                            cameras: dict[str, Camera], noise: NoiseModel | None = None) -> JointEstimate | None:
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
@@ -185,7 +168,7 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
     r = reprojection_residuals(u.Ms, u.centers_uv, X)
     if settings.gate == "chi2" and noise is not None:
         centre_cov, corner_sigma = _centroid_view_covariances(u, noise)
-        view_cov = centre_cov * _residual_scale(u, X, centre_cov, corner_sigma)
+        view_cov = centre_cov * residual_variance_ratio(u.Ms, u.centers_uv, u.corners_uv, X, centre_cov, corner_sigma)
     else:
         dof = max(2 * len(u.names) - 3, 1)
         J = quad_center_jacobian(u.corners_uv)
