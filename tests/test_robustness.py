@@ -249,7 +249,7 @@ def test_recording_survives_sigkill(tmp_path):
 
 # ---------------------------------------------------------------------------- geometry properties
 from tracker.datatypes import TagDetection  # noqa: E402
-from tracker.fuse.fusion import fuse_joint  # noqa: E402
+from tracker.fuse.fusion import FusionSettings, fuse_joint  # noqa: E402
 from tracker.geometry.camera import Camera, Intrinsics, look_at  # noqa: E402
 from tracker.geometry.transforms import (  # noqa: E402
     make_transform,
@@ -275,8 +275,9 @@ def _detector_centre(corners_px: np.ndarray) -> np.ndarray:
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(2, 5), seed=st.integers(0, 10_000), baseline=st.sampled_from([1e-4, 1e-3, 0.3, 1.0]),
-       noise=st.sampled_from([0.0, 0.1, 0.3]), method=st.sampled_from(["nview", "pairwise_centroid"]))
-def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, noise, method):
+       noise=st.sampled_from([0.0, 0.1, 0.3]), method=st.sampled_from(["nview", "pairwise_centroid"]),
+       gate=st.sampled_from(["chi2", "threshold"]))
+def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, noise, method, gate):
     rng = np.random.default_rng(seed)
     target = rng.uniform(-0.2, 0.2, 3)
     base = np.array([0.0, -1.5, 1.0])
@@ -291,7 +292,7 @@ def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, 
             continue
         noisy = px + rng.normal(0, noise + 1e-9, px.shape)
         dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
-    est = fuse_joint("j", 1, 0.06, dets, cams, method)
+    est = fuse_joint("j", 1, 0.06, dets, cams, method, FusionSettings(gate=gate))
     if est is None:
         return
     assert np.all(np.isfinite(est.position_w)) and np.all(np.isfinite(est.covariance_m2))
@@ -320,10 +321,11 @@ def test_a_tag_seen_edge_on_is_not_a_confident_point():
         dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
     assert np.ptp(dets["c1"].corners_px[:, 1]) < 8 and np.linalg.norm(dets["c1"].center_px - [640, 360]) > 50
     for method in ("pairwise_centroid", "nview"):
-        est = fuse_joint("j", 1, 0.06, dets, cams, method)
-        if est is not None:
-            err = np.linalg.norm(est.position_w - target)
-            assert err <= max(6 * np.sqrt(np.linalg.eigvalsh(est.covariance_m2).max()), 0.001), (method, err)
+        for gate in ("chi2", "threshold"):
+            est = fuse_joint("j", 1, 0.06, dets, cams, method, FusionSettings(gate=gate))
+            if est is not None:
+                err = np.linalg.norm(est.position_w - target)
+                assert err <= max(6 * np.sqrt(np.linalg.eigvalsh(est.covariance_m2).max()), 0.001), (method, gate, err)
 
 
 @given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=8, max_size=8))
