@@ -75,6 +75,12 @@ def _boxes(dets: list[TagDetection], shape: tuple[int, int], grow: float,
     return [(tuple(b), ids) for b, ids in boxes]
 
 
+def _contrast_threshold(fraction: float, contrast_dn: float) -> int:
+    """AprilTag's min_white_black_diff at `fraction` of a tag's contrast (grey levels),
+    never under the library's own."""
+    return max(int(fraction * contrast_dn), LIBRARY_MIN_WHITE_BLACK_DIFF)
+
+
 def _lower_priority(niceness: int = 10) -> None:
     """Run this (background search) thread at a lower scheduling priority than its process,
     so that on a small machine its bursts do not delay the frames in flight (Linux threads have their own
@@ -310,7 +316,7 @@ class RoiDetector:
             if dg is None or not dg.found or self._low_contrast_until.get(t, -1) > self._frames:
                 return LIBRARY_MIN_WHITE_BLACK_DIFF
             lowest = min(lowest, dg.contrast_dn)
-        return max(int(self.crop_contrast_fraction * lowest), LIBRARY_MIN_WHITE_BLACK_DIFF)
+        return _contrast_threshold(self.crop_contrast_fraction, lowest)
 
     def _research_threshold(self, tag_id: int) -> int:
         """min_white_black_diff for the second look at a lost tag: half the crops' fraction
@@ -320,7 +326,7 @@ class RoiDetector:
         dg = self.diagnostics.get(tag_id)
         if self.crop_contrast_fraction <= 0 or dg is None or not np.isfinite(dg.contrast_dn):
             return LIBRARY_MIN_WHITE_BLACK_DIFF
-        return max(int(0.5 * self.crop_contrast_fraction * dg.contrast_dn), LIBRARY_MIN_WHITE_BLACK_DIFF)
+        return _contrast_threshold(0.5 * self.crop_contrast_fraction, dg.contrast_dn)
 
     def _detect_crop(self, crop: np.ndarray, ids: list[int], camera: str, frame: int) -> list[TagDetection]:
         """The crop's tags (crop pixels). At a raised threshold first (2.5x cheaper); if a tag
