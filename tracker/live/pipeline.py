@@ -15,10 +15,11 @@ import logging
 import queue
 import threading
 import time
+from bisect import bisect_left
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from itertools import takewhile
+from operator import itemgetter
 
 import numpy as np
 
@@ -68,16 +69,17 @@ class LoopStats:
         return (len(self.set_times) - 1) / max(max(self.set_times) - min(self.set_times), 1e-9)
 
     def _window(self, column: int) -> np.ndarray:
-        """One column of the sets fused in the last window_s seconds, ms. Read from the newest
-        backwards (the deque holds up to 4000 sets; a window is ~600 at 60 fps): the status
+        """One column of the sets fused in the last window_s seconds, ms. Only the window is
+        converted (the deque holds up to 4000 sets, a window ~600 at 60 fps): the status
         snapshot reads it in the tracking process, where every millisecond holding the
-        interpreter lock delays a frame set."""
-        recent = self.recent
+        interpreter lock delays a frame set. list() copies the deque in one step (the
+        tracking thread appends to it meanwhile); the sets are in the order they were fused."""
+        recent = list(self.recent)
         if not recent:
             return np.empty(0)
         cut = max(recent[-1][0], time.monotonic()) - self.window_s
-        rows = list(takewhile(lambda r: r[0] >= cut, reversed(recent)))
-        return np.array([r[column] for r in rows], dtype=np.float64) * 1e3
+        first = bisect_left(recent, cut, key=itemgetter(0))
+        return np.array([r[column] for r in recent[first:]], dtype=np.float64) * 1e3
 
     @staticmethod
     def _percentiles(a: np.ndarray) -> dict[str, float]:
