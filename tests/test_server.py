@@ -249,3 +249,34 @@ def test_a_bumped_camera_is_reported_by_the_api(live_sim_frames, tmp_path):
         h = httpx.get(srv.base + "/v1/health").json()
         assert h["status"] == "degraded" and h["cameras_running"] == 3
         assert len(h["warnings"]) == 1 and h["warnings"][0].startswith("cam2: disagrees with every other camera")
+
+
+def test_loop_stats_read_while_the_tracking_thread_appends():
+    """The status snapshot reads the latency windows in another thread than the one fusing
+    sets (server/process.py): a read must never see the deque change under it, and returns
+    the sets of the last window_s seconds only."""
+    import sys
+    import threading
+
+    from tracker.live.pipeline import LoopStats
+
+    stats = LoopStats(window_s=0.05)
+    stop = threading.Event()
+
+    def fuse_sets() -> None:
+        while not stop.is_set():
+            stats.add(time.monotonic(), 0.012, 0.006)
+
+    writer = threading.Thread(target=fuse_sets, daemon=True)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # the threads take turns as often as they can
+    writer.start()
+    try:
+        for _ in range(300):
+            lat = stats.latency_ms()
+            assert lat["p50_ms"] == pytest.approx(12.0) and stats.detect_latency_ms()["max_ms"] == pytest.approx(6.0)
+    finally:
+        stop.set()
+        writer.join(5)
+        sys.setswitchinterval(switch)
+    assert stats.frame_sets > 4000  # the deque wrapped round while it was read
