@@ -253,6 +253,7 @@ from tracker.fuse.fusion import FusionSettings, fuse_joint  # noqa: E402
 from tracker.geometry.camera import Camera, Intrinsics, look_at  # noqa: E402
 from tracker.geometry.transforms import (  # noqa: E402
     make_transform,
+    quad_center,
     rotvec_to_matrix,
     tag_corners_local,
     transform_points,
@@ -263,14 +264,6 @@ K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
 
 def _cams(centres, target):
     return {f"c{i}": Camera(f"c{i}", Intrinsics(K, [], (1280, 720)), *look_at(c, target)) for i, c in enumerate(centres)}
-
-
-def _detector_centre(corners_px: np.ndarray) -> np.ndarray:
-    """(4, 2) -> (2,): where the diagonals cross, as the AprilTag detector's centre (its
-    homography's image of the tag centre) is made from the corners it found."""
-    a, b, c, d = corners_px
-    s = np.linalg.solve(np.array([c - a, b - d]).T, b - a)[0]
-    return a + s * (c - a)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -291,7 +284,7 @@ def test_fusion_never_returns_nan_or_a_confident_wrong_point(n, seed, baseline, 
         if not np.all(np.isfinite(px)):
             continue
         noisy = px + rng.normal(0, noise + 1e-9, px.shape)
-        dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
+        dets[name] = TagDetection(name, 0, 1, noisy, quad_center(noisy))
     est = fuse_joint("j", 1, 0.06, dets, cams, method, FusionSettings(gate=gate))
     if est is None:
         return
@@ -318,7 +311,7 @@ def test_a_tag_seen_edge_on_is_not_a_confident_point():
     for name, c in cams.items():
         noisy = c.project(corners_w) + rng.normal(0, 0.3, (4, 2))
         rng.normal(0, 0.3, 2)
-        dets[name] = TagDetection(name, 0, 1, noisy, _detector_centre(noisy))
+        dets[name] = TagDetection(name, 0, 1, noisy, quad_center(noisy))
     assert np.ptp(dets["c1"].corners_px[:, 1]) < 8 and np.linalg.norm(dets["c1"].center_px - [640, 360]) > 50
     for method in ("pairwise_centroid", "nview"):
         for gate in ("chi2", "threshold"):

@@ -10,6 +10,7 @@ from tracker.fuse.fusion import FusionSettings, fuse_joint
 from tracker.geometry.transforms import (
     make_transform,
     matrix_to_quat_xyzw,
+    quad_center,
     quad_center_jacobian,
     rotvec_to_matrix,
     tag_corners_local,
@@ -78,11 +79,6 @@ def test_pairwise_centroid_is_mean_of_pair_points():
     assert np.allclose(X, np.mean(expected, axis=0), atol=1e-9)
 
 
-def _diagonals_crossing(c: np.ndarray) -> np.ndarray:
-    s = np.linalg.solve(np.array([c[2] - c[0], c[1] - c[3]]).T, c[1] - c[0])[0]
-    return c[0] + s * (c[2] - c[0])
-
-
 def test_quad_center_jacobian_is_the_diagonals_crossings_derivative():
     """Against finite differences on skewed quads; a square image gives J J^T = I / 2; a quad
     flattened towards a line (a tag seen edge-on) a centre ~100x more sensitive than that."""
@@ -93,7 +89,10 @@ def test_quad_center_jacobian_is_the_diagonals_crossings_derivative():
     assert J.shape == (6, 2, 8)
     eps = 1e-6
     for q, Jq in zip(quads, J):
-        Jn = np.array([(_diagonals_crossing(q + eps * np.eye(8)[k].reshape(4, 2)) - _diagonals_crossing(q)) / eps
+        a, b, c, d = q  # the crossing written out: a + s (c - a) on the diagonal b-d
+        s = np.linalg.solve(np.array([c - a, b - d]).T, b - a)[0]
+        assert np.allclose(quad_center(q), a + s * (c - a), atol=1e-9)
+        Jn = np.array([(quad_center(q + eps * np.eye(8)[k].reshape(4, 2)) - quad_center(q)) / eps
                        for k in range(8)]).T
         assert np.abs(Jq - Jn).max() < 1e-6
     Js = quad_center_jacobian(square)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from tracker.errors import ConfigError
-from tracker.geometry.transforms import tag_corners_local, transform_points
+from tracker.geometry.transforms import cross_matrix, tag_corners_local, transform_points
 from tracker.io.scene import ArmSpec, SceneSpec
 
 FIXED, REVOLUTE, PRISMATIC = 0, 1, 2
@@ -45,7 +45,7 @@ class KinematicChain:
     def __post_init__(self) -> None:
         # precomputed once for the per-frame kinematics: Rodrigues' cross-product matrices
         # of every axis, the moving nodes, and which point-carrying node moves with which joint
-        Kx = np.array([_skew(a) for a in self.axis]).reshape(-1, 3, 3)
+        Kx = cross_matrix(np.asarray(self.axis, dtype=np.float64).reshape(-1, 3))
         object.__setattr__(self, "_skew", Kx)
         object.__setattr__(self, "_skew2", Kx @ Kx)
         object.__setattr__(self, "moving", np.flatnonzero(self.var >= 0))
@@ -58,10 +58,6 @@ class KinematicChain:
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         return np.clip(q, self.lower, self.upper)
-
-
-def _skew(a: np.ndarray) -> np.ndarray:
-    return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0.0]])
 
 
 def chain_from_urdf(urdf_path: str | Path, base_link: str, links: dict[str, str], where: str = "arm") -> KinematicChain:

@@ -9,7 +9,7 @@ import numpy as np
 
 from tracker.geometry.square_gn import gauss_newton_squares, noise_matrices
 from tracker.geometry.transforms import rotvec_to_matrix
-from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous
+from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, project_points_views
 
 
 def kabsch(local: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -32,8 +32,7 @@ def _square_residuals(params: np.ndarray, Ms: np.ndarray, corners_uv: np.ndarray
     reference the tests hold fit_tag_square to."""
     R = rotvec_to_matrix(params[:3])
     Xw = local @ R.T + params[3:]
-    h = np.einsum("vij,pj->vpi", Ms[:, :, :3], Xw) + Ms[:, None, :, 3]
-    return (h[..., :2] / h[..., 2:3] - corners_uv).reshape(-1)
+    return (project_points_views(Ms, Xw) - corners_uv).reshape(-1)
 
 
 def corners_dlt(Ms: np.ndarray, corners_uv: np.ndarray) -> np.ndarray:

@@ -81,27 +81,38 @@ def validate_transform(T: np.ndarray, what: str) -> np.ndarray:
     return T
 
 
-def _cross_matrices(v: np.ndarray) -> np.ndarray:
-    """v (..., 3) -> (..., 3, 3) with [v]x w = v x w."""
+def cross_matrix(v: np.ndarray) -> np.ndarray:
+    """v (..., 3) -> (..., 3, 3), the skew matrix [v]x with [v]x w = v x w."""
+    v = np.asarray(v, dtype=np.float64)
     z = np.zeros(v.shape[:-1])
     return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
                      np.stack([v[..., 2], z, -v[..., 0]], -1),
                      np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
+def quad_center(corners_uv: np.ndarray) -> np.ndarray:
+    """corners_uv (..., 4, 2) px, detector order -> (..., 2): where the quad's diagonals
+    (corners 0-2 and 1-3) cross, the image of the tag's centre under the homography of its
+    corners (the AprilTag detector's centre); NaN where the diagonals are parallel."""
+    h = np.concatenate([corners_uv, np.ones(corners_uv.shape[:-1] + (1,))], axis=-1)
+    p = np.cross(np.cross(h[..., 0, :], h[..., 2, :]), np.cross(h[..., 1, :], h[..., 3, :]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[..., :2] / p[..., 2:3]
+
+
 def quad_center_jacobian(corners_uv: np.ndarray) -> np.ndarray:
-    """corners_uv (..., 4, 2) px, detector order -> (..., 2, 8): the Jacobian of the point
-    where the quad's diagonals (corners 0-2 and 1-3) cross with respect to the corners'
-    pixels (u0, v0, u1, ..., v3). That point is the image of the tag's centre under the
-    homography of its corners (a projective map keeps the square's diagonals and their
-    crossing), i.e. the detector's centre: its noise is J Sigma_corners J^T. For a square
+    """corners_uv (..., 4, 2) px, detector order -> (..., 2, 8): the Jacobian of quad_center,
+    the point where the quad's diagonals cross, with respect to the corners' pixels (u0, v0,
+    u1, ..., v3). That point is the image of the tag's centre under the homography of its
+    corners (a projective map keeps the square's diagonals and their crossing), i.e. the
+    detector's centre: its noise is J Sigma_corners J^T. For a square
     image J J^T = I / 2; for a tag seen edge-on (diagonals near parallel) it grows without
     bound, as the centre's noise does."""
     h = np.concatenate([corners_uv, np.ones(corners_uv.shape[:-1] + (1,))], axis=-1)  # (..., 4, 3)
-    X = _cross_matrices(h)  # (..., 4, 3, 3)
+    X = cross_matrix(h)  # (..., 4, 3, 3)
     l1, l2 = np.cross(h[..., 0, :], h[..., 2, :]), np.cross(h[..., 1, :], h[..., 3, :])
     p = np.cross(l1, l2)
-    L1, L2 = _cross_matrices(l1), _cross_matrices(l2)
+    L1, L2 = cross_matrix(l1), cross_matrix(l2)
     # p = l1 x l2, l1 = h0 x h2, l2 = h1 x h3: dp = -[l2]x dl1 + [l1]x dl2,
     # dl1 = -[h2]x dh0 + [h0]x dh2, dl2 = -[h3]x dh1 + [h1]x dh3
     dp = np.stack([L2 @ X[..., 2, :, :], -(L1 @ X[..., 3, :, :]),
