@@ -114,7 +114,10 @@ def _z_over_draws(world, sets, cams: int, draws: int, method: str) -> np.ndarray
 @pytest.mark.parametrize("cams", [3, 4])
 def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     """Realistic mode (rig 0.5 px RMS off, bowed tags), six draws of the calibration error:
-    the pooled median within a factor 1.5 of 1.538, p96 within 2x of 2.9. Measured: 3 cameras
+    the pooled median within 1.538 / 2 and 1.538 x 1.5, p96 under 1.75 x 2.9 (as nview's).
+    Measured (eighth session, the camera's full scale on the centre): 3 cameras 1.06 / p96
+    4.1, 4 cameras 1.06 / 3.1 (the quarter of it before: 1.36 / 5.4 and 1.40 / 4.3, the p96
+    bound was 2 x 2.9 and the median's lower bound 1.538 / 1.5). Earlier: 3 cameras
     1.18 / p96 4.9, 4 cameras 1.41 / 3.5 over eight draws (and 1.27 / 4.3, 1.48 / 3.7 on
     another rendered scene, sim seed 7); before (the DLT point's covariance of the centres)
     0.64 and 0.54 on draw 0 alone, 2.4-2.8x too large there. With the centre's noise carried
@@ -123,8 +126,8 @@ def test_pairwise_centroid_covariance_honest_on_realistic_rigs(realistic, cams):
     world, _, sets = realistic
     z = _z_over_draws(world, sets, cams, DRAWS, "pairwise_centroid")
     assert len(z) >= 0.95 * DRAWS * N_SETS * 3
-    assert Z_MEDIAN / 1.5 < np.median(z) < Z_MEDIAN * 1.5
-    assert np.percentile(z, 96) < 2 * Z_P96
+    assert Z_MEDIAN / 2 < np.median(z) < Z_MEDIAN * 1.5
+    assert np.percentile(z, 96) < 1.75 * Z_P96
 
 
 NVIEW_DRAWS = 8
@@ -151,7 +154,9 @@ def test_nview_covariance_not_over_confident_over_calibration_draws(realistic, c
 
 
 def test_pairwise_centroid_covariance_sane_on_ideal_renders(four_camera_ideal):
-    """The true rig: within a factor of 2 (measured 1.27 and 1.41, sim seed 7: 0.85, 1.05)."""
+    """The true rig: within a factor of 2 (measured 1.01 and 1.08 with the camera's full scale
+    on the centre; 1.17 and 1.20 with a quarter of it; earlier 1.27 and 1.41, sim seed 7: 0.85,
+    1.05)."""
     world, rig, sets = four_camera_ideal
     assert len(sets) == N_SETS
     for cams in (3, 4):

@@ -129,16 +129,18 @@ def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, in
 
 def _centroid_view_covariances(u: JointViews, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
     """Each view's centre noise for the centroid's covariance: (V, 2, 2) px^2, and the noise
-    of one of its corners, (V,) px per axis. Per camera, s_c^2 / 4 + sigma_align^2 common to
-    the tag's image (a quarter of the camera's scale, as nview's covariance counted it before
-    it took s_c as common to a tag's corners, tracker/fuse/noise.py; kept here, where it was
-    already cautious over calibration draws, tests/test_covariance_honesty.py), plus each
-    corner's detection noise sigma_corner(L)^2 carried to the centre through the crossing of
-    the diagonals (quad_center_jacobian): for a square image half a corner's variance, for a
-    tag seen edge-on without bound (a centre 60 px off its true place from 0.3 px corners is
-    then not a confident point)."""
+    of one of its corners, (V,) px per axis. Per camera, s_c^2 + sigma_align^2 common to the
+    tag's image (the camera's scale is a shift of the whole tag, its centre with it, as nview's
+    covariance counts it: tracker/fuse/noise.py), plus each corner's detection noise
+    sigma_corner(L)^2 carried to the centre through the crossing of the diagonals
+    (quad_center_jacobian): for a square image half a corner's variance, for a tag seen edge-on
+    without bound (a centre 60 px off its true place from 0.3 px corners is then not a
+    confident point). Over six calibration draws the full scale against the quarter counted
+    until the eighth session: median z 1.06 / 1.06 (3 / 4 cameras) against 1.36 / 1.40, p96
+    4.1 / 3.1 against 5.4 / 4.3 (honest: 1.54, 2.9): the tail more honest, the median more
+    cautious, as nview's (tests/test_covariance_honesty.py)."""
     s_c, side = noise.camera_scales(u.names), tag_side_px(u.corners_uv)
-    shared = (s_c / 2.0) ** 2 + u.sigma_px**2
+    shared = s_c**2 + u.sigma_px**2
     corner_var = noise.corner_sigma(side) ** 2
     J = quad_center_jacobian(u.corners_uv)
     cov = shared[:, None, None] * np.eye(2) + corner_var[:, None, None] * (J @ np.swapaxes(J, -1, -2))
