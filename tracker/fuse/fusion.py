@@ -33,6 +33,7 @@ from tracker.geometry.triangulation import (
     pairwise_centroid,
     pairwise_centroid_covariance,
     point_covariance,
+    project_points_views,
     refine_point,
     reprojection_residuals,
     residual_variance_ratio,
@@ -167,10 +168,11 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
     # view's diagonals (2 J J^T is I for a square image), with each view's alignment noise added
     idx = {k: n for n, k in enumerate(used)}
     upairs = [(idx[i], idx[j]) for i, j in pairs]
-    r = reprojection_residuals(u.Ms, u.centers_uv, X)
+    r_uv = project_points_views(u.Ms, X[None])[:, 0] - u.centers_uv  # (V, 2) px
+    r = np.linalg.norm(r_uv, axis=1)
     if settings.gate == "chi2" and noise is not None:
         centre_cov, corner_sigma = _centroid_view_covariances(u, noise)
-        view_cov = centre_cov * residual_variance_ratio(u.Ms, u.centers_uv, u.corners_uv, X, centre_cov, corner_sigma)
+        view_cov = centre_cov * residual_variance_ratio(u.Ms, r_uv, u.corners_uv, centre_cov, corner_sigma)
     else:
         dof = max(2 * len(u.names) - 3, 1)
         J = quad_center_jacobian(u.corners_uv)

@@ -176,19 +176,20 @@ def reprojection_residuals(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> np
     return np.linalg.norm(proj - uvs, axis=1)
 
 
-def residual_variance_ratio(Ms: np.ndarray, centers_uv: np.ndarray, corners_uv: np.ndarray, X: np.ndarray,
+def residual_variance_ratio(Ms: np.ndarray, centre_residuals_px: np.ndarray, corners_uv: np.ndarray,
                             centre_cov_px2: np.ndarray, corner_sigma_px: np.ndarray) -> float:
     """By how much (variance ratio, >= 1) a tag's views disagree beyond the noise assumed:
-    the centres' residuals at the point X and the four corners' at their own DLT points, each
-    against its own noise (chi-square over 5 (2V - 3) degrees of freedom). The corners are
-    there for the degrees of freedom: two views' centres alone have one, and cannot tell
+    the centres' residuals at the fused point and the four corners' at their own DLT points,
+    each against its own noise (chi-square over 5 (2V - 3) degrees of freedom). The corners
+    are there for the degrees of freedom: two views' centres alone have one, and cannot tell
     0.3 px pixels from 0.1 px (tests/test_robustness.py's property test).
 
-    Ms: (V, 3, 4); centers_uv: (V, 2), corners_uv: (V, 4, 2) ideal pixels; X: (3,) metres;
-    centre_cov_px2: (V, 2, 2) each centre's noise; corner_sigma_px: (V,) each corner's, px."""
+    Ms: (V, 3, 4); centre_residuals_px: (V, 2) each centre's projected point minus its pixels;
+    corners_uv: (V, 4, 2) ideal pixels; centre_cov_px2: (V, 2, 2) each centre's noise;
+    corner_sigma_px: (V,) each corner's, px."""
     if not np.all(np.isfinite(centre_cov_px2)):
         return 1.0
-    r_c = project_points_views(Ms, X[None])[:, 0] - centers_uv
+    r_c = centre_residuals_px
     chi2 = float(np.einsum("vi,vij,vj->", r_c, np.linalg.inv(centre_cov_px2), r_c))
     Xk = triangulate_points_dlt(Ms, corners_uv)  # (4, 3)
     if np.all(np.isfinite(Xk)):

@@ -15,6 +15,7 @@ hands the pipeline (fused positions equal to the last bit).
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 from dataclasses import dataclass
@@ -82,15 +83,11 @@ def decode_frame(data: bytes, camera: str | None = None) -> WireFrame:
 def encode_hints(tags: dict[int, tuple[np.ndarray, float]]) -> bytes:
     """Cross-camera hints (tracker/live/hints.py: tag id -> (centre (2,) distorted px, edge
     px)) as JSON: a few a second per camera, so readable beats compact."""
-    import json
-
     return json.dumps({str(int(t)): [float(uv[0]), float(uv[1]), float(size)] for t, (uv, size) in tags.items()}).encode()
 
 
 def decode_hints(data: bytes) -> dict[int, tuple[np.ndarray, float]]:
     """encode_hints' bytes back; DataError naming what is wrong."""
-    import json
-
     try:
         raw = json.loads(data)
         out = {int(t): (np.array(v[:2], dtype=np.float64), float(v[2])) for t, v in raw.items()}
