@@ -260,7 +260,7 @@ def test_loop_stats_read_while_the_tracking_thread_appends():
 
     from tracker.live.pipeline import LoopStats
 
-    stats = LoopStats(window_s=0.05)
+    stats = LoopStats()
     stop = threading.Event()
 
     def fuse_sets() -> None:
@@ -272,6 +272,7 @@ def test_loop_stats_read_while_the_tracking_thread_appends():
     sys.setswitchinterval(1e-6)  # the threads take turns as often as they can
     writer.start()
     try:
+        wait_until(lambda: stats.frame_sets > 0, 30)
         for _ in range(300):
             lat = stats.latency_ms()
             assert lat["p50_ms"] == pytest.approx(12.0) and stats.detect_latency_ms()["max_ms"] == pytest.approx(6.0)
@@ -280,3 +281,9 @@ def test_loop_stats_read_while_the_tracking_thread_appends():
         writer.join(5)
         sys.setswitchinterval(switch)
     assert stats.frame_sets > 4000  # the deque wrapped round while it was read
+    # the window: sets fused 20 s ago down to now, one a second; those of the last 9.5 s counted
+    old = LoopStats(window_s=9.5)
+    now = time.monotonic()
+    for k in range(21):
+        old.add(now - 20 + k, 0.001 * k, 0.0)
+    assert old._window(1).tolist() == pytest.approx([float(k) for k in range(11, 21)])
