@@ -16,11 +16,17 @@ from tracker.io.scene import BoardSpec
 
 @dataclass(frozen=True)
 class BoardView:
-    """Board corners found in one image: image_px (N, 2) OpenCV pixels, object_m (N, 3)."""
+    """Board corners found in one image: image_px (N, 2) OpenCV pixels of the image as
+    given, object_m (N, 3) metres in the board's frame, corner_ids (N,) the corners' indices
+    on the board (the same physical corner has the same id in every camera). mirrored: the
+    board was found only in the horizontally flipped image (a mirrored video), and image_px
+    were mapped back to the image as given."""
 
     name: str
     image_px: np.ndarray
     object_m: np.ndarray
+    corner_ids: np.ndarray | None = None
+    mirrored: bool = False
 
 
 class Board:
@@ -51,8 +57,26 @@ class Board:
         return (f"{s.type} of {s.squares_x} x {s.squares_y} squares ({self.pattern[0]} x {self.pattern[1]} inner "
                 f"corners), square {s.square_m * 1000:.1f} mm")
 
-    def detect(self, gray: np.ndarray, name: str = "", subpix_win: int = 11) -> BoardView | None:
-        """Find the board's corners (sub-pixel). None when the board is not (fully) found."""
+    def detect(self, gray: np.ndarray, name: str = "", subpix_win: int = 11, mirrored: bool = False) -> BoardView | None:
+        """Find the board's corners (sub-pixel). None when the board is not (fully) found.
+
+        A board printed inverted (spec.inverted: white on black) is looked for in the inverted
+        image. mirrored: when the board is not found, look in the horizontally flipped image
+        too (a mirrored video: its markers read only flipped) and map the corners back,
+        u = width - 1 - u'."""
+        if self.spec.inverted:
+            gray = 255 - gray
+        view = self._detect(gray, name, subpix_win)
+        if view is not None or not mirrored:
+            return view
+        flipped = self._detect(np.ascontiguousarray(gray[:, ::-1]), name, subpix_win)
+        if flipped is None:
+            return None
+        px = flipped.image_px.copy()
+        px[:, 0] = gray.shape[1] - 1 - px[:, 0]
+        return BoardView(name, px, flipped.object_m, flipped.corner_ids, mirrored=True)
+
+    def _detect(self, gray: np.ndarray, name: str, subpix_win: int) -> BoardView | None:
         if self._charuco is None:
             flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
             found, corners = cv2.findChessboardCorners(gray, self.pattern, flags=flags)
@@ -64,12 +88,13 @@ class Board:
             win = int(np.clip(0.4 * spacing, 2, subpix_win))
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
             corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), crit)
-            return BoardView(name, corners.reshape(-1, 2).astype(np.float64), self.object_m.copy())
+            return BoardView(name, corners.reshape(-1, 2).astype(np.float64), self.object_m.copy(),
+                             np.arange(self.n_corners))
         ch_corners, ch_ids, _, _ = self._charuco_detector.detectBoard(gray)
         if ch_ids is None or len(ch_ids) < 6:
             return None
         ids = ch_ids.reshape(-1)
-        return BoardView(name, ch_corners.reshape(-1, 2).astype(np.float64), self.object_m[ids].copy())
+        return BoardView(name, ch_corners.reshape(-1, 2).astype(np.float64), self.object_m[ids].copy(), ids.copy())
 
     def larger_pattern(self, gray: np.ndarray) -> tuple[int, int] | None:
         """Inner corners of the board actually in the image when it is larger than this
@@ -77,6 +102,8 @@ class Board:
         a larger board is otherwise found silently and gives a wrong calibration."""
         if self._charuco is not None:
             return None
+        if self.spec.inverted:
+            gray = 255 - gray
         ok, corners, meta = cv2.findChessboardCornersSBWithMeta(gray, self.pattern, flags=cv2.CALIB_CB_LARGER)
         if not ok or corners is None or len(corners) <= self.n_corners:
             return None

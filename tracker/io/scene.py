@@ -52,6 +52,7 @@ class BoardSpec(BaseModel):
     square_m: float = Field(gt=0)
     marker_m: float | None = Field(default=None, gt=0, description="ChArUco marker edge, metres")
     dictionary: str | None = Field(default=None, description="ChArUco aruco dictionary name")
+    inverted: bool = Field(default=False, description="printed white on black (found in the inverted image)")
 
 
 class ArmTagMount(BaseModel):
@@ -97,7 +98,8 @@ class SceneSpec(BaseModel):
     tag_family: str = "tag36h11"
     fps: float = Field(default=30.0, gt=0)
     cameras: list[str] = Field(min_length=1)
-    world_tags: list[WorldTagSpec] = Field(min_length=1)
+    # may be empty where a board wave (wave/) fixes the world frame instead (conventions.md)
+    world_tags: list[WorldTagSpec] = Field(default_factory=list)
     joints: list[JointSpec] = Field(default_factory=list)
     board: BoardSpec | None = None
     arm: ArmSpec | None = Field(default=None, description="the arm's URDF and tag mounts (joint angles)")

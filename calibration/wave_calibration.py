@@ -1,0 +1,205 @@
+"""`armtrack calibrate --dataset DIR` with a board wave (DIR/wave/): intrinsics (given, from
+calib/, or from the wave itself), the calibration graph, one bundle adjustment, the world
+frame, and the figures of the report.
+
+The world frame: the world tags' where any wave image shows them (their corners enter the
+bundle adjustment as known points); otherwise the board's own frame at its first pose seen
+by the most cameras (conventions.md), which the rig file states in a comment.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from calibration.boards import Board, BoardView
+from calibration.bundle import BundleResult, FixedPoints, bundle_adjust, initial_board_poses
+from calibration.camera_graph import BoardPose, board_pose, link_counts, spanning_poses
+from calibration.extrinsics import frame_pose, world_corners
+from calibration.intrinsics import IntrinsicsResult, calibrate_views, coverage_grid
+from calibration.wave import WaveCamera, WaveView, group_moments, observations_by_moment, read_wave
+from tracker.detect.detector import TagDetector
+from tracker.errors import DataError
+from tracker.fuse.pipeline import detector_settings
+from tracker.geometry.camera import Intrinsics
+from tracker.geometry.transforms import invert_transform, make_transform
+from tracker.io.config import DetectorConfig
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
+from tracker.offline.real_points import board_distance_errors, triangulate_observations
+
+log = logging.getLogger("armtrack.calibration")
+
+MAX_INTRINSIC_VIEWS = 40  # Zhang's method on more views of one wave adds time, not accuracy
+ROWS, COLS = ("top", "middle", "bottom"), ("left", "centre", "right")
+
+
+@dataclass
+class WaveCalibration:
+    rig: CameraRig
+    world_frame: str
+    bundle: BundleResult
+    board_views: dict[str, int]
+    links: dict[tuple[str, str], int]
+    left_out: dict[str, str]
+    intrinsics: dict[str, IntrinsicsResult | None]
+    board_distance_rms_mm: float
+    board_distance_pairs: int
+    moments: list[dict[str, WaveView]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def report_lines(self) -> list[str]:
+        b = self.bundle
+        out = [f"## extrinsics from the board wave ({len(self.moments)} instants, one bundle adjustment of "
+               f"{len(b.cameras)} cameras and {len(b.T_world_board)} board poses)",
+               f"world frame: {self.world_frame}", "",
+               "| camera | board views | corners | reprojection RMS (px) | centre sigma (mm) | rotation sigma (deg) "
+               "| links (instants shared) |", "|---|---|---|---|---|---|---|"]
+        for c in b.cameras:
+            links = ", ".join(f"{o} {n}" for (p, q), n in sorted(self.links.items()) for o in (p, q)
+                              if c in (p, q) and o != c) or "none"
+            out.append(f"| {c} | {self.board_views.get(c, 0)} | {b.corners[c]} | {b.rms_px[c]:.3f} | "
+                       f"{b.centre_sigma_mm.get(c, float('nan')):.3f} | {b.rotation_sigma_deg.get(c, float('nan')):.4f} "
+                       f"| {links} |")
+        out.append("")
+        out.append(f"board-distance RMS of the wave through this rig (corners of one instant, plain DLT): "
+                   f"{self.board_distance_rms_mm:.3f} mm over {self.board_distance_pairs} corner pairs")
+        for c, why in self.left_out.items():
+            out.append(f"LEFT OUT {c}: {why}")
+        out += [f"WARNING: {w}" for w in self.warnings]
+        return out
+
+
+def coverage_gaps(views: list[BoardView], image_size: tuple[int, int]) -> list[str]:
+    """The parts of the image (of a 3 x 3 grid: 'top-left', 'middle-centre', ...) where no
+    board corner was seen."""
+    grid = coverage_grid(views, image_size, cols=3, rows=3)
+    return [f"{ROWS[r]}-{COLS[c]}" for r in range(3) for c in range(3) if grid[r, c] == 0]
+
+
+def wave_intrinsics(cam: WaveCamera, board: Board, model: str = "pinhole") -> IntrinsicsResult:
+    """One camera's intrinsics from its own wave views (up to MAX_INTRINSIC_VIEWS spread over
+    the wave), with a warning naming the parts of the image the board never covered."""
+    views = [BoardView(f"{cam.name}:{v.frame}", v.image_px, v.object_m, v.corner_ids) for v in cam.views]
+    step = max(1, len(views) // MAX_INTRINSIC_VIEWS)
+    try:
+        r = calibrate_views(views[::step][:MAX_INTRINSIC_VIEWS], cam.image_size, board, model=model)
+    except DataError as exc:
+        raise DataError(f"{cam.path}: intrinsics of {cam.name!r} from the wave: {exc}") from None
+    gaps = coverage_gaps(views, cam.image_size)
+    r.warnings = [w for w in r.warnings if "image cells" not in w]
+    if gaps:
+        r.warnings.append(f"{cam.name}: the board never covered the image's {', '.join(gaps)}: its lens distortion "
+                          "there is extrapolated; wave the board into those parts too")
+    return r
+
+
+def _world_fixed_points(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics], scene: SceneSpec
+                        ) -> tuple[list[FixedPoints], dict[str, np.ndarray]]:
+    """The world tags' corners seen in the wave (known points of the bundle adjustment) and,
+    per camera that saw one, its world -> camera pose from the best frame (PnP)."""
+    corners_w = world_corners(scene)
+    sizes = {t.id: t.size_m for t in scene.world_tags}
+    T_wt = {t.id: np.array(t.T_world_tag) for t in scene.world_tags}
+    fixed, poses = [], {}
+    for c, cam in cams.items():
+        best = None
+        for dets in cam.world_tags.values():
+            for d in dets:
+                fixed.append(FixedPoints(c, corners_w[d.tag_id], d.corners_px))
+            r = frame_pose(intr[c], dets, corners_w, sizes, T_wt)
+            if r is not None and (best is None or r[2] < best[2]):
+                best = r
+        if best is not None:
+            poses[c] = make_transform(best[0], best[1])
+    return fixed, poses
+
+
+def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
+                   model: str = "pinhole", refine_intrinsics: bool = False, progress: bool = True,
+                   detector_cfg: DetectorConfig = DetectorConfig()) -> WaveCalibration:
+    """Calibrate every camera of scene.cameras that the wave links; the others are left out
+    with their reason (DataError only when no two cameras can be calibrated)."""
+    if scene.board is None:
+        raise DataError(f"{dataset / 'scene.json'}: a wave/ folder needs the 'board' block (which board was waved)")
+    board = Board(scene.board)
+    world_ids = {t.id for t in scene.world_tags}
+    det = TagDetector(detector_settings(detector_cfg)) if world_ids else None
+    cams, left_out = read_wave(dataset, scene.cameras, board, scene.fps, progress, (det, world_ids) if det else None)
+    if det is not None:
+        det.close()
+    warnings: list[str] = []
+    intr: dict[str, Intrinsics] = {}
+    intr_results: dict[str, IntrinsicsResult | None] = {}
+    for c, cam in list(cams.items()):
+        try:
+            if c in intrinsics_given:
+                intr[c], intr_results[c] = intrinsics_given[c], None
+            else:
+                r = wave_intrinsics(cam, board, model)
+                intr[c], intr_results[c] = r.intrinsics, r
+                warnings += r.warnings
+                log.info("%s intrinsics from the wave: RMS %.3f px from %d views", c, r.rms_px, len(r.used))
+            if intr[c].image_size != cam.image_size:
+                raise DataError(f"{cam.path}: frames are {cam.image_size[0]}x{cam.image_size[1]} px but the intrinsics "
+                                f"are for {intr[c].image_size[0]}x{intr[c].image_size[1]} px")
+        except DataError as exc:
+            left_out[c] = str(exc)
+            cams.pop(c)
+            intr.pop(c, None)
+    for c, cam in cams.items():
+        if cam.mirrored:
+            warnings.append(f"{c}: the board was found only in the mirrored image of {cam.path.name} (a mirrored "
+                            "video); its corners were mapped back to the video's pixels")
+
+    moments = group_moments(cams)
+    poses: list[dict[str, BoardPose]] = []
+    for m in moments:
+        poses.append({c: p for c, v in m.items() if (p := board_pose(v, intr[c])) is not None})
+    T_cam_root, unlinked = spanning_poses(sorted(cams), poses)
+    for c, why in unlinked.items():
+        left_out[c] = f"{cams[c].path}: {why}"
+    placed = sorted(T_cam_root)
+    if len(placed) < 2:
+        raise DataError(f"{dataset / 'wave'}: fewer than two cameras could be linked by the board: "
+                        + "; ".join(f"{c}: {w}" for c, w in left_out.items()))
+
+    fixed, tag_poses = _world_fixed_points({c: cams[c] for c in placed}, intr, scene) if world_ids else ([], {})
+    counts = {m: sum(1 for c in p if c in T_cam_root) for m, p in enumerate(poses)}
+    ref = min(counts, key=lambda m: (-counts[m], moments[m][next(iter(moments[m]))].time_s))
+    if tag_poses:
+        c = min(tag_poses, key=lambda c: placed.index(c))
+        T_root_world = invert_transform(T_cam_root[c]) @ tag_poses[c]
+        world = f"the world tags' ({sorted(world_ids)}; seen by {', '.join(sorted(tag_poses))} in the wave)"
+    else:
+        c = min((c for c in poses[ref] if c in T_cam_root), key=lambda c: poses[ref][c].rms_px)
+        T_root_world = invert_transform(T_cam_root[c]) @ poses[ref][c].T_cam_board
+        t0 = moments[ref][c].time_s
+        world = (f"the board's own frame at its first pose seen by the most cameras ({counts[ref]}: instant {ref}, "
+                 f"{c} frame {moments[ref][c].frame}, t = {t0:.3f} s); no world tag was seen")
+        fixed = []
+    T_cam_world = {c: T @ T_root_world for c, T in T_cam_root.items()}
+    T_world_board = initial_board_poses(T_cam_world, poses)
+    fit_views = {m: {c: moments[m][c] for c in p if c in T_cam_world} for m, p in enumerate(poses)}
+    fit_views = {m: v for m, v in fit_views.items() if v and m in T_world_board}
+    if not fixed:
+        T_world_board[ref] = np.eye(4)
+    ba = bundle_adjust({c: intr[c] for c in placed}, T_cam_world, T_world_board, fit_views, fixed, ref,
+                       refine_intrinsics)
+    rig = CameraRig.from_cameras([ba.cameras[c] for c in placed])
+    rms, pairs = board_distance_rms(rig, moments)
+    return WaveCalibration(rig, world, ba, {c: sum(1 for m in fit_views.values() if c in m) for c in placed},
+                           {k: n for k, n in link_counts(poses).items() if k[0] in T_cam_root and k[1] in T_cam_root},
+                           left_out, intr_results, rms, pairs, moments, warnings)
+
+
+def board_distance_rms(rig: CameraRig, moments: list[dict[str, WaveView]]) -> tuple[float, int]:
+    """The wave's board corners of one instant triangulated by plain DLT through the rig:
+    RMS of (distance between two corners - the board's) in mm, and the number of pairs."""
+    obs, board = observations_by_moment(moments)
+    pts, _, _ = triangulate_observations(rig, obs, "dlt")
+    e, _ = board_distance_errors(pts, board)
+    return (float(np.sqrt(np.mean(e**2))) * 1e3 if len(e) else float("nan")), len(e)
