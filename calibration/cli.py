@@ -173,7 +173,7 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     if a.intrinsics_dir:
         given = load_intrinsics_dir(Path(a.intrinsics_dir), read_scene(Path(a.dataset) / "scene.json").cameras)
     result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet, refine=a.refine_with_joints,
-                                  time_offsets=a.time_offsets)
+                                  time_offsets=a.time_offsets, refine_intrinsics=a.refine_intrinsics)
     for line in result.report_lines():
         print(line)
     for p in write_calibration(result, a.out):
@@ -200,17 +200,21 @@ def cmd_arm(a: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    c = sub.add_parser("calibrate", help="calibrate cameras: intrinsics from boards, extrinsics from world tags")
+    c = sub.add_parser("calibrate", help="calibrate cameras: intrinsics from boards, extrinsics from a board wave "
+                                         "or world tags")
     c.add_argument("--time-offsets", dest="time_offsets", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate each camera's clock offset (time_offset_s) from the moving joint tags "
                         "(default: when the data set has timestamps.csv files)")
-    c.add_argument("--dataset", help="data-set folder: calib/<camera>/ board images, frames/<camera>/, scene.json")
+    c.add_argument("--dataset", help="data-set folder: scene.json, calib/<camera>/ board images, frames/<camera>/, "
+                                     "wave/<camera>.mp4 (a board waved through the volume: extrinsics from it)")
     c.add_argument("--out", help="rig YAML to write (with --dataset)")
     c.add_argument("--intrinsics-dir", help="use <camera>.yaml intrinsics from this folder instead of calib/")
     c.add_argument("--model", choices=["pinhole", "fisheye"], default="pinhole")
     c.add_argument("--refine-with-joints", action="store_true",
                    help="bundle-adjust all cameras together with the joint tags seen by several cameras "
                         "(measured: better camera poses, no better tracking; see benchmarks/results.md)")
+    c.add_argument("--refine-intrinsics", action="store_true",
+                   help="with a board wave (DIR/wave/): refine every camera's intrinsics in the bundle adjustment too")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate, calibrate_cmd=None)
     cs = c.add_subparsers(dest="calibrate_cmd", metavar="STEP")

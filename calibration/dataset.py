@@ -15,6 +15,7 @@ from calibration.boards import Board
 from calibration.extrinsics import ExtrinsicsResult, calibrate_extrinsics
 from calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from calibration.refine import RefineResult, refine_rig
+from calibration.wave_calibration import WaveCalibration, calibrate_wave
 from tracker.align.offsets import OffsetEstimate, estimate_time_offsets
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
@@ -39,14 +40,23 @@ class RigCalibration:
     time_offsets: dict[str, OffsetEstimate] = field(default_factory=dict)
     reference_camera: str | None = None
     warnings: list[str] = field(default_factory=list)
+    wave: WaveCalibration | None = None  # extrinsics from the board wave, when the data set has one
+
+    @property
+    def world_frame(self) -> str:
+        return self.wave.world_frame if self.wave is not None else "the world tag's (scene.json world_tags)"
 
     def report_lines(self) -> list[str]:
         out = []
-        for name, r in self.intrinsics.items():
+        intrinsics = self.wave.intrinsics if self.wave is not None else self.intrinsics
+        for name, r in intrinsics.items():
             out.append(f"## {name} intrinsics")
             out += r.report_lines() if r is not None else ["(given, not calibrated here)"]
-        out.append("## extrinsics (per camera, world and anchor tags)")
-        out += [e.report_line() for e in self.extrinsics.values()]
+        if self.wave is not None:
+            out += self.wave.report_lines()
+        else:
+            out.append("## extrinsics (per camera, world and anchor tags)")
+            out += [e.report_line() for e in self.extrinsics.values()]
         if self.refinement is not None:
             r = self.refinement
             out.append(f"## rig refinement (all cameras together, {r.joint_observations} joint-tag observations)")
@@ -107,27 +117,32 @@ def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, 
 def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
                       max_frames: int = 60, progress: bool = True, refine: bool = False,
-                      time_offsets: bool | None = None, offset_frames: int = 300) -> tuple[RigCalibration, SceneSpec]:
+                      time_offsets: bool | None = None, offset_frames: int = 300,
+                      refine_intrinsics: bool = False) -> tuple[RigCalibration, SceneSpec]:
     """time_offsets: estimate each camera's clock offset from the moving joint tags (None:
     when the data set has timestamps.csv files, i.e. free-running cameras), from the first
-    offset_frames frames."""
+    offset_frames frames. With DIR/wave/, the extrinsics come from the board wave instead
+    (calibrate_from_wave); refine_intrinsics then refines the intrinsics in its bundle
+    adjustment too."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
-    result = RigCalibration(rig=CameraRig({}))
-    intr: dict[str, Intrinsics] = {}
+    if (dataset / "wave").is_dir():
+        return calibrate_from_wave(dataset, scene, intrinsics_given, detector_cfg, model, progress,
+                                   refine_intrinsics), scene
+    if not scene.world_tags:
+        raise DataError(f"{dataset / 'scene.json'}: world_tags is empty and there is no wave/ folder: the extrinsics "
+                        "need world tags seen in the frames, or a board waved through the volume (wave/<camera>.mp4)")
+    board = Board(scene.board) if scene.board is not None else None
+    intr, intr_results = dataset_intrinsics(dataset, scene.cameras, intrinsics_given, board, model)
     for cam in scene.cameras:
-        if cam in intrinsics_given:
-            intr[cam] = intrinsics_given[cam]
-            result.intrinsics[cam] = None
-            continue
-        if scene.board is None:
+        if cam not in intr and board is None:
             raise DataError(f"{dataset / 'scene.json'}: no 'board' given, so intrinsics of {cam!r} cannot be "
-                            f"calibrated from {dataset / 'calib' / cam}; give --intrinsics")
-        r = intrinsics_from_folder(dataset / "calib" / cam, Board(scene.board), model)
-        intr[cam] = r.intrinsics
-        result.intrinsics[cam] = r
-        log.info("%s intrinsics: RMS %.3f px from %d views", cam, r.rms_px, len(r.used))
+                            f"calibrated from {dataset / 'calib' / cam}; give --intrinsics-dir")
+        if cam not in intr:
+            raise DataError(f"{dataset / 'calib' / cam}: image folder not found (intrinsics of {cam!r}: give "
+                            "calib/<camera>/ board images or --intrinsics-dir)")
+    result = RigCalibration(rig=CameraRig({}), intrinsics=intr_results)
     sources = dataset_sources(dataset, scene.cameras)
     world_ids = {t.id for t in scene.world_tags}
     joint_sizes = {j.tag_id: j.size_m for j in scene.joints}
@@ -178,10 +193,41 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
     return result, scene
 
 
+def dataset_intrinsics(dataset: Path, cameras: list[str], given: dict[str, Intrinsics], board: Board | None,
+                       model: str) -> tuple[dict[str, Intrinsics], dict[str, IntrinsicsResult | None]]:
+    """Each camera's intrinsics: given (--intrinsics-dir), else from DIR/calib/<camera>/ when
+    it exists; cameras with neither are not in the result."""
+    intr: dict[str, Intrinsics] = {}
+    results: dict[str, IntrinsicsResult | None] = {}
+    for cam in cameras:
+        if cam in given:
+            intr[cam], results[cam] = given[cam], None
+        elif board is not None and (dataset / "calib" / cam).is_dir():
+            r = intrinsics_from_folder(dataset / "calib" / cam, board, model)
+            intr[cam], results[cam] = r.intrinsics, r
+            log.info("%s intrinsics: RMS %.3f px from %d views", cam, r.rms_px, len(r.used))
+    return intr, results
+
+
+def calibrate_from_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
+                        detector_cfg: DetectorConfig, model: str, progress: bool, refine_intrinsics: bool
+                        ) -> RigCalibration:
+    """Intrinsics from --intrinsics-dir, else calib/, else the wave itself; extrinsics from
+    the wave, the world tags seen in it fixing the world frame (calibration/wave_calibration.py)."""
+    board = Board(scene.board) if scene.board is not None else None
+    intr, results = dataset_intrinsics(dataset, scene.cameras, intrinsics_given, board, model)
+    wave = calibrate_wave(dataset, scene, intr, model, refine_intrinsics, progress, detector_cfg)
+    for cam, r in results.items():
+        if cam in wave.intrinsics and r is not None:
+            wave.intrinsics[cam] = r
+    return RigCalibration(rig=wave.rig, intrinsics=wave.intrinsics, wave=wave, warnings=list(wave.warnings))
+
+
 def write_calibration(result: RigCalibration, out: str | Path) -> list[Path]:
-    """The rig YAML, each camera's intrinsics YAML beside it, and a Markdown report."""
+    """The rig YAML (its world frame in a comment), each camera's intrinsics YAML beside it,
+    and a Markdown report."""
     out = Path(out)
-    write_rig(out, result.rig)
+    write_rig(out, result.rig, f"ArmTrack calibration. World frame: {result.world_frame}.")
     written = [out]
     for cam in result.rig:
         p = out.with_name(f"{out.stem}.{cam.name}.intrinsics.yaml")

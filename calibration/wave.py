@@ -9,7 +9,6 @@ that camera and file; the other cameras are still read.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,9 +22,15 @@ from tracker.errors import DataError
 from tracker.io.timestamps import read_timestamps
 from tracker.live.sources import VIDEO_SUFFIXES, FolderSource, VideoSource
 
-log = logging.getLogger("armtrack.calibration")
-
 MIN_CORNERS = 6  # fewer ChArUco corners in a view give no reliable board pose
+
+
+class BoardNotFound(DataError):
+    """A camera's wave was read, but the board was in none of its frames (path: the file)."""
+
+    def __init__(self, message: str, path: Path):
+        super().__init__(message)
+        self.path = path
 
 
 @dataclass(frozen=True)
@@ -110,13 +115,15 @@ def read_camera_wave(wave: Path, camera: str, board: Board, fps: float, progress
     if size is None:
         raise DataError(f"{src.path}: no frame of camera {camera!r} could be read")
     if not views and not seen:
-        raise DataError(f"{src.path}: the board ({board.describe()}) was never found in camera {camera!r}'s "
-                        f"{len(read_times)} frames (check scene.json's board: size, dictionary, inverted)")
+        raise BoardNotFound(f"{src.path}: the board ({board.describe()}) was never found in camera {camera!r}'s "
+                            f"{len(read_times)} frames (check scene.json's board: size, dictionary, inverted)",
+                            src.path)
     return WaveCamera(camera, src.path, size, tuple(read_times), tuple(views), times is not None, seen)
 
 
 def read_wave(dataset: Path, cameras: list[str], board: Board, fps: float, progress: bool = True,
-              tags: tuple[TagDetector, set[int]] | None = None) -> tuple[dict[str, WaveCamera], dict[str, str]]:
+              tags: tuple[TagDetector, set[int]] | None = None
+              ) -> tuple[dict[str, WaveCamera], dict[str, DataError]]:
     """Every camera's wave: ({camera: WaveCamera}, {camera: why it was left out})."""
     wave = Path(dataset) / "wave"
     if not wave.is_dir():
@@ -126,8 +133,7 @@ def read_wave(dataset: Path, cameras: list[str], board: Board, fps: float, progr
         try:
             out[cam] = read_camera_wave(wave, cam, board, fps, progress, tags)
         except DataError as exc:
-            problems[cam] = str(exc)
-            log.warning("%s", exc)
+            problems[cam] = exc
     return out, problems
 
 

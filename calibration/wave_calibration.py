@@ -20,7 +20,7 @@ from calibration.bundle import BundleResult, FixedPoints, bundle_adjust, initial
 from calibration.camera_graph import BoardPose, board_pose, link_counts, spanning_poses
 from calibration.extrinsics import frame_pose, world_corners
 from calibration.intrinsics import IntrinsicsResult, calibrate_views, coverage_grid
-from calibration.wave import WaveCamera, WaveView, group_moments, observations_by_moment, read_wave
+from calibration.wave import BoardNotFound, WaveCamera, WaveView, group_moments, observations_by_moment, read_wave
 from tracker.detect.detector import TagDetector
 from tracker.errors import DataError
 from tracker.fuse.pipeline import detector_settings
@@ -69,7 +69,6 @@ class WaveCalibration:
                    f"{self.board_distance_rms_mm:.3f} mm over {self.board_distance_pairs} corner pairs")
         for c, why in self.left_out.items():
             out.append(f"LEFT OUT {c}: {why}")
-        out += [f"WARNING: {w}" for w in self.warnings]
         return out
 
 
@@ -129,6 +128,11 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
     world_ids = {t.id for t in scene.world_tags}
     det = TagDetector(detector_settings(detector_cfg)) if world_ids else None
     cams, left_out = read_wave(dataset, scene.cameras, board, scene.fps, progress, (det, world_ids) if det else None)
+    if not cams and left_out and all(isinstance(e, BoardNotFound) for e in left_out.values()):
+        raise DataError(f"{dataset / 'wave'}: the board ({board.describe()}) was never found in any camera's frames "
+                        f"({', '.join(f'{c}: {e.path.name}' for c, e in left_out.items())}): check scene.json's "
+                        "board (squares, dictionary, inverted)")
+    left_out = {c: str(e) for c, e in left_out.items()}
     if det is not None:
         det.close()
     warnings: list[str] = []

@@ -169,10 +169,12 @@ def rig_to_dict(rig: CameraRig) -> dict:
     return {"cameras": cams}
 
 
-def write_rig(path: str | Path, rig: CameraRig) -> None:
+def write_rig(path: str | Path, rig: CameraRig, comment: str | None = None) -> None:
+    """comment: written above the cameras as YAML comment lines (e.g. what the world frame is)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(rig_to_dict(rig), sort_keys=False, default_flow_style=None))
+    head = "".join(f"# {line}\n" for line in comment.splitlines()) if comment else ""
+    path.write_text(head + yaml.safe_dump(rig_to_dict(rig), sort_keys=False, default_flow_style=None))
 
 
 def rig_from_dict(d: object, source: str) -> CameraRig:
