@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.sparse import csr_matrix, lil_matrix
 
 from calibration.camera_graph import BoardPose
 from calibration.wave import WaveView
@@ -99,11 +99,15 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
         if f.camera in ci:
             obs[f.camera].append((-1, f.points_w, f.image_px))
     packed = {}
+    clusters: list[np.ndarray] = []
     for c in names:
         if not obs[c]:
             continue
         moment = np.concatenate([np.full(len(o[1]), o[0]) for o in obs[c]])
         packed[c] = (moment, np.vstack([o[1] for o in obs[c]]), np.vstack([o[2] for o in obs[c]]))
+        # each view (and each tag) is one cluster of residuals: its errors move together
+        # (the instant's timing, the tag's print), which the covariance must not average away
+        clusters.append(np.concatenate([np.full(len(o[1]), len(clusters) * 100000 + k) for k, o in enumerate(obs[c])]))
 
     p0 = np.zeros(n_par)
     for n in names:
@@ -187,23 +191,26 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
     if T_ref is not None and not fixed:
         boards[reference_moment] = T_ref
     out = BundleResult(cameras, boards, rms, counts, iterations=int(sol.nfev))
-    _pose_uncertainty(out, sol, cam_off, n_par)
+    _pose_uncertainty(out, sol, cam_off, n_par, np.repeat(np.concatenate(clusters), 2))
     return out
 
 
-def _pose_uncertainty(out: BundleResult, sol, cam_off: dict[str, int], n_par: int) -> None:
-    """Each camera's centre and rotation standard deviations from the Gauss-Newton
-    covariance sigma^2 (J^T J)^-1 at the solution (J: the robust loss's weighted Jacobian,
-    sigma^2 the residuals' variance per degree of freedom)."""
-    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-    dof = max(J.shape[0] - n_par, 1)
-    s2 = 2.0 * float(sol.cost) / dof
-    try:
-        cov = np.linalg.pinv(J.T @ J) * s2
-    except np.linalg.LinAlgError:
-        return
+def _pose_uncertainty(out: BundleResult, sol, cam_off: dict[str, int], n_par: int, cluster_of_row: np.ndarray) -> None:
+    """Each camera's centre and rotation standard deviations. The Gauss-Newton covariance
+    sigma^2 (J^T J)^-1 (J: the robust loss's weighted Jacobian, sigma^2 the residuals'
+    variance per degree of freedom) takes every corner's error as independent; the errors of
+    one view are not (a timing error or a free-running camera's interpolation shifts the
+    whole board), so the cluster-robust (sandwich) covariance A (sum_g s_g s_g^T) A over the
+    views is computed too, and the larger of the two is reported."""
+    J = sol.jac.tocsr()  # sparse: least_squares was given jac_sparsity
+    s2 = 2.0 * float(sol.cost) / max(J.shape[0] - n_par, 1)
+    A = np.linalg.pinv((J.T @ J).toarray())
+    labels, inv = np.unique(cluster_of_row, return_inverse=True)
+    per_cluster = csr_matrix((np.ones(len(inv)), (inv, np.arange(len(inv)))), shape=(len(labels), len(inv)))
+    scores = (per_cluster @ J.multiply(sol.fun[:, None]).tocsr()).toarray()  # (clusters, n_par): J_g^T r_g
+    g = len(labels)
+    covariances = (A * s2, A @ (scores.T @ scores) @ A * (g / max(g - 1, 1)))
     for c, o in cam_off.items():
-        C = cov[o:o + 6, o:o + 6]
         rv, t = sol.x[o:o + 3], sol.x[o + 3:o + 6]
         # centre -R^T t: its Jacobian by central differences over (rotvec, t)
         Jc = np.zeros((3, 6))
@@ -213,9 +220,9 @@ def _pose_uncertainty(out: BundleResult, sol, cam_off: dict[str, int], n_par: in
             cp = -rotvec_to_matrix(rv + d[:3]).T @ (t + d[3:])
             cm = -rotvec_to_matrix(rv - d[:3]).T @ (t - d[3:])
             Jc[:, k] = (cp - cm) / 2e-7
-        Cc = Jc @ C @ Jc.T
-        out.centre_sigma_mm[c] = float(np.sqrt(max(np.trace(Cc), 0.0))) * 1e3
-        out.rotation_sigma_deg[c] = float(np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0))))
+        blocks = [C[o:o + 6, o:o + 6] for C in covariances]
+        out.centre_sigma_mm[c] = max(float(np.sqrt(max(np.trace(Jc @ C @ Jc.T), 0.0))) for C in blocks) * 1e3
+        out.rotation_sigma_deg[c] = max(float(np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))) for C in blocks)
 
 
 def initial_board_poses(T_cam_world: dict[str, np.ndarray], poses: list[dict[str, BoardPose]]) -> dict[int, np.ndarray]:

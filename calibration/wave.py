@@ -23,6 +23,7 @@ from tracker.io.timestamps import read_timestamps
 from tracker.live.sources import VIDEO_SUFFIXES, FolderSource, VideoSource
 
 MIN_CORNERS = 6  # fewer ChArUco corners in a view give no reliable board pose
+MAX_SAME_INSTANT_S = 0.5e-3  # a view this close to an instant is used as taken (tracker/align/timeline.py's)
 
 
 class BoardNotFound(DataError):
@@ -181,3 +182,89 @@ def group_moments(cameras: dict[str, WaveCamera], max_skew_s: float | None = Non
         for k, v in best.items():
             slots.setdefault(k, {})[cam.name] = v
     return [slots[k] for k in sorted(slots)] + alone
+
+
+def interpolate_view(cam: WaveCamera, t: float, max_gap_s: float | None = None) -> tuple[WaveView, np.ndarray] | None:
+    """The camera's board corners brought to instant t (s): per corner, Lagrange
+    interpolation (tracker/align/timeline.py's weights) through up to two of the camera's
+    consecutive frames before t and two after it in which the corner is seen; a view at t
+    itself is used as taken. Returns (the view at t, (N,) px: each corner's truncation
+    error, the change from one node fewer), or None where no corner can be interpolated
+    (no extrapolation over a gap)."""
+    from tracker.align.timeline import lagrange_weights
+
+    by_frame = {v.frame: v for v in cam.views}
+    frames = sorted(by_frame)
+    if not frames:
+        return None
+    times = np.array([by_frame[f].time_s for f in frames])
+    for v in cam.views:
+        if abs(v.time_s - t) <= 1e-6:
+            return v, np.zeros(len(v.corner_ids))
+    if max_gap_s is None:
+        max_gap_s = 1.5 * float(np.median(np.diff(cam.frame_times_s))) if len(cam.frame_times_s) > 1 else np.inf
+    i = int(np.searchsorted(times, t))
+    before = [k for k in range(i - 1, max(i - 3, -1), -1)]
+    after = [k for k in range(i, min(i + 2, len(frames)))]
+
+    def run(ks: list[int], anchor_t: float) -> list[int]:
+        out, last_t, last_f = [], anchor_t, None
+        for k in ks:
+            f = frames[k]
+            if abs(times[k] - last_t) > max_gap_s or (last_f is not None and abs(f - last_f) != 1):
+                break
+            out.append(k)
+            last_t, last_f = times[k], f
+        return out
+
+    nb, na = run(before, t), run(after, t)
+    if not nb or not na:
+        return None
+    nodes = nb[::-1] + na
+    ids, px, err, obj = [], [], [], []
+    for cid in sorted({int(c) for k in nodes for c in by_frame[frames[k]].corner_ids}):
+        use = [k for k in nodes if cid in by_frame[frames[k]].corner_ids]
+        if not any(k in nb for k in use) or not any(k in na for k in use):
+            continue
+        pts = np.array([by_frame[frames[k]].image_px[list(by_frame[frames[k]].corner_ids).index(cid)] for k in use])
+        tn = times[use]
+        p = lagrange_weights(tn, t) @ pts
+        if len(use) >= 3:
+            far = int(np.argmax(np.abs(tn - t)))
+            keep = [k for k in range(len(use)) if k != far]
+            e = float(np.linalg.norm(p - lagrange_weights(tn[keep], t) @ pts[keep]))
+        else:
+            e = 0.0  # linear through two frames: no lower order to compare with
+        v0 = by_frame[frames[use[0]]]
+        ids.append(cid)
+        px.append(p)
+        err.append(e)
+        obj.append(v0.object_m[list(v0.corner_ids).index(cid)])
+    if len(ids) < MIN_CORNERS:
+        return None
+    nearest = by_frame[frames[min(nodes, key=lambda k: abs(times[k] - t))]]
+    view = WaveView(cam.name, nearest.frame, float(t), np.array(ids), np.array(px), np.array(obj), nearest.mirrored)
+    return view, np.array(err)
+
+
+def align_moments(cameras: dict[str, WaveCamera], moments: list[dict[str, WaveView]]) -> list[dict[str, WaveView]]:
+    """Each moment's views brought to one instant: the time of its view by the camera that
+    read the most frames (group_moments' instants), else of its earliest view; every other
+    camera's corners interpolated to it (interpolate_view). A view that cannot be (the board
+    at the edge of that camera's run of frames) leaves the moment unless it was taken within
+    MAX_SAME_INSTANT_S of the instant: the board moves between exposures, and a view as
+    taken a few ms off is centimetres off on a brisk wave."""
+    if not cameras:
+        return moments
+    ref = max(cameras.values(), key=lambda c: len(c.frame_times_s)).name
+    out = []
+    for m in moments:
+        t = m[ref].time_s if ref in m else min(v.time_s for v in m.values())
+        aligned = {}
+        for c, v in m.items():
+            if abs(v.time_s - t) <= MAX_SAME_INSTANT_S:
+                aligned[c] = v
+            elif (got := interpolate_view(cameras[c], t)) is not None:
+                aligned[c] = got[0]
+        out.append(aligned)
+    return out

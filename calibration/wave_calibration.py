@@ -20,7 +20,8 @@ from calibration.bundle import BundleResult, FixedPoints, bundle_adjust, initial
 from calibration.camera_graph import BoardPose, board_pose, link_counts, spanning_poses
 from calibration.extrinsics import frame_pose, world_corners
 from calibration.intrinsics import IntrinsicsResult, calibrate_views, coverage_grid
-from calibration.wave import BoardNotFound, WaveCamera, WaveView, group_moments, observations_by_moment, read_wave
+from calibration.wave import BoardNotFound, WaveCamera, WaveView, align_moments, group_moments, observations_by_moment, read_wave
+from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
 from tracker.errors import DataError
 from tracker.fuse.pipeline import detector_settings
@@ -99,29 +100,41 @@ def wave_intrinsics(cam: WaveCamera, board: Board, model: str = "pinhole") -> In
 def _world_fixed_points(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics], scene: SceneSpec
                         ) -> tuple[list[FixedPoints], dict[str, np.ndarray]]:
     """The world tags' corners seen in the wave (known points of the bundle adjustment) and,
-    per camera that saw one, its world -> camera pose from the best frame (PnP)."""
+    per camera that saw one, its world -> camera pose from them (PnP). The tags and the
+    cameras do not move: each camera's detections of one tag over the wave are one
+    measurement (their median corners), not as many independent ones as it has frames
+    (which would make the tags' weight, and the poses' confidence, grow with the wave's
+    length while their detection bias stays)."""
     corners_w = world_corners(scene)
     sizes = {t.id: t.size_m for t in scene.world_tags}
     T_wt = {t.id: np.array(t.T_world_tag) for t in scene.world_tags}
     fixed, poses = [], {}
     for c, cam in cams.items():
-        best = None
+        by_tag: dict[int, list[np.ndarray]] = {}
         for dets in cam.world_tags.values():
             for d in dets:
-                fixed.append(FixedPoints(c, corners_w[d.tag_id], d.corners_px))
-            r = frame_pose(intr[c], dets, corners_w, sizes, T_wt)
-            if r is not None and (best is None or r[2] < best[2]):
-                best = r
-        if best is not None:
-            poses[c] = make_transform(best[0], best[1])
+                by_tag.setdefault(d.tag_id, []).append(d.corners_px)
+        if not by_tag:
+            continue
+        medians = []
+        for tag_id, corners in sorted(by_tag.items()):
+            px = np.median(np.array(corners), axis=0)
+            fixed.append(FixedPoints(c, corners_w[tag_id], px))
+            medians.append(TagDetection.from_points(c, 0, tag_id, np.vstack([px.mean(axis=0), px]), 0.0, 0, 0.0))
+        r = frame_pose(intr[c], medians, corners_w, sizes, T_wt)
+        if r is not None:
+            poses[c] = make_transform(r[0], r[1])
     return fixed, poses
 
 
 def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
                    model: str = "pinhole", refine_intrinsics: bool = False, progress: bool = True,
-                   detector_cfg: DetectorConfig = DetectorConfig()) -> WaveCalibration:
+                   detector_cfg: DetectorConfig = DetectorConfig(), align: str = "interpolate") -> WaveCalibration:
     """Calibrate every camera of scene.cameras that the wave links; the others are left out
-    with their reason (DataError only when no two cameras can be calibrated)."""
+    with their reason (DataError only when no two cameras can be calibrated). align: how the
+    views of free-running cameras are brought to one instant for the bundle adjustment,
+    "interpolate" (each corner, align_moments) or "nearest" (each camera's nearest frame as
+    taken)."""
     if scene.board is None:
         raise DataError(f"{dataset / 'scene.json'}: a wave/ folder needs the 'board' block (which board was waved)")
     board = Board(scene.board)
@@ -160,8 +173,9 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
                             "video); its corners were mapped back to the video's pixels")
 
     moments = group_moments(cams)
+    fit_moments = align_moments(cams, moments) if align == "interpolate" else moments
     poses: list[dict[str, BoardPose]] = []
-    for m in moments:
+    for m in fit_moments:
         poses.append({c: p for c, v in m.items() if (p := board_pose(v, intr[c])) is not None})
     T_cam_root, unlinked = spanning_poses(sorted(cams), poses)
     for c, why in unlinked.items():
@@ -187,7 +201,7 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
         fixed = []
     T_cam_world = {c: T @ T_root_world for c, T in T_cam_root.items()}
     T_world_board = initial_board_poses(T_cam_world, poses)
-    fit_views = {m: {c: moments[m][c] for c in p if c in T_cam_world} for m, p in enumerate(poses)}
+    fit_views = {m: {c: fit_moments[m][c] for c in p if c in T_cam_world} for m, p in enumerate(poses)}
     fit_views = {m: v for m, v in fit_views.items() if v and m in T_world_board}
     if not fixed:
         T_world_board[ref] = np.eye(4)

@@ -1,0 +1,64 @@
+"""A simulated board wave with known truth: three free-running cameras (phases 0 / 11 / 22 ms,
+0.5 ms timestamp noise, 10 fps: a six-second wave at up to ~0.5 m/s) and a fourth that sees
+the board in only 5 of its 60 frames,
+calibrated by `calibrate --dataset` (the world tags in view fix the world frame) and
+compared with the true rig."""
+
+import numpy as np
+import pytest
+
+from calibration.dataset import calibrate_dataset, load_intrinsics_dir
+from tracker.io.config import SimCameraSpec, default_sim_settings
+from tracker.io.rig import read_rig
+from tracker.io.scene import read_scene
+from tracker.geometry.transforms import rotation_angle_deg
+from tracker.sim.scene import SimWorld
+from tracker.sim.wave import write_wave_dataset
+
+FRAMES = 60
+
+
+@pytest.fixture(scope="module")
+def wave_dataset(tmp_path_factory):
+    base = default_sim_settings(free_running=True)
+    late = SimCameraSpec(name="cam3", position_m=(0.3, -1.4, 1.5), phase_s=0.016, timestamp_jitter_s=0.0005)
+    world = SimWorld(base.model_copy(update={"cameras": [*base.cameras, late], "fps": 10.0}))
+    out = tmp_path_factory.mktemp("wave_sim")
+    return write_wave_dataset(world, out, FRAMES, visible_frames={"cam3": 5}, progress=False)
+
+
+@pytest.fixture(scope="module")
+def calibrated(wave_dataset):
+    scene = read_scene(wave_dataset / "scene.json")
+    result, _ = calibrate_dataset(wave_dataset, load_intrinsics_dir(wave_dataset / "intrinsics", scene.cameras),
+                                  progress=False)
+    return result, read_rig(wave_dataset / "rig_true.yaml")
+
+
+def _errors(rig, true):
+    return {c.name: (float(np.linalg.norm(c.center_w - true[c.name].center_w)) * 1e3,
+                     rotation_angle_deg(c.R, true[c.name].R)) for c in rig}
+
+
+def test_free_running_wave_recovers_the_true_rig(calibrated):
+    result, true = calibrated
+    wave = result.wave
+    assert wave.world_frame.startswith("the world tags'")
+    err = _errors(result.rig, true)
+    print({c: (f"{e[0]:.3f} mm", f"{e[1]:.4f} deg", f"sigma {wave.bundle.centre_sigma_mm[c]:.3f} mm") for c, e in err.items()})
+    for c in ("cam0", "cam1", "cam2"):
+        assert err[c][0] < 1.0  # measured 0.42-0.81 mm (the issue's bound; a 2 s wave at 30 fps: 1.1-1.7 mm)
+        assert err[c][1] < 0.05  # measured 0.018-0.025 deg
+        assert wave.board_views[c] >= 50  # measured 53-60 of 60
+    for c, (mm, _) in err.items():  # the pose uncertainty is honest: each error within 3 sigma
+        assert mm < 3 * wave.bundle.centre_sigma_mm[c]
+
+
+def test_camera_seeing_the_board_five_times_is_calibrated_with_a_larger_uncertainty(calibrated):
+    result, true = calibrated
+    wave = result.wave
+    assert "cam3" in result.rig.names and wave.board_views["cam3"] <= 5
+    others = max(wave.bundle.centre_sigma_mm[c] for c in ("cam0", "cam1", "cam2"))
+    assert wave.bundle.centre_sigma_mm["cam3"] > 1.5 * others  # measured 1.24 mm vs 0.55-0.73 mm
+    mm, deg = _errors(result.rig, true)["cam3"]  # measured 2.37 mm, 0.070 deg
+    assert mm < 3 * wave.bundle.centre_sigma_mm["cam3"] and deg < 3 * wave.bundle.rotation_sigma_deg["cam3"]
