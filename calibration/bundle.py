@@ -26,7 +26,7 @@ from calibration.wave import WaveView
 from tracker.geometry.camera import Camera, Intrinsics
 from tracker.geometry.transforms import invert_transform, make_transform, matrix_to_rotvec, rotvec_to_matrix
 
-HUBER_PX = 1.0
+ROBUST_PX = 1.0  # soft L1: quadratic under ~1 px, linear beyond (scipy's Huber converged 30x slower here)
 
 
 @dataclass(frozen=True)
@@ -169,8 +169,8 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
             if idx[k] >= 0:
                 S[r:r + 2, board_off + 6 * idx[k]:board_off + 6 * idx[k] + 6] = 1
             r += 2
-    sol = least_squares(residuals, p0, jac_sparsity=S.tocsr(), loss="huber", f_scale=HUBER_PX, x_scale="jac",
-                        method="trf", tr_solver="lsmr", xtol=1e-10, ftol=1e-10,
+    sol = least_squares(residuals, p0, jac_sparsity=S.tocsr(), loss="soft_l1", f_scale=ROBUST_PX, x_scale="jac",
+                        method="trf", tr_solver="lsmr", xtol=1e-8, ftol=1e-8,
                         max_nfev=200)
     res = residuals(sol.x).reshape(-1, 2)
 

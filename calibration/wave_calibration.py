@@ -19,8 +19,10 @@ from calibration.boards import Board, BoardView
 from calibration.bundle import BundleResult, FixedPoints, bundle_adjust, initial_board_poses
 from calibration.camera_graph import BoardPose, board_pose, link_counts, spanning_poses
 from calibration.extrinsics import frame_pose, world_corners
+from calibration.wave_offsets import estimate_wave_offsets, shift_times
 from calibration.intrinsics import IntrinsicsResult, calibrate_views, coverage_grid
 from calibration.wave import BoardNotFound, WaveCamera, WaveView, align_moments, group_moments, observations_by_moment, read_wave
+from tracker.align.offsets import OffsetEstimate
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
 from tracker.errors import DataError
@@ -51,6 +53,7 @@ class WaveCalibration:
     board_distance_pairs: int
     moments: list[dict[str, WaveView]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    time_offsets: dict[str, OffsetEstimate] = field(default_factory=dict)
 
     def report_lines(self) -> list[str]:
         b = self.bundle
@@ -68,6 +71,14 @@ class WaveCalibration:
         out.append("")
         out.append(f"board-distance RMS of the wave through this rig (corners of one instant, plain DLT): "
                    f"{self.board_distance_rms_mm:.3f} mm over {self.board_distance_pairs} corner pairs")
+        if self.time_offsets:
+            out.append("")
+            ref = next(iter(self.time_offsets))
+            out.append(f"clock offsets from the moving board (against {ref}; corrected time = reported - "
+                       "time_offset_s):")
+            for e in list(self.time_offsets.values())[1:]:
+                out.append(f"{e.camera}: time_offset_s {e.time_offset_s * 1e3:+.2f} ms; pair residual "
+                           f"{e.cost_at_zero_px:.3f} px at 0 ms -> {e.cost_px:.3f} px, {e.observations} corners")
         for c, why in self.left_out.items():
             out.append(f"LEFT OUT {c}: {why}")
         return out
@@ -129,12 +140,15 @@ def _world_fixed_points(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics]
 
 def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
                    model: str = "pinhole", refine_intrinsics: bool = False, progress: bool = True,
-                   detector_cfg: DetectorConfig = DetectorConfig(), align: str = "interpolate") -> WaveCalibration:
+                   detector_cfg: DetectorConfig = DetectorConfig(), align: str = "interpolate",
+                   time_offsets: bool | None = None) -> WaveCalibration:
     """Calibrate every camera of scene.cameras that the wave links; the others are left out
     with their reason (DataError only when no two cameras can be calibrated). align: how the
     views of free-running cameras are brought to one instant for the bundle adjustment,
     "interpolate" (each corner, align_moments) or "nearest" (each camera's nearest frame as
-    taken)."""
+    taken). time_offsets: estimate each camera's clock offset from the moving board (None:
+    when the cameras are free-running, i.e. have timestamps), then fit again on the
+    corrected times."""
     if scene.board is None:
         raise DataError(f"{dataset / 'scene.json'}: a wave/ folder needs the 'board' block (which board was waved)")
     board = Board(scene.board)
@@ -172,22 +186,57 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
             warnings.append(f"{c}: the board was found only in the mirrored image of {cam.path.name} (a mirrored "
                             "video); its corners were mapped back to the video's pixels")
 
+    fit = _fit_rig(cams, intr, scene, align, refine_intrinsics)
+    for c, why in fit.unlinked.items():
+        left_out[c] = f"{cams[c].path}: {why}"
+    if len(fit.placed) < 2:
+        raise DataError(f"{dataset / 'wave'}: fewer than two cameras could be linked by the board: "
+                        + "; ".join(f"{c}: {w}" for c, w in left_out.items()))
+    offsets: dict[str, OffsetEstimate] = {}
+    free = [c for c in fit.placed if cams[c].free_running]
+    if (time_offsets if time_offsets is not None else bool(free)) and len(fit.placed) >= 2:
+        rig0 = CameraRig.from_cameras([fit.bundle.cameras[c] for c in fit.placed])
+        offsets = estimate_wave_offsets({c: cams[c] for c in fit.placed}, rig0)
+        if any(e.time_offset_s != 0.0 for e in offsets.values()):  # fit again on the corrected times
+            cams = {c: shift_times(cam, offsets[c].time_offset_s) if c in offsets else cam for c, cam in cams.items()}
+            fit = _fit_rig({c: cams[c] for c in fit.placed}, intr, scene, align, refine_intrinsics)
+    ba = fit.bundle
+    rig = CameraRig.from_cameras([ba.cameras[c].with_time_offset(offsets[c].time_offset_s if c in offsets else 0.0)
+                                  for c in fit.placed])
+    rms, pairs = board_distance_rms(rig, fit.moments)
+    return WaveCalibration(rig, fit.world_frame, ba, {c: sum(1 for m in fit.views.values() if c in m) for c in fit.placed},
+                           fit.links, left_out, intr_results, rms, pairs, fit.moments, warnings, offsets)
+
+
+@dataclass
+class _Fit:
+    bundle: BundleResult
+    world_frame: str
+    placed: list[str]
+    unlinked: dict[str, str]
+    moments: list[dict[str, WaveView]]  # as grouped (each view as taken)
+    views: dict[int, dict[str, WaveView]]  # what the bundle adjustment fitted (brought to each instant)
+    links: dict[tuple[str, str], int]
+
+
+def _fit_rig(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics], scene: SceneSpec, align: str,
+             refine_intrinsics: bool) -> _Fit:
+    """Group the views by instant, bring them to it, link the cameras, place them along the
+    best-linked pairs, fix the world frame and adjust everything together."""
     moments = group_moments(cams)
     fit_moments = align_moments(cams, moments) if align == "interpolate" else moments
     poses: list[dict[str, BoardPose]] = []
     for m in fit_moments:
         poses.append({c: p for c, v in m.items() if (p := board_pose(v, intr[c])) is not None})
     T_cam_root, unlinked = spanning_poses(sorted(cams), poses)
-    for c, why in unlinked.items():
-        left_out[c] = f"{cams[c].path}: {why}"
     placed = sorted(T_cam_root)
+    links = {k: n for k, n in link_counts(poses).items() if k[0] in T_cam_root and k[1] in T_cam_root}
     if len(placed) < 2:
-        raise DataError(f"{dataset / 'wave'}: fewer than two cameras could be linked by the board: "
-                        + "; ".join(f"{c}: {w}" for c, w in left_out.items()))
-
+        return _Fit(BundleResult({}, {}, {}, {}), "", placed, unlinked, moments, {}, links)
+    world_ids = {t.id for t in scene.world_tags}
     fixed, tag_poses = _world_fixed_points({c: cams[c] for c in placed}, intr, scene) if world_ids else ([], {})
     counts = {m: sum(1 for c in p if c in T_cam_root) for m, p in enumerate(poses)}
-    ref = min(counts, key=lambda m: (-counts[m], moments[m][next(iter(moments[m]))].time_s))
+    ref = min(counts, key=lambda m: (-counts[m], min(v.time_s for v in moments[m].values())))
     if tag_poses:
         c = min(tag_poses, key=lambda c: placed.index(c))
         T_root_world = invert_transform(T_cam_root[c]) @ tag_poses[c]
@@ -195,23 +244,18 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
     else:
         c = min((c for c in poses[ref] if c in T_cam_root), key=lambda c: poses[ref][c].rms_px)
         T_root_world = invert_transform(T_cam_root[c]) @ poses[ref][c].T_cam_board
-        t0 = moments[ref][c].time_s
         world = (f"the board's own frame at its first pose seen by the most cameras ({counts[ref]}: instant {ref}, "
-                 f"{c} frame {moments[ref][c].frame}, t = {t0:.3f} s); no world tag was seen")
+                 f"{c} frame {fit_moments[ref][c].frame}, t = {fit_moments[ref][c].time_s:.3f} s); "
+                 "no world tag was seen")
         fixed = []
     T_cam_world = {c: T @ T_root_world for c, T in T_cam_root.items()}
     T_world_board = initial_board_poses(T_cam_world, poses)
-    fit_views = {m: {c: fit_moments[m][c] for c in p if c in T_cam_world} for m, p in enumerate(poses)}
-    fit_views = {m: v for m, v in fit_views.items() if v and m in T_world_board}
+    views = {m: {c: fit_moments[m][c] for c in p if c in T_cam_world} for m, p in enumerate(poses)}
+    views = {m: v for m, v in views.items() if v and m in T_world_board}
     if not fixed:
         T_world_board[ref] = np.eye(4)
-    ba = bundle_adjust({c: intr[c] for c in placed}, T_cam_world, T_world_board, fit_views, fixed, ref,
-                       refine_intrinsics)
-    rig = CameraRig.from_cameras([ba.cameras[c] for c in placed])
-    rms, pairs = board_distance_rms(rig, moments)
-    return WaveCalibration(rig, world, ba, {c: sum(1 for m in fit_views.values() if c in m) for c in placed},
-                           {k: n for k, n in link_counts(poses).items() if k[0] in T_cam_root and k[1] in T_cam_root},
-                           left_out, intr_results, rms, pairs, moments, warnings)
+    ba = bundle_adjust({c: intr[c] for c in placed}, T_cam_world, T_world_board, views, fixed, ref, refine_intrinsics)
+    return _Fit(ba, world, placed, unlinked, moments, views, links)
 
 
 def board_distance_rms(rig: CameraRig, moments: list[dict[str, WaveView]]) -> tuple[float, int]:
