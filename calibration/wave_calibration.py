@@ -159,9 +159,19 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
         raise DataError(f"{dataset / 'wave'}: the board ({board.describe()}) was never found in any camera's frames "
                         f"({', '.join(f'{c}: {e.path.name}' for c, e in left_out.items())}): check scene.json's "
                         "board (squares, dictionary, inverted)")
-    left_out = {c: str(e) for c, e in left_out.items()}
     if det is not None:
         det.close()
+    return calibrate_wave_cameras(cams, {c: str(e) for c, e in left_out.items()}, scene, intrinsics_given, model,
+                                  refine_intrinsics, align, time_offsets, dataset / "wave")
+
+
+def calibrate_wave_cameras(cams: dict[str, WaveCamera], left_out: dict[str, str], scene: SceneSpec,
+                           intrinsics_given: dict[str, Intrinsics], model: str = "pinhole",
+                           refine_intrinsics: bool = False, align: str = "interpolate",
+                           time_offsets: bool | None = None, where: Path = Path("wave")) -> WaveCalibration:
+    """calibrate_wave on waves already read (e.g. a part of them, to score the rest)."""
+    board = Board(scene.board)
+    cams, left_out = dict(cams), dict(left_out)
     warnings: list[str] = []
     intr: dict[str, Intrinsics] = {}
     intr_results: dict[str, IntrinsicsResult | None] = {}
@@ -190,7 +200,7 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
     for c, why in fit.unlinked.items():
         left_out[c] = f"{cams[c].path}: {why}"
     if len(fit.placed) < 2:
-        raise DataError(f"{dataset / 'wave'}: fewer than two cameras could be linked by the board: "
+        raise DataError(f"{where}: fewer than two cameras could be linked by the board: "
                         + "; ".join(f"{c}: {w}" for c, w in left_out.items()))
     offsets: dict[str, OffsetEstimate] = {}
     free = [c for c in fit.placed if cams[c].free_running]

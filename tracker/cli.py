@@ -44,8 +44,21 @@ def cmd_sim(a: argparse.Namespace) -> int:
         updates["seed"] = a.seed
     if updates:
         sim = sim.model_copy(update=updates)
-    out = write_dataset(sim, a.out, with_calib=not a.no_calib)
-    print(f"data set written to {out}/ (frames/, calib/, scene.json, gt.csv); true rig: {out / 'rig_true.yaml'}")
+    if a.wave is not None and a.wave < 10:
+        raise ConfigError(f"--wave: expected at least 10 frames of the board wave, got {a.wave}")
+    out = write_dataset(sim, a.out, with_calib=not a.no_calib and a.wave is None)
+    if a.wave is not None:
+        import json
+
+        from tracker.sim.scene import SimWorld
+        from tracker.sim.wave import WAVE_BOARD, write_wave
+
+        write_wave(SimWorld(sim), out, a.wave)
+        scene = json.loads((out / "scene.json").read_text())
+        scene["board"] = WAVE_BOARD.model_dump(exclude_none=True)  # the waved board (intrinsics come from it too)
+        (out / "scene.json").write_text(json.dumps(scene, indent=2) + "\n")
+    print(f"data set written to {out}/ (frames/, {'wave/' if a.wave else 'calib/'}, scene.json, gt.csv); "
+          f"true rig: {out / 'rig_true.yaml'}")
     return 0
 
 
@@ -109,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, help="number of frame sets")
     s.add_argument("--seed", type=int)
     s.add_argument("--no-calib", action="store_true", help="skip the calibration board views")
+    s.add_argument("--wave", type=int, metavar="N", help="also N frames per camera of a ChArUco board waved through "
+                   "the volume (wave/, instead of calib/: `calibrate --dataset` then takes intrinsics and "
+                   "extrinsics from it); one pass of the wave takes N / fps seconds")
     s.set_defaults(func=cmd_sim)
 
     t = sub.add_parser("track", help="offline tracking of a data set or configured files -> poses JSON Lines")
