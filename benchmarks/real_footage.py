@@ -32,7 +32,10 @@ from calibration.boards import Board  # noqa: E402
 from calibration.dataset import load_intrinsics_dir  # noqa: E402
 from calibration.wave import group_moments, read_wave  # noqa: E402
 from calibration.wave_calibration import board_distance_rms, calibrate_wave_cameras  # noqa: E402
+from tracker.detect.detector import TagDetector  # noqa: E402
+from tracker.fuse.pipeline import detector_settings  # noqa: E402
 from tracker.geometry.transforms import rotation_angle_deg  # noqa: E402
+from tracker.io.config import DetectorConfig  # noqa: E402
 from tracker.io.config import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.io.rig import read_rig  # noqa: E402
 from tracker.io.scene import read_scene  # noqa: E402
@@ -46,9 +49,9 @@ CONFIGS = {  # label -> (intrinsics given, calibrate_wave_cameras options)
     "intrinsics given, corners interpolated, clock offsets (default)": (True, {}),
     "intrinsics given, each camera's nearest frame as taken": (True, {"align": "nearest"}),
     "intrinsics given, interpolated, no clock offsets": (True, {"time_offsets": False}),
-    "intrinsics given, refined in the adjustment": (True, {"refine_intrinsics": True}),
-    "videos alone (intrinsics from the wave)": (False, {}),
-    "videos alone, intrinsics refined in the adjustment": (False, {"refine_intrinsics": True}),
+    "intrinsics given, refined in the adjustment (--refine-intrinsics)": (True, {"refine_intrinsics": True}),
+    "videos alone: intrinsics from the wave, refined in the adjustment (default)": (False, {}),
+    "videos alone: intrinsics from the wave, not refined": (False, {"refine_intrinsics": False}),
 }
 
 
@@ -71,13 +74,15 @@ def footage_rows() -> tuple[list, str]:
         t0 = time.time()
         full = calibrate_wave_cameras(cams, {}, scene, given if with_intr else {}, **opts)
         secs = time.time() - t0
-        held = [board_distance_rms(calibrate_wave_cameras(halves[k], {}, scene, given if with_intr else {},
-                                                          **opts).rig, scored[1 - k])[0] for k in (0, 1)]
-        rows.append([label, f"{full.board_distance_rms_mm:.3f}", f"{held[0]:.3f}", f"{held[1]:.3f}", f"{secs:.1f}"])
+        cells = []
+        for k in (0, 1):  # calibrated on one half, scored on the other (caliscope's rig: on the same cameras)
+            rig = calibrate_wave_cameras(halves[k], {}, scene, given if with_intr else {}, **opts).rig
+            ours, _ = board_distance_rms(rig, scored[1 - k])
+            theirs, _ = board_distance_rms(caliscope.subset(rig.names), scored[1 - k])
+            cells.append(f"{ours:.3f} ({theirs:.3f}, {len(rig)} cameras)")
+        rows.append([label, f"{full.board_distance_rms_mm:.3f}", *cells, f"{secs:.1f}"])
     ref_all, _ = board_distance_rms(caliscope, group_moments(cams))
-    ref = [board_distance_rms(caliscope, scored[1 - k])[0] for k in (0, 1)]
-    rows.append(["caliscope's own calibration (caliscope_rig.yaml)", f"{ref_all:.3f}", f"{ref[0]:.3f}",
-                 f"{ref[1]:.3f}", "-"])
+    rows.append(["caliscope's own calibration (caliscope_rig.yaml, from all frames)", f"{ref_all:.3f}", "-", "-", "-"])
     note = f"{sum(len(w.views) for w in cams.values())} board views in {len(cams)} cameras; not read: {problems or 'none'}"
     return rows, note
 
@@ -89,7 +94,9 @@ def sim_rows(tmp: Path) -> list:
     world = SimWorld(base.model_copy(update={"cameras": [*cams, late], "fps": 10.0}))
     ds = write_wave_dataset(world, tmp / "wave_sim", 60, visible_frames={"cam3": 5}, progress=False)
     scene = read_scene(ds / "scene.json")
-    waves, _ = read_wave(ds, scene.cameras, Board(scene.board), scene.fps, progress=False)
+    det = TagDetector(detector_settings(DetectorConfig()))
+    waves, _ = read_wave(ds, scene.cameras, Board(scene.board), scene.fps, progress=False,
+                         tags=(det, {t.id for t in scene.world_tags}))
     given = load_intrinsics_dir(ds / "intrinsics", scene.cameras)
     true = read_rig(ds / "rig_true.yaml")
     rows = []
@@ -119,7 +126,8 @@ def tracked_rows(tmp: Path) -> list:
         write_intrinsics(intr / f"{c.name}.yaml", c.intrinsics)
     rows = []
     for label, args in (("true rig", None), ("intrinsics given (true)", ["--intrinsics-dir", intr]),
-                        ("videos alone", []), ("videos alone, --refine-intrinsics", ["--refine-intrinsics"])):
+                        ("videos alone (default: intrinsics from the wave, refined)", []),
+                        ("videos alone, --no-refine-intrinsics", ["--no-refine-intrinsics"])):
         rig = ds / "rig_true.yaml"
         if args is not None:
             rig = tmp / f"rig_{len(rows)}.yaml"
@@ -141,7 +149,8 @@ def main() -> None:
         out.append("### Real footage: caliscope-4cam's four webcams, 48 frames each at 6 fps, free-running\n\n"
                    "Board-distance RMS (mm): corners of one instant (each camera's frame nearest the instant), plain "
                    "DLT through the rig, against the board. 'held out': calibrated on one half of the wave (frames "
-                   f"before / after the middle), scored on the other. {note}.\n\n" +
+                   f"before / after the middle), scored on the other, with caliscope's rig (calibrated on all frames) on the same cameras and "
+                   f"detections in brackets. {note}.\n\n" +
                    md_table(["calibration", "all frames mm", "1st half -> 2nd mm", "2nd half -> 1st mm",
                              "seconds (all)"], rows) + "\n")
     with tempfile.TemporaryDirectory() as tmp:

@@ -14,6 +14,7 @@ hundred unknowns and scipy is already a dependency.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import cv2
@@ -72,16 +73,16 @@ def _project(points_c: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) 
 def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.ndarray],
                   T_world_board0: dict[int, np.ndarray], views: dict[int, dict[str, WaveView]],
                   fixed: list[FixedPoints] = (), reference_moment: int | None = None,
-                  refine_intrinsics: bool = False) -> BundleResult:
+                  refine_intrinsics: Collection[str] = ()) -> BundleResult:
     """views: moment -> camera -> view (only the cameras and moments to fit); T_cam_world0:
     initial world -> camera poses; T_world_board0: initial board poses per moment.
     reference_moment: the board pose held at its initial value when no fixed points are
-    given (the gauge)."""
+    given (the gauge). refine_intrinsics: the cameras whose intrinsics are fitted too."""
     names = sorted(T_cam_world0)
     ci = {n: i for i, n in enumerate(names)}
     moments = sorted(m for m in T_world_board0 if not (not fixed and m == reference_moment))
     mi = {m: i for i, m in enumerate(moments)}
-    n_intr = {n: 4 + intrinsics[n].dist.size for n in names} if refine_intrinsics else {n: 0 for n in names}
+    n_intr = {n: 4 + intrinsics[n].dist.size if n in refine_intrinsics else 0 for n in names}
     cam_off, off = {}, 0
     for n in names:
         cam_off[n] = off
@@ -113,7 +114,7 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
     for n in names:
         T = T_cam_world0[n]
         p0[cam_off[n]:cam_off[n] + 6] = np.concatenate([matrix_to_rotvec(T[:3, :3]), T[:3, 3]])
-        if refine_intrinsics:
+        if n_intr[n]:
             p0[cam_off[n] + 6:cam_off[n] + 6 + n_intr[n]] = _intrinsic_vector(intrinsics[n])
     for m in moments:
         T = T_world_board0[m]
@@ -148,7 +149,7 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
             o = cam_off[c]
             R = rotvec_to_matrix(p[o:o + 3])
             Xc = Xw @ R.T + p[o + 3:o + 6]
-            if refine_intrinsics:
+            if n_intr[c]:
                 vec = p[o + 6:o + 6 + n_intr[c]]
                 K = np.array([[vec[0], 0, vec[2]], [0, vec[1], vec[3]], [0, 0, 1]])
                 dist = vec[4:]
@@ -178,7 +179,7 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
     r = 0
     for c in names:
         o = cam_off[c]
-        intr = _intrinsics_from(sol.x[o + 6:o + 6 + n_intr[c]], intrinsics[c]) if refine_intrinsics else intrinsics[c]
+        intr = _intrinsics_from(sol.x[o + 6:o + 6 + n_intr[c]], intrinsics[c]) if n_intr[c] else intrinsics[c]
         n = len(packed[c][0]) if c in packed else 0
         rc = res[r:r + n]
         r += n

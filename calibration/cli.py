@@ -213,8 +213,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--refine-with-joints", action="store_true",
                    help="bundle-adjust all cameras together with the joint tags seen by several cameras "
                         "(measured: better camera poses, no better tracking; see benchmarks/results.md)")
-    c.add_argument("--refine-intrinsics", action="store_true",
-                   help="with a board wave (DIR/wave/): refine every camera's intrinsics in the bundle adjustment too")
+    c.add_argument("--refine-intrinsics", action=argparse.BooleanOptionalAction, default=None,
+                   help="with a board wave (DIR/wave/): fit every camera's intrinsics in the bundle adjustment too "
+                        "(default: only those calibrated from the wave itself)")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_calibrate, calibrate_cmd=None)
     cs = c.add_subparsers(dest="calibrate_cmd", metavar="STEP")

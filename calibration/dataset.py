@@ -118,12 +118,12 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
                       max_frames: int = 60, progress: bool = True, refine: bool = False,
                       time_offsets: bool | None = None, offset_frames: int = 300,
-                      refine_intrinsics: bool = False) -> tuple[RigCalibration, SceneSpec]:
+                      refine_intrinsics: bool | None = None) -> tuple[RigCalibration, SceneSpec]:
     """time_offsets: estimate each camera's clock offset from the moving joint tags (None:
     when the data set has timestamps.csv files, i.e. free-running cameras), from the first
     offset_frames frames. With DIR/wave/, the extrinsics come from the board wave instead
-    (calibrate_from_wave); refine_intrinsics then refines the intrinsics in its bundle
-    adjustment too."""
+    (calibrate_from_wave); refine_intrinsics: the intrinsics fitted in its bundle adjustment
+    too (None: those from the wave itself)."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
@@ -210,7 +210,7 @@ def dataset_intrinsics(dataset: Path, cameras: list[str], given: dict[str, Intri
 
 
 def calibrate_from_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
-                        detector_cfg: DetectorConfig, model: str, progress: bool, refine_intrinsics: bool
+                        detector_cfg: DetectorConfig, model: str, progress: bool, refine_intrinsics: bool | None
                         ) -> RigCalibration:
     """Intrinsics from --intrinsics-dir, else calib/, else the wave itself; extrinsics from
     the wave, the world tags seen in it fixing the world frame (calibration/wave_calibration.py)."""

@@ -10,6 +10,7 @@ by the most cameras (conventions.md), which the rig file states in a comment.
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,6 +55,7 @@ class WaveCalibration:
     moments: list[dict[str, WaveView]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     time_offsets: dict[str, OffsetEstimate] = field(default_factory=dict)
+    refined_intrinsics: list[str] = field(default_factory=list)  # cameras whose intrinsics the adjustment fitted
 
     def report_lines(self) -> list[str]:
         b = self.bundle
@@ -68,6 +70,10 @@ class WaveCalibration:
             out.append(f"| {c} | {self.board_views.get(c, 0)} | {b.corners[c]} | {b.rms_px[c]:.3f} | "
                        f"{b.centre_sigma_mm.get(c, float('nan')):.3f} | {b.rotation_sigma_deg.get(c, float('nan')):.4f} "
                        f"| {links} |")
+        if self.refined_intrinsics:
+            out.append("")
+            out.append(f"intrinsics fitted in the bundle adjustment too: {', '.join(self.refined_intrinsics)} "
+                       "(the rig file has the fitted values; the sections above, the wave's own calibration)")
         out.append("")
         out.append(f"board-distance RMS of the wave through this rig (corners of one instant, plain DLT): "
                    f"{self.board_distance_rms_mm:.3f} mm over {self.board_distance_pairs} corner pairs")
@@ -139,7 +145,7 @@ def _world_fixed_points(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics]
 
 
 def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
-                   model: str = "pinhole", refine_intrinsics: bool = False, progress: bool = True,
+                   model: str = "pinhole", refine_intrinsics: bool | None = None, progress: bool = True,
                    detector_cfg: DetectorConfig = DetectorConfig(), align: str = "interpolate",
                    time_offsets: bool | None = None) -> WaveCalibration:
     """Calibrate every camera of scene.cameras that the wave links; the others are left out
@@ -162,14 +168,20 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
     if det is not None:
         det.close()
     return calibrate_wave_cameras(cams, {c: str(e) for c, e in left_out.items()}, scene, intrinsics_given, model,
-                                  refine_intrinsics, align, time_offsets, dataset / "wave")
+                                  refine_intrinsics, align, time_offsets, dataset / "wave", progress)
 
 
 def calibrate_wave_cameras(cams: dict[str, WaveCamera], left_out: dict[str, str], scene: SceneSpec,
                            intrinsics_given: dict[str, Intrinsics], model: str = "pinhole",
-                           refine_intrinsics: bool = False, align: str = "interpolate",
-                           time_offsets: bool | None = None, where: Path = Path("wave")) -> WaveCalibration:
-    """calibrate_wave on waves already read (e.g. a part of them, to score the rest)."""
+                           refine_intrinsics: bool | None = None, align: str = "interpolate",
+                           time_offsets: bool | None = None, where: Path = Path("wave"), progress: bool = False
+                           ) -> WaveCalibration:
+    """calibrate_wave on waves already read (e.g. a part of them, to score the rest).
+    progress: a line on stderr as each stage starts (the wave's reading has its own bar)."""
+    def stage(text: str) -> None:
+        if progress:
+            print(f"calibrate: {text}", file=sys.stderr, flush=True)
+
     board = Board(scene.board)
     cams, left_out = dict(cams), dict(left_out)
     warnings: list[str] = []
@@ -196,7 +208,13 @@ def calibrate_wave_cameras(cams: dict[str, WaveCamera], left_out: dict[str, str]
             warnings.append(f"{c}: the board was found only in the mirrored image of {cam.path.name} (a mirrored "
                             "video); its corners were mapped back to the video's pixels")
 
-    fit = _fit_rig(cams, intr, scene, align, refine_intrinsics)
+    stage(f"bundle adjustment of {len(cams)} cameras over {sum(len(c.views) for c in cams.values())} board views")
+    # intrinsics from the wave alone are refined with the rig by default: each camera's own
+    # views of a board waved mid-volume fix its focal length poorly (the simulator's: 0.9% off,
+    # arm tracked 2.1 mm off; refined: 0.10 mm), the views of all cameras together better
+    refine = set(cams) if refine_intrinsics else set() if refine_intrinsics is False else {
+        c for c in cams if intr_results.get(c) is not None and c not in intrinsics_given}
+    fit = _fit_rig(cams, intr, scene, align, refine)
     for c, why in fit.unlinked.items():
         left_out[c] = f"{cams[c].path}: {why}"
     if len(fit.placed) < 2:
@@ -206,16 +224,19 @@ def calibrate_wave_cameras(cams: dict[str, WaveCamera], left_out: dict[str, str]
     free = [c for c in fit.placed if cams[c].free_running]
     if (time_offsets if time_offsets is not None else bool(free)) and len(fit.placed) >= 2:
         rig0 = CameraRig.from_cameras([fit.bundle.cameras[c] for c in fit.placed])
+        stage("clock offsets from the moving board")
         offsets = estimate_wave_offsets({c: cams[c] for c in fit.placed}, rig0)
         if any(e.time_offset_s != 0.0 for e in offsets.values()):  # fit again on the corrected times
             cams = {c: shift_times(cam, offsets[c].time_offset_s) if c in offsets else cam for c, cam in cams.items()}
-            fit = _fit_rig({c: cams[c] for c in fit.placed}, intr, scene, align, refine_intrinsics)
+            stage("bundle adjustment again, on the corrected times")
+            fit = _fit_rig({c: cams[c] for c in fit.placed}, intr, scene, align, refine)
     ba = fit.bundle
     rig = CameraRig.from_cameras([ba.cameras[c].with_time_offset(offsets[c].time_offset_s if c in offsets else 0.0)
                                   for c in fit.placed])
     rms, pairs = board_distance_rms(rig, fit.moments)
     return WaveCalibration(rig, fit.world_frame, ba, {c: sum(1 for m in fit.views.values() if c in m) for c in fit.placed},
-                           fit.links, left_out, intr_results, rms, pairs, fit.moments, warnings, offsets)
+                           fit.links, left_out, intr_results, rms, pairs, fit.moments, warnings, offsets,
+                           sorted(refine & set(fit.placed)))
 
 
 @dataclass
@@ -230,7 +251,7 @@ class _Fit:
 
 
 def _fit_rig(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics], scene: SceneSpec, align: str,
-             refine_intrinsics: bool) -> _Fit:
+             refine_intrinsics: set[str]) -> _Fit:
     """Group the views by instant, bring them to it, link the cameras, place them along the
     best-linked pairs, fix the world frame and adjust everything together."""
     moments = group_moments(cams)

@@ -71,7 +71,8 @@ def test_footage_alone_intrinsics_too(footage):
     result, _ = calibrate_dataset(footage, progress=False)
     caliscope_mm, _ = board_distance_rms(read_rig(footage / "caliscope_rig.yaml"), result.wave.moments)
     print(f"from the videos alone: {result.wave.board_distance_rms_mm:.3f} mm; caliscope {caliscope_mm:.3f} mm")
-    assert result.wave.board_distance_rms_mm <= 1.5 * caliscope_mm  # measured 0.373 vs 0.476 mm
+    assert result.wave.board_distance_rms_mm <= 1.5 * caliscope_mm  # measured 0.338 vs 0.476 mm
+    assert result.wave.refined_intrinsics == result.rig.names  # from the wave, so fitted with the rig too
     for c in result.rig.names:
         r = result.wave.intrinsics[c]
         assert r is not None and r.rms_px < 1.0  # measured 0.33-0.62 px
