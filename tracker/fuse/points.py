@@ -1,6 +1,24 @@
 """Single points (board corners, tag centres) triangulated from many views, the nview way:
-the statistical gate (stat_gate.py) on each view's noise, then a Huber fit weighted by it,
-and the position covariance of the same noise model. Pure functions, ideal pixels.
+the statistical gate (stat_gate.py) on each view's noise, then the point from the views it
+kept (plain DLT by default, or a Huber fit weighted by the noise), and the position
+covariance of the same noise model. Pure functions, ideal pixels.
+
+Why the DLT of the kept views and not a fit of the pixel residuals (measured on two real
+recordings of one 4-camera rig, benchmarks/real_fusion.py, results.md `real_fusion`): on the
+footage's own board corners every fit of the pixel residuals we tried (equal or learnt
+weights, Huber, Cauchy, over all views or the kept ones) lost to plain DLT on at least one
+half (board-distance RMS 0.329 against 0.253 mm, first half, pixel-weighted least squares
+over all views), while weighting each view by (depth / focal length)^2 (the DLT's own
+weighting, near enough: a metric error at the point) tied it; on caliscope's xy.csv the
+pixel weighting won instead (0.799 against 1.039 mm, second half). Which camera's pixels to
+trust more differs between the two sessions; the DLT's weighting was the one never worse.
+
+The gate's noise adds to each view's pixel scale a metric part: DEFAULT_MOTION_M at the
+point, in pixels motion_m x (pixels per metre across the ray, about f / depth). Real point
+data groups free-running cameras' frames by instant, so the point moved between exposures by
+the same distance for every camera, which is more pixels for a near camera: without it the
+gate dropped near cameras' views on the footage (residuals 3.5-5 px at 0.63 m where the
+others saw 0.5-3 px) and made it worse than DLT (0.487 against 0.481 mm, second half).
 
 Shapes: B points, each seen in the same number V of views (group points by view count).
 """
@@ -9,8 +27,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracker.fuse.stat_gate import DEFAULT_ALPHA, select_views_chi2
+from tracker.fuse.stat_gate import DEFAULT_ALPHA, DEFAULT_TAIL, select_views_chi2
 from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, select_views_batch
+
+# The metric part of the gate's noise (m at the point). Chosen on the footage's board corners
+# (the smallest of 0, 0.5, 0.75, 1, 2 mm at which nview was no worse than DLT on each half and
+# the whole, through both rigs, with the gate's tail 2 chosen earlier on xy.csv); checked on
+# xy.csv: 0.624 / 0.920 mm RMS on its halves against DLT's 0.624 / 1.039
+# (tests/test_real_footage_fusion.py, test_real_rigs.py).
+DEFAULT_MOTION_M = 0.75e-3
+FITS = ("dlt", "huber")
 
 
 def dlt_points(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
@@ -59,21 +85,61 @@ def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.
     return X, cov
 
 
+def lateral_px_per_m(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Ms (B, V, 3, 4); X (B, 3) m -> (B, V): how many pixels a metre of displacement across
+    each view's ray moves the point's image (the RMS of the projection Jacobian's two singular
+    values: f / depth for square pixels)."""
+    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
+    return np.sqrt(np.sum(J**2, axis=(2, 3)) / 2.0)
+
+
+def dlt_of_kept(Ms: np.ndarray, uvs: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """Plain DLT of each point's kept views: Ms (B, V, 3, 4); uvs (B, V, 2); used (B, V) ->
+    (B, 3) m, NaN where fewer than two are kept. Points that keep all V views get exactly
+    dlt_points of all views (the same call on the same batch)."""
+    B, V = used.shape
+    X = dlt_points(Ms, uvs)
+    n = used.sum(axis=1)
+    X[n < 2] = np.nan
+    for k in range(2, V):
+        rows = np.flatnonzero(n == k)
+        if rows.size:
+            idx = np.argsort(~used[rows], axis=1, kind="stable")[:, :k]  # the kept views, in order
+            X[rows] = dlt_points(np.take_along_axis(Ms[rows], idx[:, :, None, None], 1),
+                                 np.take_along_axis(uvs[rows], idx[:, :, None], 1))
+    return X
+
+
 def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px: float = 3.0,
-                 alpha: float = DEFAULT_ALPHA, robust_k: float = 4.5, gate: str = "chi2"
+                 alpha: float = DEFAULT_ALPHA, robust_k: float = 4.5, gate: str = "chi2",
+                 motion_m: float = DEFAULT_MOTION_M, fit: str = "dlt", tail: float = DEFAULT_TAIL
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; sigma_px (B, V) each view's noise ->
     (X (B, 3) metres, cov (B, 3, 3) m^2, used (B, V) bool); NaN where no two views agree.
-    gate "threshold": every view within gate_px instead of the chi2 test (the older rule)."""
+    gate "threshold": every view within gate_px instead of the chi2 test (the older rule);
+    motion_m: the metric part of the chi2 gate's noise (module doc); fit "dlt": plain DLT of
+    the kept views, "huber": the older Huber fit of their pixel residuals (weights pooled over
+    the views, at robust_k sigma); tail: stat_gate's."""
+    if fit not in FITS:
+        raise ValueError(f"fit: expected one of {FITS}, got {fit!r}")
     B, V = uvs.shape[:2]
     if gate == "threshold":
         used, X0 = select_views_batch(Ms, uvs, np.full((B, V), gate_px))
     else:
-        used, X0, _ = select_views_chi2(Ms, uvs, sigma_px, np.full((B, V), gate_px), alpha)
+        gate_sigma = sigma_px
+        if motion_m > 0:
+            X_all = dlt_points(Ms, uvs)
+            lateral = np.nan_to_num(lateral_px_per_m(Ms, np.nan_to_num(X_all)))
+            gate_sigma = np.sqrt(sigma_px**2 + (motion_m * lateral) ** 2)
+        used, X0, _ = select_views_chi2(Ms, uvs, gate_sigma, np.full((B, V), gate_px), alpha, tail=tail)
     X = np.full((B, 3), np.nan)
     cov = np.full((B, 3, 3), np.nan)
     ok = used.sum(axis=1) >= 2
-    if ok.any():  # the fit's weights pooled over the views, as fusion's square fit (fusion.py noise_sigmas)
+    if ok.any():  # the weights pooled over the views, as fusion's square fit (fusion.py noise_sigmas)
         pooled = np.broadcast_to(np.median(sigma_px[ok], axis=1, keepdims=True), sigma_px[ok].shape)
-        X[ok], cov[ok] = refine_points(Ms[ok], uvs[ok], X0[ok], pooled, used[ok], robust_k)
+        if fit == "dlt":
+            X = dlt_of_kept(Ms, uvs, used)
+            _, cov[ok] = refine_points(Ms[ok], uvs[ok], X[ok], pooled, used[ok], robust_k, iterations=0)
+        else:
+            X[ok], cov[ok] = refine_points(Ms[ok], uvs[ok], X0[ok], pooled, used[ok], robust_k)
     return X, cov, used

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import csv
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from itertools import combinations
 from pathlib import Path
 
@@ -53,9 +53,11 @@ def read_caliscope(folder: str | Path) -> tuple[CameraRig, dict[Key, dict[str, n
 
 
 def triangulate_observations(rig: CameraRig, obs: Mapping[Key, Mapping[str, np.ndarray]], method: str,
-                             noise: NoiseModel | None = None, learn: bool = True, gate: str = "chi2"
-                             ) -> tuple[dict[Key, np.ndarray], dict[Key, np.ndarray], dict[str, float]]:
-    """Every point seen by two or more cameras: method "dlt" (all views) or "nview".
+                             noise: NoiseModel | None = None, learn: bool = True, gate: str = "chi2",
+                             fuse: Callable = nview_points, **options) -> tuple[dict[Key, np.ndarray], dict[Key, np.ndarray], dict[str, float]]:
+    """Every point seen by two or more cameras: method "dlt" (all views) or "nview" (options:
+    tracker/fuse/points.py nview_points' motion_m, fit, tail, robust_k); fuse: nview's point
+    function, nview_points' signature (benchmarks/real_fusion.py measures others).
 
     nview's noise is the rig's (calibration RMS / sqrt 2 per camera) unless given; with
     learn, a first pass learns each camera's residual scale from its accepted views
@@ -81,7 +83,7 @@ def triangulate_observations(rig: CameraRig, obs: Mapping[Key, Mapping[str, np.n
                 X, C = dlt_points(Ms, uvs), None
             else:
                 sig = np.array([model.camera_scales(ns) for ns in names])
-                X, C, used = nview_points(Ms, uvs, sig, gate=gate)
+                X, C, used = fuse(Ms, uvs, sig, gate=gate, **options)
                 if learner is not None:
                     h = np.einsum("bvij,bj->bvi", Ms[..., :3], np.nan_to_num(X)) + Ms[..., 3]
                     r = np.linalg.norm(h[..., :2] / h[..., 2:3] - uvs, axis=2)

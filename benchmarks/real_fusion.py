@@ -1,0 +1,175 @@
+"""nview's single points against plain DLT on the two real recordings of the shared data
+(caliscope-4cam's xy.csv, and the footage's own board corners through the rig ArmTrack
+calibrates from it and through caliscope's), each whole and in halves (by instant): the
+view gate's and the point fit's options, board-distance RMS (mm). Writes the `real_fusion`
+section of benchmarks/results.md.
+
+    python benchmarks/real_fusion.py
+
+Options that are not nview_points settings (the covariance condition on a drop, robust
+weights instead of drops) are written here as point functions of nview_points' signature.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_info, md_table, write_section  # noqa: E402
+
+from tracker.fuse.points import (  # noqa: E402
+    _residuals_jacobian, dlt_of_kept, dlt_points, lateral_px_per_m, nview_points, refine_points)
+from tracker.fuse.stat_gate import select_views_chi2, weighted_dlt  # noqa: E402
+from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
+
+SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
+
+
+def _information(Ms, X, sigma, used):
+    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
+    return np.einsum("bv,bvki,bvkj->bij", np.where(used, 1.0 / sigma**2, 0.0), J, J)
+
+
+def cov_condition(rho: float, tail: float, motion_m: float = 0.0):
+    """The gate's drop kept only where the views left measure the point nearly as well as
+    all: the largest standard deviation of their point <= rho x that of all views' (the
+    noise model's covariances); else all views. The point: DLT of the kept views."""
+    def fuse(Ms, uvs, sigma_px, gate="chi2", **_):
+        B, V = uvs.shape[:2]
+        X_all = dlt_points(Ms, uvs)
+        s = np.sqrt(sigma_px**2 + (motion_m * np.nan_to_num(lateral_px_per_m(Ms, np.nan_to_num(X_all)))) ** 2)
+        used, Xg, _ = select_views_chi2(Ms, uvs, s, np.full((B, V), 3.0), tail=tail)
+        ok = used.sum(axis=1) >= 2
+        Xs = np.where(ok[:, None], Xg, X_all)
+        C_all = np.linalg.pinv(_information(Ms, np.nan_to_num(X_all), s, np.ones_like(used)))
+        C_rest = np.linalg.pinv(_information(Ms, np.nan_to_num(Xs), s, np.where(ok[:, None], used, True)))
+        ok &= np.linalg.eigvalsh(C_rest)[:, -1] <= rho**2 * np.linalg.eigvalsh(C_all)[:, -1]
+        used = np.where(ok[:, None], used, True)
+        X = dlt_of_kept(Ms, uvs, used)
+        return X, np.tile(np.eye(3), (B, 1, 1)), used
+    return fuse
+
+
+def robust_all_views(kind: str, k: float, weights: str = "pixel", start: str = "dlt"):
+    """No drops: every view, IRLS from the DLT point with robust weights (Huber or Cauchy at
+    k sigma, sigma the views' pooled scale). weights "pixel": each view's pixel residual
+    counts alike (a reprojection fit); "metric": divided by its pixels per metre at the
+    point (~ f / depth: the DLT's own weighting, near enough); "dlt": the robust weights on
+    the DLT's rows themselves (Huber-reweighted DLT, plain DLT where every view is within k)."""
+    def fuse(Ms, uvs, sigma_px, gate="chi2", **_):
+        B, V = uvs.shape[:2]
+        pooled = np.broadcast_to(np.median(sigma_px, axis=1, keepdims=True), sigma_px.shape)
+        X = dlt_points(Ms, uvs)
+        s = pooled
+        if weights == "metric":
+            lat = lateral_px_per_m(Ms, np.nan_to_num(X))
+            s = lat / np.median(lat, axis=1, keepdims=True) * pooled
+        for _ in range(20):
+            h = np.einsum("bvij,bj->bvi", Ms[..., :3], X) + Ms[..., 3]
+            r = h[..., :2] / h[..., 2:3] - uvs
+            d = np.linalg.norm(r, axis=2) / s
+            w = np.where(d > k, k / np.maximum(d, 1e-12), 1.0) if kind == "huber" else 1.0 / (1.0 + (d / k) ** 2)
+            if weights == "dlt":
+                Xn = weighted_dlt(Ms, uvs, 1.0 / np.sqrt(w))
+            else:
+                _, J = _residuals_jacobian(Ms, uvs, X)
+                W = w / s**2
+                A = np.einsum("bv,bvki,bvkj->bij", W, J, J)
+                g = np.einsum("bv,bvki,bvk->bi", W, J, r)
+                Xn = X - np.linalg.solve(A, g[..., None])[..., 0]
+            Xn = np.where(np.isfinite(Xn), Xn, X)
+            done = np.max(np.abs(Xn - X)) < 1e-10
+            X = Xn
+            if done:
+                break
+        return X, np.tile(np.eye(3), (B, 1, 1)), np.ones((B, V), bool)
+    return fuse
+
+
+def options() -> list[tuple[str, dict]]:
+    """(label, triangulate_observations keywords) of every option measured."""
+    out = [("nview before (gate tail 2, Huber fit of the pixel residuals)", dict(motion_m=0.0, fit="huber")),
+           ("  same, no drops (Huber fit over all views)", dict(motion_m=0.0, fit="huber", tail=1e9)),
+           ("  pixel least squares over all views", dict(motion_m=0.0, fit="huber", tail=1e9, robust_k=1e9)),
+           ("robust weights, all views: Huber 4.5 s, pixel", dict(fuse=robust_all_views("huber", 4.5))),
+           ("robust weights, all views: Cauchy 4 s, pixel", dict(fuse=robust_all_views("cauchy", 4.0))),
+           ("robust weights, all views: Huber 4.5 s, metric (f / depth)", dict(fuse=robust_all_views("huber", 4.5, "metric"))),
+           ("robust weights, all views: Huber-reweighted DLT 4.5 s", dict(fuse=robust_all_views("huber", 4.5, "dlt"))),
+           ("robust weights, all views: Huber-reweighted DLT 3 s", dict(fuse=robust_all_views("huber", 3.0, "dlt")))]
+    for rho in (2.0, 1.5):
+        for tail in (1.0, 2.0):
+            out.append((f"gate tail {tail:g}, drop only if sd(rest) <= {rho:g} sd(all), DLT of kept",
+                        dict(fuse=cov_condition(rho, tail))))
+    for m in (0.0, 0.5, 0.75, 1.0, 2.0):
+        for tail in (1.0, 1.5, 2.0, 3.0):
+            now = " (the default now)" if (m, tail) == (0.75, 2.0) else ""
+            out.append((f"gate tail {tail:g}, motion {m:g} mm, DLT of kept{now}", dict(motion_m=m * 1e-3, tail=tail)))
+    return out
+
+
+def halves(obs: dict) -> dict[str, dict]:
+    keys = sorted(obs)
+    mid = keys[len(keys) // 2][0]
+    return {"1st half": {k: v for k, v in obs.items() if k[0] < mid},
+            "2nd half": {k: v for k, v in obs.items() if k[0] >= mid}, "whole": obs}
+
+
+def recordings() -> dict[str, tuple]:
+    out = {}
+    d = SHARED / "caliscope-4cam"
+    out["xy.csv"] = read_caliscope(d)
+    from calibration.dataset import load_intrinsics_dir
+    from calibration.wave import observations_by_moment
+    from calibration.wave_calibration import calibrate_wave
+    from tracker.io.rig import read_rig
+    from tracker.io.scene import read_scene
+
+    ds = d / "footage"
+    sc = read_scene(ds / "scene.json")
+    r = calibrate_wave(ds, sc, load_intrinsics_dir(ds / "intrinsics", sc.cameras), progress=False)
+    obs, board = observations_by_moment(r.moments)
+    out["footage, our rig"] = (r.rig, obs, board)
+    out["footage, caliscope's rig"] = (read_rig(ds / "caliscope_rig.yaml"), obs, board)
+    return out
+
+
+def rms_mm(pts, board) -> float:
+    e, _ = board_distance_errors(pts, board)
+    return float(np.sqrt(np.mean(e**2))) * 1e3
+
+
+def main() -> None:
+    t0 = time.time()
+    recs = recordings()
+    cols = [(name, h) for name in recs for h in ("1st half", "2nd half", "whole")]
+    parts = {name: halves(obs) for name, (_, obs, _) in recs.items()}
+    dlt = {(n, h): rms_mm(triangulate_observations(recs[n][0], parts[n][h], "dlt")[0], recs[n][2]) for n, h in cols}
+    rows = [["plain DLT", *(f"{dlt[c]:.3f}" for c in cols)]]
+    for label, kw in options():
+        vals = []
+        for n, h in cols:
+            v = rms_mm(triangulate_observations(recs[n][0], parts[n][h], "nview", **kw)[0], recs[n][2])
+            vals.append(f"{v:.3f}" + (" (worse)" if round(v, 4) > round(dlt[n, h], 4) else ""))
+        rows.append([label, *vals])
+        print(label, vals, flush=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parent).stdout.strip()
+    header = ["option", *(f"{n}: {h}" for n, h in cols)]
+    body = (f"## Real recordings: nview's view gate and point fit against plain DLT (benchmarks/real_fusion.py)\n\n"
+            f"Commit {commit}; machine: {machine_info()}. Board-distance RMS (mm) over every pair of corners of one "
+            "instant, nview's noise learnt per run as real_points does (each half alone). '(worse)': above plain DLT "
+            "at 0.1 um. 'motion': the metric part of the gate's noise (tracker/fuse/points.py); 'sd': the largest "
+            "standard deviation of the point's noise-model covariance. " + f"Total {time.time() - t0:.0f} s.\n\n"
+            + md_table(header, rows) + "\n")
+    print(body)
+    write_section("real_fusion", body)
+
+
+if __name__ == "__main__":
+    main()
