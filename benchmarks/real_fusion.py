@@ -24,35 +24,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.fuse.points import (  # noqa: E402
-    _residuals_jacobian, dlt_of_kept, dlt_points, lateral_px_per_m, nview_points, refine_points)
-from tracker.fuse.stat_gate import select_views_chi2, weighted_dlt  # noqa: E402
+    _residuals_jacobian, dlt_of_kept, dlt_points, information, lateral_px_per_m, nview_points)
+from tracker.fuse.stat_gate import weighted_dlt  # noqa: E402
 from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
 
 SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
 
 
-def _information(Ms, X, sigma, used):
-    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
-    return np.einsum("bv,bvki,bvkj->bij", np.where(used, 1.0 / sigma**2, 0.0), J, J)
-
-
-def cov_condition(rho: float, tail: float, motion_m: float = 0.0):
-    """The gate's drop kept only where the views left measure the point nearly as well as
-    all: the largest standard deviation of their point <= rho x that of all views' (the
-    noise model's covariances); else all views. The point: DLT of the kept views."""
+def refused_drops(rule: str, value: float):
+    """nview_points with every drop of the plain gate (tail 2, no clean test) kept only where
+    a condition holds, else all views; the point the DLT of the kept. rule "sd": the largest
+    standard deviation of the rest's point (noise-model covariance) <= value x all views';
+    "mse": the shift the drop makes, squared, exceeds the variance it adds (trace of the
+    covariances at value x sigma): drop only where the bias it removes is larger."""
     def fuse(Ms, uvs, sigma_px, gate="chi2", **_):
-        B, V = uvs.shape[:2]
-        X_all = dlt_points(Ms, uvs)
-        s = np.sqrt(sigma_px**2 + (motion_m * np.nan_to_num(lateral_px_per_m(Ms, np.nan_to_num(X_all)))) ** 2)
-        used, Xg, _ = select_views_chi2(Ms, uvs, s, np.full((B, V), 3.0), tail=tail)
-        ok = used.sum(axis=1) >= 2
-        Xs = np.where(ok[:, None], Xg, X_all)
-        C_all = np.linalg.pinv(_information(Ms, np.nan_to_num(X_all), s, np.ones_like(used)))
-        C_rest = np.linalg.pinv(_information(Ms, np.nan_to_num(Xs), s, np.where(ok[:, None], used, True)))
-        ok &= np.linalg.eigvalsh(C_rest)[:, -1] <= rho**2 * np.linalg.eigvalsh(C_all)[:, -1]
-        used = np.where(ok[:, None], used, True)
-        X = dlt_of_kept(Ms, uvs, used)
-        return X, np.tile(np.eye(3), (B, 1, 1)), used
+        X, cov, used = nview_points(Ms, uvs, sigma_px, gate=gate, clean_tail=None)
+        V = used.shape[1]
+        rows = np.flatnonzero((used.sum(axis=1) >= 2) & (used.sum(axis=1) < V))
+        if rows.size:
+            M, u, k = Ms[rows], uvs[rows], used[rows]
+            X_all, X_kept = np.nan_to_num(dlt_points(M, u)), np.nan_to_num(X[rows])
+            s = sigma_px[rows] * (value if rule == "mse" else 1.0)
+            c_all = np.linalg.pinv(information(M, X_kept if rule == "mse" else X_all, s, np.ones_like(k)))
+            c_kept = np.linalg.pinv(information(M, X_kept, s, k))
+            if rule == "sd":
+                refuse = np.linalg.eigvalsh(c_kept)[:, -1] > value**2 * np.linalg.eigvalsh(c_all)[:, -1]
+            else:
+                refuse = np.sum((X_all - X_kept) ** 2, axis=1) <= np.trace(c_kept - c_all, axis1=1, axis2=2)
+            used[rows[refuse]] = True
+            X = dlt_of_kept(Ms, uvs, used)
+        return X, cov, used
     return fuse
 
 
@@ -94,23 +95,63 @@ def robust_all_views(kind: str, k: float, weights: str = "pixel", start: str = "
 
 def options() -> list[tuple[str, dict]]:
     """(label, triangulate_observations keywords) of every option measured."""
-    out = [("nview before (gate tail 2, Huber fit of the pixel residuals)", dict(motion_m=0.0, fit="huber")),
-           ("  same, no drops (Huber fit over all views)", dict(motion_m=0.0, fit="huber", tail=1e9)),
-           ("  pixel least squares over all views", dict(motion_m=0.0, fit="huber", tail=1e9, robust_k=1e9)),
+    before = dict(fit="huber", clean_tail=None)
+    out = [("nview before (gate tail 2, Huber fit of the pixel residuals)", before),
+           ("  same, no drops (Huber fit over all views)", dict(before, tail=1e9)),
+           ("  pixel least squares over all views", dict(before, tail=1e9, robust_k=1e9)),
            ("robust weights, all views: Huber 4.5 s, pixel", dict(fuse=robust_all_views("huber", 4.5))),
            ("robust weights, all views: Cauchy 4 s, pixel", dict(fuse=robust_all_views("cauchy", 4.0))),
            ("robust weights, all views: Huber 4.5 s, metric (f / depth)", dict(fuse=robust_all_views("huber", 4.5, "metric"))),
            ("robust weights, all views: Huber-reweighted DLT 4.5 s", dict(fuse=robust_all_views("huber", 4.5, "dlt"))),
            ("robust weights, all views: Huber-reweighted DLT 3 s", dict(fuse=robust_all_views("huber", 3.0, "dlt")))]
+    for tail in (1.5, 2.0, 3.0):
+        out.append((f"gate tail {tail:g}, every drop, DLT of kept", dict(tail=tail, clean_tail=None)))
     for rho in (2.0, 1.5):
-        for tail in (1.0, 2.0):
-            out.append((f"gate tail {tail:g}, drop only if sd(rest) <= {rho:g} sd(all), DLT of kept",
-                        dict(fuse=cov_condition(rho, tail))))
-    for m in (0.0, 0.5, 0.75, 1.0, 2.0):
-        for tail in (1.0, 1.5, 2.0, 3.0):
-            now = " (the default now)" if (m, tail) == (0.75, 2.0) else ""
-            out.append((f"gate tail {tail:g}, motion {m:g} mm, DLT of kept{now}", dict(motion_m=m * 1e-3, tail=tail)))
+        out.append((f"gate tail 2, drop only if sd(rest) <= {rho:g} sd(all), DLT of kept", dict(fuse=refused_drops("sd", rho))))
+    out.append(("gate tail 2, drop only if shift^2 > variance added (at 2 s), DLT of kept", dict(fuse=refused_drops("mse", 2.0))))
+    for m in (0.5, 0.75, 1.0):
+        out.append((f"gate tail 2, motion {m:g} mm, every drop, DLT of kept", dict(motion_m=m * 1e-3, clean_tail=None)))
+    for c in (1.5, 1.0, 0.75):
+        now = " (the default now)" if c == 1.0 else ""
+        out.append((f"gate tail 2, drop only if the rest pass at {c:g} s, DLT of kept{now}", dict(clean_tail=c)))
     return out
+
+
+SIM_OPTIONS = ("nview before (gate tail 2, Huber fit of the pixel residuals)", "gate tail 2, every drop, DLT of kept",
+               "gate tail 2, drop only if sd(rest) <= 1.5 sd(all), DLT of kept",
+               "gate tail 2, drop only if shift^2 > variance added (at 2 s), DLT of kept",
+               "gate tail 2, motion 0.75 mm, every drop, DLT of kept",
+               "gate tail 2, drop only if the rest pass at 1 s, DLT of kept (the default now)")
+
+
+def sim_rows(opts: dict[str, dict]) -> list[list]:
+    """The realistic simulator (four cameras at 1.7 m, 24 sets; and three of them), tag centres
+    as single points, clean and with one genuine outlier view per joint and set: p96 of the
+    error against the truth (mm), plain DLT and the options named in SIM_OPTIONS."""
+    from tracker.sim.evaluate import four_camera_scene
+    from tracker.sim.realism import knocked, spoilt_views
+
+    world, rig, sets = four_camera_scene(24, realistic=True)
+    rows = []
+    for k in (4, 3):
+        names = rig.names[:k]
+        for kind in ("clean", "5px_tag", "wrong_place", "knocked 1 deg"):
+            sub = (knocked(rig, names[-1], 1.0) if kind.startswith("knocked") else rig).subset(names)
+            spoilt = sets if kind in ("clean", "knocked 1 deg") else spoilt_views(sets, kind, names, seed=k)
+            obs, truth = {}, {}
+            for fs in spoilt:
+                tc = world.true_centers(fs.frame)
+                for c in names:
+                    for d in fs.detections.get(c, []):
+                        if d.tag_id in tc:
+                            obs.setdefault((fs.frame, d.tag_id), {})[c] = d.center_px
+                            truth[(fs.frame, d.tag_id)] = tc[d.tag_id]
+            row = [k, kind]
+            for m, kw in [("dlt", {})] + [("nview", opts[o]) for o in SIM_OPTIONS]:
+                pts = triangulate_observations(sub, obs, m, **kw)[0]
+                row.append(f"{1e3 * np.percentile([np.linalg.norm(pts[q] - truth[q]) for q in pts], 96):.2f}")
+            rows.append(row)
+    return rows
 
 
 def halves(obs: dict) -> dict[str, dict]:
@@ -165,8 +206,15 @@ def main() -> None:
             f"Commit {commit}; machine: {machine_info()}. Board-distance RMS (mm) over every pair of corners of one "
             "instant, nview's noise learnt per run as real_points does (each half alone). '(worse)': above plain DLT "
             "at 0.1 um. 'motion': the metric part of the gate's noise (tracker/fuse/points.py); 'sd': the largest "
-            "standard deviation of the point's noise-model covariance. " + f"Total {time.time() - t0:.0f} s.\n\n"
+            "standard deviation of the point's noise-model covariance; 'the rest pass at c s': the drop kept only where "
+            "the views left pass the chi2 test at c x their noise, else all views. " + f"Total {time.time() - t0:.0f} s.\n\n"
             + md_table(header, rows) + "\n")
+    opts = dict(options())
+    body += ("\n### The same options on the realistic simulator (tag centres as single points)\n\n"
+             "p96 of the error against the truth (mm); one genuine outlier view per joint and frame set (a camera "
+             "knocked: every set). Three cameras, a whole tag 5 px off, is not met by any gate (two views left "
+             "cannot say which is wrong).\n\n"
+             + md_table(["cameras", "data", "plain DLT", *SIM_OPTIONS], sim_rows(opts)) + "\n")
     print(body)
     write_section("real_fusion", body)
 

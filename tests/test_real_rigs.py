@@ -27,9 +27,9 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
           f"(scales {scales}), median |z| {np.median(np.abs(z)):.2f}")
     assert len(e_dlt) == 3146 and len(e_nv) >= 0.99 * len(e_dlt)
     assert rms(e_dlt) == pytest.approx(0.86, abs=0.01)  # the data set's own reference figure
-    # measured 0.768 vs 0.857 mm (the gate's drops; the point the DLT of the kept views, whose
-    # motion term was chosen on the footage: tests/test_real_footage_fusion.py). The Huber fit of
-    # the pixel residuals before it gave 0.756 here but lost to DLT on the footage
+    # measured 0.817 vs 0.857 mm (the gate's drops; the point the DLT of the kept views, chosen
+    # on the footage: tests/test_real_footage_fusion.py). The Huber fit of the pixel residuals
+    # before it gave 0.756 here but lost to DLT on the footage
     assert rms(e_nv) <= rms(e_dlt)
     assert np.percentile(np.abs(e_nv), 96) <= np.percentile(np.abs(e_dlt), 96)
     # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.63)
@@ -37,12 +37,12 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
 
 
 def test_caliscope_gain_holds_on_each_half_of_the_recording(caliscope):
-    """The chi2 gate's tail (2) was chosen on this recording as a whole, its motion term and
-    the DLT of the kept views on the footage (tests/test_real_footage_fusion.py): each half
-    in time (sync index), learning its noise from scratch, is measured alone. Measured: first
-    half DLT 0.624 / nview 0.624 mm RMS (no view dropped that moves it), second half 1.039 /
-    0.920 mm: never worse, and the gain is where some views are bad (the Huber fit of the
-    pixel residuals before: 0.615 / 0.725, but worse than DLT on the footage)."""
+    """The chi2 gate's tail (2) and its clean test of the views left (1 sigma) were chosen on
+    this recording, the DLT of the kept views on the footage (tests/test_real_footage_fusion.py):
+    each half in time (sync index), learning its noise from scratch, is measured alone.
+    Measured: first half DLT 0.624 / nview 0.624 mm RMS (no drop that moves it), second half
+    1.039 / 0.993 mm: never worse, and the gain is where some views are bad (the Huber fit of
+    the pixel residuals before: 0.615 / 0.725, but worse than DLT on the footage)."""
     rig, obs, board = caliscope
     keys = sorted(obs)  # by sync index, then corner
     mid = keys[len(keys) // 2][0]

@@ -13,12 +13,16 @@ weighting, near enough: a metric error at the point) tied it; on caliscope's xy.
 pixel weighting won instead (0.799 against 1.039 mm, second half). Which camera's pixels to
 trust more differs between the two sessions; the DLT's weighting was the one never worse.
 
-The gate's noise adds to each view's pixel scale a metric part: DEFAULT_MOTION_M at the
-point, in pixels motion_m x (pixels per metre across the ray, about f / depth). Real point
-data groups free-running cameras' frames by instant, so the point moved between exposures by
-the same distance for every camera, which is more pixels for a near camera: without it the
-gate dropped near cameras' views on the footage (residuals 3.5-5 px at 0.63 m where the
-others saw 0.5-3 px) and made it worse than DLT (0.487 against 0.481 mm, second half).
+A drop must leave views that measure the point well: the gate (tail 2 x sigma, chosen
+earlier on xy.csv) finds the largest subset that passes, and the drop is kept only where
+that subset also passes at the views' own noise (DEFAULT_CLEAN_TAIL), else every view is
+used. On the footage two drops left a second view 3 px off (two views disagreeing with the
+rest: dropping either is a guess) and made the 2nd half worse than DLT (0.487 against 0.481
+mm); a gross outlier leaves clean views and is still dropped (realistic simulator, four
+cameras, a whole tag 5 px off: p96 0.42 against DLT's 5.27 mm). Measured and not chosen
+(results.md `real_fusion`): a metric part of the gate's noise (motion_m; it kept the
+footage's drops out but let that 5 px tag in) and a drop kept only where the rest's largest
+standard deviation is within 1.5-2x of all views' (it refused the simulator's outliers).
 
 Shapes: B points, each seen in the same number V of views (group points by view count).
 """
@@ -27,15 +31,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracker.fuse.stat_gate import DEFAULT_ALPHA, DEFAULT_TAIL, select_views_chi2
+from tracker.fuse.stat_gate import DEFAULT_ALPHA, DEFAULT_TAIL, chi2_limits, select_views_chi2
 from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, select_views_batch
 
-# The metric part of the gate's noise (m at the point). Chosen on the footage's board corners
-# (the smallest of 0, 0.5, 0.75, 1, 2 mm at which nview was no worse than DLT on each half and
-# the whole, through both rigs, with the gate's tail 2 chosen earlier on xy.csv); checked on
-# xy.csv: 0.624 / 0.920 mm RMS on its halves against DLT's 0.624 / 1.039
-# (tests/test_real_footage_fusion.py, test_real_rigs.py).
-DEFAULT_MOTION_M = 0.75e-3
+# A drop is kept only where the views left agree within their own noise (the chi2 test at
+# 1 x sigma, not the gate's 2 x): chosen on xy.csv (the strictest of 1.5, 1, 0.75 no worse
+# than DLT on each half there: 0.75 made its 2nd half 1.081 mm against DLT's 1.039), checked
+# on the footage (tests/test_real_footage_fusion.py).
+DEFAULT_CLEAN_TAIL = 1.0
 FITS = ("dlt", "huber")
 
 
@@ -93,6 +96,12 @@ def lateral_px_per_m(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(J**2, axis=(2, 3)) / 2.0)
 
 
+def information(Ms: np.ndarray, X: np.ndarray, sigma_px: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) m^-2: the information of the used views about X (B, 3) at noise sigma_px (B, V)."""
+    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
+    return np.einsum("bv,bvki,bvkj->bij", np.where(used, 1.0 / sigma_px**2, 0.0), J, J)
+
+
 def dlt_of_kept(Ms: np.ndarray, uvs: np.ndarray, used: np.ndarray) -> np.ndarray:
     """Plain DLT of each point's kept views: Ms (B, V, 3, 4); uvs (B, V, 2); used (B, V) ->
     (B, 3) m, NaN where fewer than two are kept. Points that keep all V views get exactly
@@ -111,15 +120,17 @@ def dlt_of_kept(Ms: np.ndarray, uvs: np.ndarray, used: np.ndarray) -> np.ndarray
 
 
 def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px: float = 3.0,
-                 alpha: float = DEFAULT_ALPHA, robust_k: float = 4.5, gate: str = "chi2",
-                 motion_m: float = DEFAULT_MOTION_M, fit: str = "dlt", tail: float = DEFAULT_TAIL
+                 alpha: float = DEFAULT_ALPHA, robust_k: float = 4.5, gate: str = "chi2", fit: str = "dlt",
+                 tail: float = DEFAULT_TAIL, clean_tail: float | None = DEFAULT_CLEAN_TAIL, motion_m: float = 0.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; sigma_px (B, V) each view's noise ->
     (X (B, 3) metres, cov (B, 3, 3) m^2, used (B, V) bool); NaN where no two views agree.
-    gate "threshold": every view within gate_px instead of the chi2 test (the older rule);
-    motion_m: the metric part of the chi2 gate's noise (module doc); fit "dlt": plain DLT of
-    the kept views, "huber": the older Huber fit of their pixel residuals (weights pooled over
-    the views, at robust_k sigma); tail: stat_gate's."""
+    gate "chi2" (stat_gate.py, at tail x sigma), a drop kept only where the views left pass
+    the test at clean_tail x sigma (None: every drop kept); gate "threshold": every view
+    within gate_px instead (the older rule). fit "dlt": plain DLT of the kept views, "huber":
+    the older Huber fit of their pixel residuals (weights pooled over the views, at robust_k
+    sigma). motion_m: a metric part of the gate's noise, (motion_m x lateral_px_per_m)^2
+    (measured, not the default: module doc)."""
     if fit not in FITS:
         raise ValueError(f"fit: expected one of {FITS}, got {fit!r}")
     B, V = uvs.shape[:2]
@@ -128,10 +139,15 @@ def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px:
     else:
         gate_sigma = sigma_px
         if motion_m > 0:
-            X_all = dlt_points(Ms, uvs)
-            lateral = np.nan_to_num(lateral_px_per_m(Ms, np.nan_to_num(X_all)))
+            lateral = np.nan_to_num(lateral_px_per_m(Ms, np.nan_to_num(dlt_points(Ms, uvs))))
             gate_sigma = np.sqrt(sigma_px**2 + (motion_m * lateral) ** 2)
-        used, X0, _ = select_views_chi2(Ms, uvs, gate_sigma, np.full((B, V), gate_px), alpha, tail=tail)
+        used, X0, chi2_kept = select_views_chi2(Ms, uvs, gate_sigma, np.full((B, V), gate_px), alpha, tail=tail)
+        if clean_tail is not None:  # chi2_kept is at tail x sigma; NaN where the pixel gate decided
+            n = used.sum(axis=1)
+            limit = chi2_limits(float(alpha))[np.minimum(n, 16)]
+            refuse = (n >= 2) & (n < V) & (chi2_kept * (tail / clean_tail) ** 2 > limit)
+            used[refuse] = True
+            X0[refuse] = dlt_points(Ms[refuse], uvs[refuse])
     X = np.full((B, 3), np.nan)
     cov = np.full((B, 3, 3), np.nan)
     ok = used.sum(axis=1) >= 2
