@@ -93,6 +93,23 @@ def robust_all_views(kind: str, k: float, weights: str = "pixel", start: str = "
     return fuse
 
 
+CHOICES = """Which settings were chosen on which recording (each checked on the other):
+
+- the point as the plain DLT of the kept views, chosen on the footage (every fit of the pixel residuals measured, with
+  the gate or without, lost to DLT on its 1st half through both rigs; the metric-weighted fit, near the DLT's own
+  weighting, tied or lost by < 0.005 mm), checked on xy.csv (no worse than DLT on either half; the pixel-weighted fits
+  win there, and lose on the footage: the trap of a default chosen on one recording);
+- the gate's tail 2 (chosen on xy.csv by an earlier session) and the clean test of the views left at 1 s (chosen on
+  xy.csv: the strictest of 1.5, 1, 0.75 that is no worse than DLT on its halves), checked on the footage: no worse
+  through our rig on every half; through caliscope's rig its 2nd half is not met (one corner, two views disagreeing);
+- not chosen: a metric part of the gate's noise (motion 0.75 mm mends the footage but lets a whole tag 5 px off in
+  with four cameras on the simulator), the covariance conditions on a drop (they refuse the simulator's genuine
+  outliers: with four cameras around the volume, dropping one raises the largest standard deviation more than 1.5-2x),
+  the shift-against-variance condition (no better than every drop on the footage), robust weights instead of drops
+  (lose to DLT on the footage or on xy.csv).
+"""
+
+
 def options() -> list[tuple[str, dict]]:
     """(label, triangulate_observations keywords) of every option measured."""
     before = dict(fit="huber", clean_tail=None)
@@ -208,7 +225,7 @@ def main() -> None:
             "at 0.1 um. 'motion': the metric part of the gate's noise (tracker/fuse/points.py); 'sd': the largest "
             "standard deviation of the point's noise-model covariance; 'the rest pass at c s': the drop kept only where "
             "the views left pass the chi2 test at c x their noise, else all views. " + f"Total {time.time() - t0:.0f} s.\n\n"
-            + md_table(header, rows) + "\n")
+            + md_table(header, rows) + "\n\n" + CHOICES)
     opts = dict(options())
     body += ("\n### The same options on the realistic simulator (tag centres as single points)\n\n"
              "p96 of the error against the truth (mm); one genuine outlier view per joint and frame set (a camera "
