@@ -118,14 +118,17 @@ def options() -> list[tuple[str, dict]]:
            ("  pixel least squares over all views", dict(before, tail=1e9, robust_k=1e9)),
            ("robust weights, all views: Huber 4.5 s, pixel", dict(fuse=robust_all_views("huber", 4.5))),
            ("robust weights, all views: Cauchy 4 s, pixel", dict(fuse=robust_all_views("cauchy", 4.0))),
-           ("robust weights, all views: Huber 4.5 s, metric (f / depth)", dict(fuse=robust_all_views("huber", 4.5, "metric"))),
+           ("robust weights, all views: Huber 4.5 s, metric (f / depth)",
+            dict(fuse=robust_all_views("huber", 4.5, "metric"))),
            ("robust weights, all views: Huber-reweighted DLT 4.5 s", dict(fuse=robust_all_views("huber", 4.5, "dlt"))),
            ("robust weights, all views: Huber-reweighted DLT 3 s", dict(fuse=robust_all_views("huber", 3.0, "dlt")))]
     for tail in (1.5, 2.0, 3.0):
         out.append((f"gate tail {tail:g}, every drop, DLT of kept", dict(tail=tail, clean_tail=None)))
     for rho in (2.0, 1.5):
-        out.append((f"gate tail 2, drop only if sd(rest) <= {rho:g} sd(all), DLT of kept", dict(fuse=refused_drops("sd", rho))))
-    out.append(("gate tail 2, drop only if shift^2 > variance added (at 2 s), DLT of kept", dict(fuse=refused_drops("mse", 2.0))))
+        out.append((f"gate tail 2, drop only if sd(rest) <= {rho:g} sd(all), DLT of kept",
+                    dict(fuse=refused_drops("sd", rho))))
+    out.append(("gate tail 2, drop only if shift^2 > variance added (at 2 s), DLT of kept",
+                dict(fuse=refused_drops("mse", 2.0))))
     for m in (0.5, 0.75, 1.0):
         out.append((f"gate tail 2, motion {m:g} mm, every drop, DLT of kept", dict(motion_m=m * 1e-3, clean_tail=None)))
     for c in (1.5, 1.0, 0.75):

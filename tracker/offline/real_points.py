@@ -54,9 +54,10 @@ def read_caliscope(folder: str | Path) -> tuple[CameraRig, dict[Key, dict[str, n
 
 def triangulate_observations(rig: CameraRig, obs: Mapping[Key, Mapping[str, np.ndarray]], method: str,
                              noise: NoiseModel | None = None, learn: bool = True, gate: str = "chi2",
-                             fuse: Callable = nview_points, **options) -> tuple[dict[Key, np.ndarray], dict[Key, np.ndarray], dict[str, float]]:
+                             fuse: Callable = nview_points, **options
+                             ) -> tuple[dict[Key, np.ndarray], dict[Key, np.ndarray], dict[str, float]]:
     """Every point seen by two or more cameras: method "dlt" (all views) or "nview" (options:
-    tracker/fuse/points.py nview_points' motion_m, fit, tail, robust_k); fuse: nview's point
+    tracker/fuse/points.py nview_points' fit, tail, clean_tail, motion_m, robust_k); fuse: nview's point
     function, nview_points' signature (benchmarks/real_fusion.py measures others).
 
     nview's noise is the rig's (calibration RMS / sqrt 2 per camera) unless given; with
