@@ -99,9 +99,13 @@ CHOICES = """Which settings were chosen on which recording (each checked on the 
   the gate or without, lost to DLT on its 1st half through both rigs; the metric-weighted fit, near the DLT's own
   weighting, tied or lost by < 0.005 mm), checked on xy.csv (no worse than DLT on either half; the pixel-weighted fits
   win there, and lose on the footage: the trap of a default chosen on one recording);
-- the gate's tail 2 (chosen on xy.csv by an earlier session) and the clean test of the views left at 1 s (chosen on
-  xy.csv: the strictest of 1.5, 1, 0.75 that is no worse than DLT on its halves), checked on the footage: no worse
-  through our rig on every half; through caliscope's rig its 2nd half is not met (one corner, two views disagreeing);
+- the gate's tail 2 (chosen on xy.csv by an earlier session), checked on the footage;
+- a drop kept only where the views left pass at their own noise (1 s) and no other subset of as many views does: the
+  rules come from the two failures seen (footage: two views disagreeing with the rest, dropping either a guess; xy.csv:
+  a corner of three views whose pair left could not tell which view was off, 11 mm from the board against DLT's 3.7);
+  1 s is the learnt scale itself, not tuned, and both recordings bound it (1.5 s loses on the footage, 0.75 s gives
+  back most of xy.csv's gain). With them: no worse than DLT on every half through our rig, xy.csv 2nd half 0.867 mm;
+  through caliscope's rig the footage's 2nd half is not met (one corner, two views disagreeing);
 - not chosen: a metric part of the gate's noise (motion 0.75 mm mends the footage but lets a whole tag 5 px off in
   with four cameras on the simulator), the covariance conditions on a drop (they refuse the simulator's genuine
   outliers: with four cameras around the volume, dropping one raises the largest standard deviation more than 1.5-2x),
@@ -132,8 +136,11 @@ def options() -> list[tuple[str, dict]]:
     for m in (0.5, 0.75, 1.0):
         out.append((f"gate tail 2, motion {m:g} mm, every drop, DLT of kept", dict(motion_m=m * 1e-3, clean_tail=None)))
     for c in (1.5, 1.0, 0.75):
+        out.append((f"gate tail 2, drop only if the rest pass at {c:g} s, DLT of kept", dict(clean_tail=c, unique=False)))
+    for c in (1.5, 1.0, 0.75):
         now = " (the default now)" if c == 1.0 else ""
-        out.append((f"gate tail 2, drop only if the rest pass at {c:g} s, DLT of kept{now}", dict(clean_tail=c)))
+        out.append((f"gate tail 2, drop only if the rest and no other subset pass at {c:g} s, DLT of kept{now}",
+                    dict(clean_tail=c)))
     return out
 
 
@@ -141,7 +148,8 @@ SIM_OPTIONS = ("nview before (gate tail 2, Huber fit of the pixel residuals)", "
                "gate tail 2, drop only if sd(rest) <= 1.5 sd(all), DLT of kept",
                "gate tail 2, drop only if shift^2 > variance added (at 2 s), DLT of kept",
                "gate tail 2, motion 0.75 mm, every drop, DLT of kept",
-               "gate tail 2, drop only if the rest pass at 1 s, DLT of kept (the default now)")
+               "gate tail 2, drop only if the rest pass at 1 s, DLT of kept",
+               "gate tail 2, drop only if the rest and no other subset pass at 1 s, DLT of kept (the default now)")
 
 
 def sim_rows(opts: dict[str, dict]) -> list[list]:

@@ -6,9 +6,10 @@ between two corners of one instant), whole and in halves by instant, each learni
 from scratch.
 
 Which settings were chosen where (benchmarks/results.md, `real_fusion`): the gate's tail (2)
-and its clean test of the views left (1 sigma) on xy.csv, checked here; the point as the DLT
-of the kept views on this footage, checked on xy.csv (tests/test_real_rigs.py). Further
-tests hold what the choices rest on, here and on the realistic simulator."""
+on xy.csv, checked here; the point as the DLT of the kept views on this footage, checked on
+xy.csv (tests/test_real_rigs.py); the test of the views a drop leaves (at their own noise,
+one subset only) is not tuned, and both recordings bound its level. Further tests hold what
+the choices rest on, here and on the realistic simulator."""
 
 from __future__ import annotations
 
@@ -81,8 +82,8 @@ def test_footage_nview_no_worse_than_dlt_on_each_half(footage, which, half):
     assert 0.674 / 2 < np.median(np.abs(z)) < 0.674 * 2
 
 
-def test_footage_needs_the_clean_test_of_the_views_left(footage):
-    """Without it (every drop of the gate kept) two points of the 2nd half lose a view while
+def test_footage_needs_the_test_of_the_views_a_drop_leaves(footage):
+    """Without the test of the views a drop leaves (every drop of the gate kept) two points of the 2nd half lose a view while
     another is still 3 px off (corners 0 and 7 of instant 42, cam2 dropped, cam0 left 2-5 px
     off), and nview is worse than DLT there: measured 0.4870 against 0.4810 mm (with it
     0.4776)."""
@@ -114,7 +115,7 @@ def test_footage_chose_the_dlt_of_the_kept_views(footage):
 
 @pytest.mark.parametrize("kind", ["5px_tag", "wrong_place"])
 def test_point_gate_still_rejects_genuine_outliers_with_four_cameras(four_camera_realistic, kind):
-    """The clean test must not open the gate: the realistic simulator's tag centres as single
+    """The test of the views a drop leaves must not open the gate: the realistic simulator's tag centres as single
     points, four cameras, one view per joint and set spoilt. Measured p96: a whole tag 5 px
     off 0.42 mm (DLT 5.27), a tag decoded elsewhere 0.44 (DLT 128). (A metric part of the gate's
     noise, 0.75 mm, which also mended the footage, let the 5 px tag in: 5.27, as DLT.)"""

@@ -27,9 +27,9 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
           f"(scales {scales}), median |z| {np.median(np.abs(z)):.2f}")
     assert len(e_dlt) == 3146 and len(e_nv) >= 0.99 * len(e_dlt)
     assert rms(e_dlt) == pytest.approx(0.86, abs=0.01)  # the data set's own reference figure
-    # measured 0.817 vs 0.857 mm (the gate's drops; the point the DLT of the kept views, chosen
+    # measured 0.756 vs 0.857 mm (the gate's drops; the point the DLT of the kept views, chosen
     # on the footage: tests/test_real_footage_fusion.py). The Huber fit of the pixel residuals
-    # before it gave 0.756 here but lost to DLT on the footage
+    # before it gave 0.756 here too but lost to DLT on the footage
     assert rms(e_nv) <= rms(e_dlt)
     assert np.percentile(np.abs(e_nv), 96) <= np.percentile(np.abs(e_dlt), 96)
     # a 1-d normalised error has median |z| 0.674: within a factor of 2 (measured 0.63)
@@ -37,12 +37,14 @@ def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
 
 
 def test_caliscope_gain_holds_on_each_half_of_the_recording(caliscope):
-    """The chi2 gate's tail (2) and its clean test of the views left (1 sigma) were chosen on
-    this recording, the DLT of the kept views on the footage (tests/test_real_footage_fusion.py):
-    each half in time (sync index), learning its noise from scratch, is measured alone.
-    Measured: first half DLT 0.624 / nview 0.624 mm RMS (no drop that moves it), second half
-    1.039 / 0.993 mm: never worse, and the gain is where some views are bad (the Huber fit of
-    the pixel residuals before: 0.615 / 0.725, but worse than DLT on the footage)."""
+    """The chi2 gate's tail (2) was chosen on this recording, the DLT of the kept views on the
+    footage (tests/test_real_footage_fusion.py); the test of the views a drop leaves (their
+    own noise, one subset only: tracker/fuse/points.py) is bounded by both. Each half in time
+    (sync index), learning its noise from scratch, is measured alone. Measured: first half
+    DLT 0.624 / nview 0.624 mm RMS (no drop that moves it), second half 1.039 / 0.867 mm
+    (every drop kept: 0.992): never worse, and the gain is where some views are bad (the
+    Huber fit of the pixel residuals before: 0.615 / 0.725, but worse than DLT on the
+    footage)."""
     rig, obs, board = caliscope
     keys = sorted(obs)  # by sync index, then corner
     mid = keys[len(keys) // 2][0]
@@ -55,6 +57,22 @@ def test_caliscope_gain_holds_on_each_half_of_the_recording(caliscope):
         print(f"half of {len(half)} points: DLT {rms(e_dlt):.3f} mm, nview {rms(e_nv):.3f} mm RMS")
         assert len(e_dlt) > 1000 and len(e_nv) >= 0.99 * len(e_dlt)
         assert rms(e_nv) <= rms(e_dlt)
+
+
+def test_caliscope_drop_needs_one_subset_of_clean_views(caliscope):
+    """A drop is kept only where one subset of that size agrees within the views' own noise
+    (tracker/fuse/points.py refused_drops): on the 2nd half, a corner whose three views lost
+    one, the pair left unable to say which view was off, landed 11 mm from the board (DLT
+    3.7). Measured 2nd half RMS: 0.867 mm with the rule, 0.993 without it (DLT 1.039)."""
+    rig, obs, board = caliscope
+    keys = sorted(obs)
+    mid = keys[len(keys) // 2][0]
+    half = {k: v for k, v in obs.items() if k[0] >= mid}
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
+    with_rule = rms(board_distance_errors(triangulate_observations(rig, half, "nview")[0], board)[0])
+    without = rms(board_distance_errors(triangulate_observations(rig, half, "nview", unique=False)[0], board)[0])
+    print(f"2nd half: nview {with_rule:.3f} mm RMS, without the one-subset rule {without:.3f} mm")
+    assert with_rule <= 0.93 * without
 
 
 def test_real_chessboard_stereo_corners_match_the_board(shared_data, tmp_path):
