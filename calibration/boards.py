@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tracker.errors import ConfigError
 from tracker.io.scene import BoardSpec
 
 
@@ -34,7 +35,7 @@ class Board:
         else:
             name = spec.dictionary or "DICT_5X5_100"
             if not hasattr(cv2.aruco, name):
-                raise ValueError(f"board.dictionary: unknown aruco dictionary {name!r}")
+                raise ConfigError(f"board.dictionary: unknown aruco dictionary {name!r} (e.g. DICT_5X5_100)")
             d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
             marker = spec.marker_m or spec.square_m * 0.75
             self._charuco = cv2.aruco.CharucoBoard((spec.squares_x, spec.squares_y), spec.square_m, marker, d)

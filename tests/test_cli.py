@@ -84,3 +84,66 @@ def test_a_joint_tag_that_never_appears_is_named(simulated, tmp_path):
             "--quiet")
     assert r.returncode == 0
     assert "wrist (tag 42) were never measured" in r.stderr
+
+
+def _config(tmp_path, name, **blocks):
+    """A config YAML of three image-folder cameras (never read: the error comes first)."""
+    d = {"rig": "rig.yaml", "scene_file": "scene.json", "cameras": {c: {"source": f"frames/{c}"} for c in ("cam0", "cam1", "cam2")}}
+    d.update(blocks)
+    p = tmp_path / f"{name}.yaml"
+    p.write_text(json.dumps(d))  # JSON is YAML
+    return p
+
+
+def _scene(simulated, tmp_path, **changes):
+    d = json.loads((simulated[1] / "scene.json").read_text())
+    for k, v in changes.items():
+        if k == "joint0_tag_id":
+            d["joints"][0]["tag_id"] = v
+        else:
+            d[k] = v
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+# (name, arguments from tmp_path and the simulated data set, what the one line must say)
+BAD_INPUTS = [
+    ("serve reference_camera", lambda t, s: ["serve", "--config", _config(t, "c", sync={"reference_camera": "cam9"}),
+                                             "--duration", 1], ["c.yaml: sync.reference_camera:", "'cam9'", "cam0"]),
+    ("track reference_camera", lambda t, s: ["track", "--config", _config(t, "c", sync={"reference_camera": "cam9"}),
+                                             "--out", t / "p.jsonl"], ["c.yaml: sync.reference_camera:", "'cam9'"]),
+    ("sim reference_camera", lambda t, s: ["serve", "--config", _config(t, "c", cameras={}, scene_file=None,
+                                           sim=_sim_block(), sync={"reference_camera": "cam9"}), "--duration", 1],
+     ["c.yaml: sync.reference_camera:", "cam2"]),
+    ("detector family", lambda t, s: ["track", "--config", _config(t, "c", detector={"family": "tag36h10"}),
+                                      "--out", t / "p.jsonl"], ["c.yaml: detector.family:", "tag36h11", "'tag36h10'"]),
+    ("camera_workers", lambda t, s: ["serve", "--config", _config(t, "c", live={"camera_workers": "threads"}),
+                                     "--duration", 1], ["c.yaml: live.camera_workers:", "'threads'"]),
+    ("scene tag_family", lambda t, s: ["track", "--config", _config(t, "c", scene_file=str(_scene(s, t, tag_family="tag99"))),
+                                       "--out", t / "p.jsonl"], ["scene.json: tag_family:", "'tag99'"]),
+    ("scene tag id", lambda t, s: ["track", "--config", _config(t, "c", scene_file=str(_scene(s, t, joint0_tag_id=9999))),
+                                   "--out", t / "p.jsonl"], ["scene.json: joints: tag ids [9999]", "0..586"]),
+    ("sim frames", lambda t, s: ["sim", "--out", t / "ds", "--frames", 0, "--no-calib"], ["--frames:", "got 0"]),
+    ("board dictionary", lambda t, s: ["calibrate", "intrinsics", "--images", t, "--board", "charuco", "--squares", "12x9",
+                                       "--square-m", 0.03, "--dictionary", "DICT_BAD", "--out", t / "i.yaml"],
+     ["board.dictionary:", "'DICT_BAD'"]),
+]
+
+
+def _sim_block():
+    from tracker.io.config import load_config
+
+    return load_config(Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").sim.model_dump()
+
+
+@pytest.mark.parametrize("name,args,says", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
+def test_bad_input_is_one_line_naming_the_field_exit_2(name, args, says, simulated, tmp_path):
+    """Before: a typo in sync.reference_camera was a 25-line traceback and exit 1 (serve) or
+    ignored (track); a bad tag family a traceback; --frames 0 an empty data set."""
+    r = run(*args(tmp_path, simulated))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"armtrack {args(tmp_path, simulated)[0]}: error: ")
+    for s in says:
+        assert s in lines[0], lines[0]

@@ -8,7 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
-from tracker.errors import ConfigError, DataError
+from tracker.errors import ConfigError, DataError, format_validation_error
 from tracker.io.rig import CalibrationFileError
 
 log = logging.getLogger("armtrack")
@@ -43,7 +43,12 @@ def cmd_sim(a: argparse.Namespace) -> int:
     if a.seed is not None:
         updates["seed"] = a.seed
     if updates:
-        sim = sim.model_copy(update=updates)
+        from pydantic import ValidationError
+
+        try:  # model_copy would take them unchecked (0 frames gave an empty data set)
+            sim = type(sim).model_validate({**sim.model_dump(), **updates})
+        except ValidationError as exc:
+            raise ConfigError(format_validation_error("armtrack sim", exc).replace("armtrack sim: ", "--")) from None
     out = write_dataset(sim, a.out, with_calib=not a.no_calib)
     print(f"data set written to {out}/ (frames/, calib/, scene.json, gt.csv); true rig: {out / 'rig_true.yaml'}")
     return 0

@@ -19,6 +19,10 @@ def format_validation_error(path: str | Path, exc: ValidationError) -> str:
     """One line per problem: 'FILE: field.path: what was expected (got VALUE)'."""
     lines = []
     for e in exc.errors():
+        if e["type"] == "value_error" and not e["loc"]:
+            # a check across fields (a model validator): its message names the fields itself
+            lines.append(f"{path}: {e['msg'].removeprefix('Value error, ')}")
+            continue
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
         got = e.get("input")
         got_s = repr(got)

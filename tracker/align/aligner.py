@@ -27,6 +27,7 @@ from tracker.align.timeline import (
     timestamp_jitter_s,
 )
 from tracker.datatypes import FrameSet
+from tracker.errors import ConfigError
 
 if TYPE_CHECKING:
     from tracker.live.worker import CameraFrame
@@ -102,9 +103,9 @@ class TimeAligner:
                  rate_hz: float | None = None, max_gap_s: float | None = None, timeout_s: float = 0.1,
                  detector_sigma_px: float = 0.3):
         if mode not in MODES:
-            raise ValueError(f"sync.mode: expected one of {MODES}, got {mode!r}")
+            raise ConfigError(f"sync.mode: expected one of {MODES}, got {mode!r}")
         if reference is not None and reference not in cameras:
-            raise ValueError(f"sync.reference_camera: {reference!r} is not one of the cameras {cameras}")
+            raise ConfigError(f"sync.reference_camera: expected one of the cameras {cameras}, got {reference!r}")
         offsets = time_offsets_s or {}
         self.cameras = {c: _Camera(c, offsets.get(c, 0.0)) for c in cameras}
         self.order = list(cameras)

@@ -17,7 +17,7 @@ from pydantic import (
 )
 
 from tracker.errors import ConfigError, format_validation_error, load_yaml_file
-from tracker.io.scene import BoardSpec, JointSpec, LinkDistanceSpec, SceneSpec, WorldTagSpec, read_scene
+from tracker.io.scene import BoardSpec, JointSpec, LinkDistanceSpec, SceneSpec, TagFamily, WorldTagSpec, read_scene
 
 
 class _Strict(BaseModel):
@@ -90,7 +90,7 @@ class SimSettings(_Strict):
     fps: float = Field(default=30.0, gt=0)
     frames: int = Field(default=120, ge=1)
     image_size: tuple[int, int] = (1280, 720)
-    tag_family: str = "tag36h11"
+    tag_family: Literal["tag36h11", "tag25h9", "tag16h5"] = "tag36h11"  # the ones tracker/detect/tags.py renders
     cameras: list[SimCameraSpec] = Field(min_length=1)
     world_tags: list[SimWorldTag] = Field(min_length=1)
     joints: list[JointSpec] = Field(min_length=1)
@@ -144,7 +144,7 @@ class SimSettings(_Strict):
 
 # ---------------------------------------------------------------------------- tracking
 class DetectorConfig(_Strict):
-    family: str = "tag36h11"
+    family: TagFamily = "tag36h11"
     nthreads: int = Field(default=1, ge=1)
     quad_decimate: float = Field(default=2.0, ge=1.0)
     quad_sigma: float = Field(default=0.0, ge=0.0)
@@ -352,6 +352,10 @@ def load_config(path: str | Path) -> ArmtrackConfig:
         cfg = ArmtrackConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(path, exc)) from None
+    names = list(cfg.cameras) or ([c.name for c in cfg.sim.cameras] if cfg.sim is not None else [])
+    ref = cfg.sync.reference_camera
+    if ref is not None and ref not in names:
+        raise ConfigError(f"{path}: sync.reference_camera: expected one of the cameras {names}, got {ref!r}")
     cfg._base_dir = path.parent.resolve()
     return cfg
 

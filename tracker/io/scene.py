@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tracker.errors import ConfigError, format_validation_error, load_json_file
 from tracker.geometry.transforms import validate_transform
+
+# the families pupil-apriltags detects (it ignores any other name, then fails deep in a detection)
+TagFamily = Literal["tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12", "tagCustom48h12",
+                    "tagStandard41h12", "tagStandard52h13"]
+TAG_FAMILY_CODES = {"tag36h11": 587, "tag25h9": 35, "tag16h5": 30, "tagCircle21h7": 38, "tagCircle49h12": 65535,
+                    "tagCustom48h12": 42211, "tagStandard41h12": 2115, "tagStandard52h13": 48714}  # ids 0..n-1
 
 
 class WorldTagSpec(BaseModel):
@@ -94,7 +101,7 @@ class SceneSpec(BaseModel):
     """The scene.json schema. Extra keys are kept (a data set may carry more)."""
 
     model_config = ConfigDict(extra="allow")
-    tag_family: str = "tag36h11"
+    tag_family: TagFamily = "tag36h11"
     fps: float = Field(default=30.0, gt=0)
     cameras: list[str] = Field(min_length=1)
     world_tags: list[WorldTagSpec] = Field(min_length=1)
@@ -130,6 +137,15 @@ class SceneSpec(BaseModel):
             if bad or ln.joints[0] == ln.joints[1]:
                 raise ValueError(f"link_distances[{k}].joints: {list(ln.joints)} must be two different joints of the "
                                  f"scene (joints: {names})")
+        return self
+
+    @model_validator(mode="after")
+    def _ids_in_family(self):
+        n = TAG_FAMILY_CODES[self.tag_family]
+        for what, ids in (("joints", [j.tag_id for j in self.joints]), ("world_tags", [t.id for t in self.world_tags])):
+            bad = [i for i in ids if i >= n]
+            if bad:
+                raise ValueError(f"{what}: tag ids {bad} are not in {self.tag_family} (ids 0..{n - 1})")
         return self
 
     @model_validator(mode="after")

@@ -26,6 +26,7 @@ import numpy as np
 from tracker.align.aligner import AlignedSet, TimeAligner
 from tracker.datatypes import FrameSet
 from tracker.detect.detector import DetectorSettings
+from tracker.errors import ConfigError
 from tracker.fuse.pipeline import Tracker
 from tracker.io.config import SyncConfig
 from tracker.io.poses import PosesFrame
@@ -112,7 +113,7 @@ class LivePipeline:
         sync: how frames are brought to common instants (the rig's time_offset_s applied).
         camera_nice: camera processes run this many steps below this process's priority."""
         if camera_workers not in ("thread", "process"):
-            raise ValueError(f"camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
+            raise ConfigError(f"live.camera_workers: expected 'thread' or 'process', got {camera_workers!r}")
         self.tracker = tracker
         self.stall_after_s = stall_after_s
         self.startup_timeout_s = startup_timeout_s

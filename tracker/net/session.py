@@ -26,7 +26,7 @@ def zenoh_settings(cfg: ZenohConfig, role: str) -> dict[str, object]:
     """Zenoh config key -> value for this node (role: 'fusion' listens on localhost by
     default, 'camera' connects there). Pure: the values a test can read back."""
     if role not in ROLES:
-        raise ValueError(f"role: expected one of {ROLES}, got {role!r}")
+        raise ConfigError(f"role: expected one of {ROLES}, got {role!r}")
     listen = cfg.listen if cfg.listen is not None else ([DEFAULT_ENDPOINT] if role == "fusion" else [])
     connect = cfg.connect if cfg.connect is not None else ([DEFAULT_ENDPOINT] if role == "camera" else [])
     lease_ms = max(int(cfg.lease_s * 1000), 100)
