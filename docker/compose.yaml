@@ -10,10 +10,10 @@ services:
       dockerfile: docker/Dockerfile
     image: armtrack:latest
     command: ["armtrack", "serve", "--config", "/config/armtrack.yaml", "--record", "/recordings/session"]
-    devices:
+    devices:  # configs/usb3.yaml's sources "0", "2", "4" (each USB camera exposes two nodes)
       - /dev/video0:/dev/video0
-      - /dev/video1:/dev/video1
       - /dev/video2:/dev/video2
+      - /dev/video4:/dev/video4
     group_add:
       - video
     environment:
@@ -58,6 +58,9 @@ services:
 
   camera0: &camera-host
     profiles: ["zenoh"]
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
     image: armtrack:latest
     depends_on: [armtrack-fusion]
     command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam0"]
@@ -72,14 +75,14 @@ services:
   camera1:
     <<: *camera-host
     command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam1"]
-    devices:
-      - /dev/video1:/dev/video1
+    devices:  # camera.yaml's cam1 source "2"
+      - /dev/video2:/dev/video2
 
   camera2:
     <<: *camera-host
     command: ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", "cam2"]
-    devices:
-      - /dev/video2:/dev/video2
+    devices:  # camera.yaml's cam2 source "4"
+      - /dev/video4:/dev/video4
 
 volumes:
   recordings:

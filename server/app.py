@@ -20,6 +20,7 @@ from fastapi import (
     HTTPException,
     Query,
     Request,
+    Response,
     WebSocket,
     WebSocketDisconnect,
     status,
@@ -133,7 +134,8 @@ class CameraInfo(BaseModel):
 
 
 class Health(BaseModel):
-    status: str = Field(description="ok | degraded (a camera down, or the calibration suspect) | starting | down")
+    status: str = Field(description="ok | degraded (a camera down, or the calibration suspect): HTTP 200; "
+                        "starting | down (no frame set for 5 s, or tracking stopped): HTTP 503")
     cameras_running: int
     cameras_total: int
     frame_sets: int
@@ -326,8 +328,9 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
                 lost_frames=st.lost_frames, late_frames=st.late_frames))
         return out
 
-    @app.get("/v1/health", response_model=Health, dependencies=auth)
-    def get_health() -> Health:
+    @app.get("/v1/health", response_model=Health, dependencies=auth,
+             responses={503: {"model": Health, "description": "not measuring: starting (no frame set yet) or down"}})
+    def get_health(response: Response) -> Health:
         sts = pipeline.camera_status().values()
         warnings = pipeline.tracker.calibration_check.warnings()
         running = sum(s.state == "running" for s in sts)
@@ -341,6 +344,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
             state = "degraded"
         else:
             state = "ok"
+        if state in ("starting", "down"):  # a health check (Docker's, a load balancer's) sees it fail
+            response.status_code = 503
         return Health(status=state, cameras_running=running, cameras_total=len(sts), frame_sets=pipeline.stats.frame_sets,
                       last_frame_set_age_s=None if age is None else round(age, 4), warnings=warnings)
 

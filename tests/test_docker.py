@@ -34,15 +34,60 @@ def test_dockerfile_installs_the_package_as_pyproject_declares():
 
 def test_dockerfile_runs_unprivileged_with_a_health_check():
     assert re.search(r"^USER armtrack$", DOCKERFILE, re.M)
-    assert re.search(r"^HEALTHCHECK .*\n?.*/v1/health", DOCKERFILE, re.M)
+    check = re.search(r"^HEALTHCHECK .*\\\n\s*CMD (.*)$", DOCKERFILE, re.M)
+    assert check and "/v1/health" in check[1]
+    # curl fails on the 503 /v1/health answers while not measuring (tests/test_server.py
+    # test_health_is_503_while_not_measuring); without -f any answer would pass
+    assert re.match(r"curl -f\w* ", check[1]) and check[1].endswith("|| exit 1")
     cmd = re.search(r'^CMD \["armtrack", "serve", "--config", "([^"]+)"\]', DOCKERFILE, re.M)
     assert cmd and (REPO / cmd[1]).is_file()
+
+
+def _devices_of(config: Path, cameras: list[str] | None = None) -> list[str]:
+    """The /dev/videoN nodes a config's device-index sources open (OpenCV index N)."""
+    from tracker.io.config import load_config
+
+    cfg = load_config(config)
+    return [f"/dev/video{c.source}" for n, c in cfg.cameras.items() if c.source.isdigit() and (cameras is None or n in cameras)]
+
+
+def test_compose_maps_the_devices_its_configs_open():
+    """Each service's devices are the nodes its config's cameras open (compose mapped
+    /dev/video0-2 where usb3.yaml reads 0, 2, 4), and the `armtrack` service's example
+    config is configs/usb3.yaml's cameras."""
+    from tracker.io.config import load_config
+
+    c = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
+    checked = 0
+    for name, svc in c["services"].items():
+        cmd = svc["command"]
+        config = cmd[cmd.index("--config") + 1]
+        if not config.startswith("/config/"):
+            assert "devices" not in svc, name  # the simulated rig
+            continue
+        only = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--camera"] or None
+        want = _devices_of(REPO / "docker" / "config" / config.removeprefix("/config/"), only)
+        assert [d.split(":")[0] for d in svc.get("devices", [])] == want, name
+        assert all(d.split(":")[0] == d.split(":")[1] for d in svc.get("devices", [])), name  # same node inside
+        checked += bool(want)
+    assert checked == 4  # armtrack and camera0..2
+    ours = load_config(REPO / "docker" / "config" / "armtrack.yaml")
+    assert ours.cameras == load_config(REPO / "configs" / "usb3.yaml").cameras
+
+
+def test_every_service_of_the_image_builds_it():
+    """`docker compose --profile zenoh up` builds armtrack:latest whichever service comes
+    first (the camera services had no build: and were pulled from a registry)."""
+    c = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
+    for name, svc in c["services"].items():
+        assert svc["image"] == "armtrack:latest", name
+        assert svc["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}, name
+        assert (REPO / "docker" / "compose.yaml").parent.joinpath(svc["build"]["context"], svc["build"]["dockerfile"]).is_file()
 
 
 def test_compose_file():
     c = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
     svc = c["services"]["armtrack"]
-    assert [d.split(":")[0] for d in svc["devices"]] == ["/dev/video0", "/dev/video1", "/dev/video2"]
     assert any(v.endswith(":/config:ro") for v in svc["volumes"]) and any(":/recordings" in v for v in svc["volumes"])
     assert "recordings" in c["volumes"]
     assert c["services"]["armtrack-sim"]["profiles"] == ["sim"]
@@ -55,7 +100,7 @@ def test_compose_file():
     for i in range(3):
         cam = zen[f"camera{i}"]
         assert cam["command"] == ["armtrack", "camera", "--config", "/config/camera.yaml", "--camera", f"cam{i}"]
-        assert [d.split(":")[0] for d in cam["devices"]] == [f"/dev/video{i}"] and "ports" not in cam
+        assert len(cam["devices"]) == 1 and "ports" not in cam
 
 
 def test_zenoh_profile_example_configs_match_the_services():

@@ -287,3 +287,41 @@ def test_loop_stats_read_while_the_tracking_thread_appends():
     for k in range(21):
         old.add(now - 20 + k, 0.001 * k, 0.0)
     assert old._window(1).tolist() == pytest.approx([float(k) for k in range(11, 21)])
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_health_is_503_while_not_measuring(live_sim_frames, mode):
+    """Docker's HEALTHCHECK (curl -f /v1/health) fails while the service measures nothing:
+    503 while starting (no frame set yet) and when down (no frame set for 5 s), with the
+    Health body; 200 once the frame sets come. Both servers: `serve` runs the process one."""
+    cfg = ArmtrackConfig(sim=SIM)
+    pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=live_sim_frames, progress=False)
+    cams = [s.name for s in SIM.cameras]
+    for c in cams:  # every cable out before the start: the service starts and measures nothing
+        pipeline.sim.trigger.unplug(c)
+    settings = ServerConfig(port=free_port())
+    srv = ServerProcess(settings, pipeline) if mode == "process" else ServerThread(create_app(settings, pipeline),
+                                                                                    settings.port)
+
+    def health():
+        r = httpx.get(srv.base + "/v1/health", timeout=2)
+        return r.status_code, r.json()["status"]
+
+    if mode == "process":
+        srv.proc.start()
+        pipeline.start()
+    else:
+        srv.thread.start()
+    try:
+        assert wait_until(health, 60) == (503, "starting")
+        for c in cams:
+            pipeline.sim.trigger.replug(c)
+        wait_until(lambda: health() == (200, "ok"), 60)
+        for c in cams:
+            pipeline.sim.trigger.unplug(c)
+        wait_until(lambda: health() == (503, "down"), 30)
+        assert "503" in json.dumps(httpx.get(srv.base + "/openapi.json").json()["paths"]["/v1/health"]["get"]["responses"])
+    finally:
+        for c in cams:
+            pipeline.sim.trigger.replug(c)
+        srv.__exit__(None, None, None)

@@ -3,8 +3,8 @@
 scene_file: scene.json        # the tags to detect (the joints' and the world's)
 cameras:
   cam0: {source: "0", width: 1280, height: 720}   # /dev/video0 of the host
-  cam1: {source: "1", width: 1280, height: 720}
-  cam2: {source: "2", width: 1280, height: 720}
+  cam1: {source: "2", width: 1280, height: 720}   # USB cameras often expose two nodes each
+  cam2: {source: "4", width: 1280, height: 720}   # (as configs/usb3.yaml; compose.yaml maps these)
 detector: {quad_decimate: 2.0, refine_edges: true}
 zenoh:
   rig: cell

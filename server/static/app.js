@@ -29,10 +29,10 @@ function headers() {
   return state.token ? { Authorization: "Bearer " + state.token } : {};
 }
 
-async function api(path) {
+async function api(path, alsoOk = []) {
   const r = await fetch(path, { headers: headers(), cache: "no-store" });
   if (r.status === 401) throw new AuthError("wrong or missing token");
-  if (!r.ok) throw new Error(path + ": HTTP " + r.status);
+  if (!r.ok && !alsoOk.includes(r.status)) throw new Error(path + ": HTTP " + r.status);
   return r.json();
 }
 
@@ -184,7 +184,7 @@ function setCells(row, values) {
 // ------------------------------------------------------------------ polled parts
 async function poll() {
   try {
-    const [cams, health, stats] = await Promise.all([api("/v1/cameras"), api("/v1/health"), api("/v1/stats")]);
+    const [cams, health, stats] = await Promise.all([api("/v1/cameras"), api("/v1/health", [503]), api("/v1/stats")]);
     renderCameras(cams);
     renderHealth(health);
     renderStats(stats);
