@@ -12,6 +12,21 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results.md"
 
 
+def code_commit() -> str:
+    """The commit the benchmark runs ("+ uncommitted changes" when the tracked files differ
+    from it, results.md aside): each section names the code it measured."""
+    root = RESULTS.parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=root,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":!benchmarks/results.md"], capture_output=True, text=True, cwd=root,
+                               timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "commit unknown (no git)"
+    return f"commit {head}" + (" + uncommitted changes" if dirty else "")
+
+
 def machine_info() -> str:
     import cv2
     import numpy as np
@@ -32,7 +47,7 @@ def machine_info() -> str:
         pass
     return (f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; "
             f"Python {platform.python_version()}, numpy {np.__version__}, OpenCV {cv2.__version__}; "
-            f"run {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}")
+            f"{code_commit()}; run {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}")
 
 
 def write_section(name: str, body: str) -> None:

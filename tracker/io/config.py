@@ -159,8 +159,8 @@ class DetectorConfig(_Strict):
                            "again there with settings for weak tags (full resolution, sharpening 2, low margin)")
     crop_contrast_fraction: float = Field(
         default=0.5, ge=0.0, lt=1.0, description="ROI crops of tags whose contrast is known skip the pixels whose "
-        "neighbourhood spreads less than this fraction of it (AprilTag's min_white_black_diff; 2.5x cheaper crops, "
-        "the same corners); a tag missed so is searched again at the library's value; 0: always the library's")
+        "neighbourhood spreads less than this fraction of it (AprilTag's min_white_black_diff; 1.6x cheaper "
+        "detection per frame, the same corners); a tag missed so is searched again at the library's value; 0: always the library's")
     search_min_white_black_dn: int = Field(
         default=15, ge=0, le=255, description="the ROI tracker's full-frame searches skip pixels whose neighbourhood "
         "spreads fewer grey levels than this (AprilTag's min_white_black_diff, library 5): half the contrast of a tag "
