@@ -15,8 +15,22 @@ def test_sim_yaml_is_the_default_rig():
 
 
 def test_every_example_config_loads():
-    for p in sorted((REPO / "configs").glob("*.yaml")):
-        load_config(p)
+    """Each example config loads as what its comments say (it only loaded them, asserting nothing)."""
+    configs = {p.relative_to(REPO).as_posix(): load_config(p)
+               for p in sorted([*(REPO / "configs").glob("*.yaml"), *(REPO / "docker" / "config").glob("*.yaml")])}
+    assert sorted(configs) == ["configs/replay.yaml", "configs/sim.yaml", "configs/usb3.yaml", "docker/config/armtrack.yaml",
+                               "docker/config/camera.yaml", "docker/config/fusion.yaml"]
+    sources = {k: {n: c.source for n, c in cfg.cameras.items()} for k, cfg in configs.items()}
+    assert sources["configs/usb3.yaml"] == sources["docker/config/armtrack.yaml"] == {"cam0": "0", "cam1": "2", "cam2": "4"}
+    assert sources["configs/replay.yaml"] == {c: f"../out/ds/frames/{c}" for c in ("cam0", "cam1", "cam2")}
+    assert sources["docker/config/fusion.yaml"] == {c: f"zenoh://cell/{c}" for c in ("cam0", "cam1", "cam2")}
+    assert sources["configs/sim.yaml"] == {} and [c.name for c in configs["configs/sim.yaml"].sim.cameras] == [
+        "cam0", "cam1", "cam2"]
+    for k, cfg in configs.items():
+        if k != "docker/config/camera.yaml":  # a camera host fuses nothing: it has no rig
+            assert (cfg.rig is None) == (cfg.sim is not None), k  # the sim's true rig, or a rig file
+        assert cfg.scene_file == ("scene.json" if k.startswith("docker/") or k.endswith("usb3.yaml") else
+                                  "../out/ds/scene.json" if k.endswith("replay.yaml") else None), k
 
 
 def test_errors_name_file_field_and_expectation(tmp_path):

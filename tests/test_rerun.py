@@ -50,10 +50,14 @@ def test_offline_track_recording_matches_json_lines(nominal_dataset, tmp_path):
         assert len(logged) == len(lines) == 60  # one logged frame set per JSON line
         truth = points_by_frame(data[f"/world/truth/{j}"])
         assert len(truth) == 60
+        errors_m = []
         for line in lines[::7]:
             pos = next(x["position_m"] for x in line["joints"] if x["name"] == j)
             assert np.allclose(logged[line["frame"]], pos, atol=1e-6)  # stored as float32
-            assert np.linalg.norm(truth[line["frame"]] - np.array(pos)) < 0.003
+            errors_m.append(float(np.linalg.norm(truth[line["frame"]] - np.array(pos))))
+        print(f"{j}: logged truth to the poses, max {1e3 * max(errors_m):.3f} mm")
+        # measured max 0.078 / 0.102 / 0.148 mm (joint1-3; test_sim_accuracy's data set); was < 3 mm
+        assert max(errors_m) < 0.0003
     assert "/world/arm" in data and "/plots/joint1/quality" in data
     plotted = points_by_frame(data["/plots/joint1/position_m"], column="Scalars:scalars")
     assert len(plotted) == 60  # plots are sent in columns: every frame set is there

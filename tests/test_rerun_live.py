@@ -64,9 +64,9 @@ def joints_by_frame(rrd: Path) -> dict[str, dict[int, np.ndarray]]:
 def compare(logged: dict[str, dict[int, np.ndarray]], served: dict[int, dict], world: SimWorld) -> int:
     """Every served pose that Rerun holds equals it (float32 storage: 1e-6 m); at least 90 % of
     the served frame sets are there (the Rerun sink skips sets only when it falls behind);
-    the logged multi-view positions are within 3 mm of the truth, mono ones (one camera left in
+    the logged multi-view positions are within 0.25 mm of the truth, mono ones (one camera left in
     a set) within 4 sigma of their own covariance. Returns the number compared."""
-    n, worst_m, worst_truth_m = 0, 0.0, 0.0
+    n, worst_m, worst_truth_m, errors_m = 0, 0.0, 0.0, []
     for frame, p in served.items():
         truth = world.true_centers(p["source_frame"])
         for j in p["joints"]:
@@ -80,12 +80,17 @@ def compare(logged: dict[str, dict[int, np.ndarray]], served: dict[int, dict], w
                 sigma = float(np.sqrt(np.linalg.eigvalsh(np.array(j["covariance_m2"])).max()))
                 assert error < max(0.003, 4 * sigma), (frame, j["name"], error, sigma)
                 continue
-            assert error < 0.003, (frame, j["name"], j["method"], j["views"], error)
+            # measured: median 0.050 mm, max 0.085 mm idle (354 and 477 estimates), 0.116-0.126 mm with
+            # two busy loops (354 and 606); was < 3 mm
+            assert error < 0.00025, (frame, j["name"], j["method"], j["views"], error)
+            errors_m.append(error)
             worst_m = max(worst_m, float(np.abs(got - j["position_m"]).max()))
             worst_truth_m = max(worst_truth_m, error)
+    assert np.median(errors_m) < 0.0001
     expected = sum(len(p["joints"]) for p in served.values())
     assert n >= 0.9 * expected, (n, expected)
-    print(f"largest difference {worst_m:.2e} m; largest error against the truth {1000 * worst_truth_m:.2f} mm")
+    print(f"largest difference {worst_m:.2e} m; errors against the truth: median {1e3 * np.median(errors_m):.3f} mm, "
+          f"max {1000 * worst_truth_m:.3f} mm over {len(errors_m)}; mono {n - len(errors_m)}")
     return n, expected
 
 

@@ -65,12 +65,15 @@ def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
         rate = 39 / (time.monotonic() - t0)
         assert rate > 12, f"{rate:.1f} frame sets/s with cam2 {mode}"
         recent = got[-20:]
+        errors_m = []
         for p in recent:
             assert all("cam2" not in j.views for j in p.joints)
             assert len(p.joints) == 3
             truth = world.true_centers(p.source_frame)
-            for j in p.joints:
-                assert np.linalg.norm(np.array(j.position_m) - truth[j.tag_id]) < 0.005
+            errors_m += [float(np.linalg.norm(np.array(j.position_m) - truth[j.tag_id])) for j in p.joints]
+        print(f"cam2 {mode}: two-view errors median {1e3 * np.median(errors_m):.3f} mm, max {1e3 * max(errors_m):.3f} mm")
+        # measured (every fault mode, idle and with two busy loops): median 0.041-0.061 mm, max 0.135-0.136 mm; was < 5 mm
+        assert np.median(errors_m) < 0.00012 and max(errors_m) < 0.0003
         assert pipeline.running
         bad.mode = None
         wait_until(lambda: pipeline.camera_status()["cam2"].state == "running", 30)
@@ -135,20 +138,24 @@ def server(frames):
 
 def test_many_clients_and_misbehaving_ones(server):
     url = f"ws://127.0.0.1:{server.port}/v1/stream"
-    wait_until(lambda: server.pipeline.stats.frame_sets > 30, 20)
-    time.sleep(1.0)
+    wait_until(lambda: server.pipeline.stats.frame_sets > 60, 30)  # the rate over 60 sets (was: 30, then 1 s)
     one_client_fps = server.pipeline.stats.fps()
 
     # the 100 clients live in another process, as real clients do (not on the server's GIL)
     import multiprocessing as mp
 
     q = mp.Queue()
-    proc = mp.Process(target=_swarm, args=(url, 4.0, q))
+    proc = mp.Process(target=_swarm, args=(url, 60, q))
     proc.start()
-    counts = q.get(timeout=60)
+    before = server.pipeline.stats.frame_sets
+    counts = q.get(timeout=120)
     proc.join(10)
     many_fps = server.pipeline.stats.fps()
-    assert min(counts) > 0
+    print(f"{min(counts)}-{max(counts)} messages per reader; fps {one_client_fps:.1f} alone, {many_fps:.1f} with "
+          f"100 clients ({server.pipeline.stats.frame_sets - before} sets meanwhile)")
+    assert min(counts) == 60  # every reader got its 60 sets (it read for 4 s of wall clock)
+    # sets per second of capture time (frames the pipeline fused, not wall clock), same run;
+    # measured 28.2-28.5 with 100 clients against 25.1-30.0 alone (idle and busy)
     assert many_fps >= 0.9 * one_client_fps, (many_fps, one_client_fps)
     # a client that vanishes mid-handshake or mid-message
     s = socket.create_connection(("127.0.0.1", server.port))
@@ -187,7 +194,7 @@ def test_many_clients_and_misbehaving_ones(server):
     assert server.pipeline.running
 
 
-def _swarm(url: str, seconds: float, q) -> None:
+def _swarm(url: str, messages: int, q) -> None:
     async def main():
         import websockets
 
@@ -199,9 +206,8 @@ def _swarm(url: str, seconds: float, q) -> None:
         counts = [0] * len(readers)
 
         async def read(i, ws):
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < seconds:
-                await ws.recv()
+            while counts[i] < messages:
+                await asyncio.wait_for(ws.recv(), 10)
                 counts[i] += 1
 
         await asyncio.gather(*(read(i, ws) for i, ws in enumerate(readers)))
@@ -439,11 +445,16 @@ def test_recorded_cameras_share_an_epoch_and_videos_loop(tmp_path):
     assert [s[0] for s in seen] == [s[1] % 5 for s in seen]  # frame k is recorded frame k mod 5
     assert all(abs(m - 40 * i) <= 3 for i, _, m in seen)  # and its content is that frame's
     assert len({s[0] for s in seen}) == 5  # it went round
-    time.sleep(0.1)
-    b = FileLiveSource("b", path, fps=50.0, epoch=epoch)  # started later: joins at the current frame
+    # b starts later (a has played 12 frames): it joins at the current frame, and so does a on
+    # its next read; held against the clock read around them (it slept 0.1 s and took the two
+    # reads to be within 20 ms, which a busy machine broke)
+    t_open = time.monotonic()
+    b = FileLiveSource("b", path, fps=50.0, epoch=epoch)
     b.open()
     _, tb = b.read()
     _, ta = a.read()
+    t_after = time.monotonic()
     kb = (tb - epoch) * 50
-    assert abs(kb - round(kb)) < 1e-6 and kb > 12  # on the shared frame grid, at the current frame
-    assert abs(ta - tb) <= 0.02 + 1e-9  # the two cameras within one frame of each other
+    assert abs(kb - round(kb)) < 1e-6  # on the shared frame grid
+    assert round(kb) >= int((t_open - epoch) * 50) >= 11  # the frame current when it opened, not frame 0
+    assert tb - 1e-9 <= ta <= t_after + 1e-9  # a skipped to the current frame too (not its next one)

@@ -43,40 +43,54 @@ both_servers = pytest.mark.parametrize("live", ["thread", "process"], indirect=T
 
 @both_servers
 def test_rest_matches_truth(live):
-    wait_until(lambda: httpx.get(live.base + "/v1/stats").json()["frame_sets"] > 20, 60)
-    n_views = []
+    fused = {}  # frame -> timestamp of the frame sets with joint1, as the pipeline fused them
+    live.pipeline.add_sink(lambda fs, p, im: fused.update({p.frame: p.timestamp})
+                           if any(j.name == "joint1" for j in p.joints) else None)
+    wait_until(lambda: len(fused) > 20, 60)
+    n_views, errors_m, frame = [], [], None
     for _ in range(5):
-        r = httpx.get(live.base + "/v1/joints")
+        r = wait_until(lambda: (lambda r: r if r.json()["frame"] != frame else None)(
+            httpx.get(live.base + "/v1/joints")), 10)  # a newer frame set than the last one read
         assert r.status_code == 200
         p = r.json()
+        frame = p["frame"]
         assert {"frame", "timestamp", "joints"} <= set(p)
         truth = live.world.true_centers(p["source_frame"])
         assert [j["name"] for j in p["joints"]] == ["joint1", "joint2", "joint3"]
         for j in p["joints"]:
-            assert np.linalg.norm(np.array(j["position_m"]) - truth[j["tag_id"]]) < 0.003
+            errors_m.append(float(np.linalg.norm(np.array(j["position_m"]) - truth[j["tag_id"]])))
             assert j["method"] == "nview" and set(j["views"]) <= {"cam0", "cam1", "cam2"} and len(j["views"]) >= 2
             assert not set(j["views"]) & set(p.get("missing_cameras", []))  # a missing camera is not a view
             n_views.append(len(j["views"]))
-        time.sleep(0.1)
     assert sum(n == 3 for n in n_views) >= 0.8 * len(n_views)  # nearly always all three cameras
+    print(f"errors against the truth: median {1e3 * np.median(errors_m):.3f} mm, max {1e3 * max(errors_m):.3f} mm")
+    # measured median 0.046-0.063 mm, max 0.063-0.095 mm (16 runs, 2 of them with two busy loops); was < 3 mm each
+    assert np.median(errors_m) < 0.00012 and max(errors_m) < 0.0002
     one = httpx.get(live.base + "/v1/joints/joint2").json()
     assert one["joint"]["name"] == "joint2" and "frame" in one
     r = httpx.get(live.base + "/v1/joints/elbow")
     assert r.status_code == 404 and "unknown joint 'elbow'" in r.json()["detail"]
     h = httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": 0.5}).json()
     ts = [s["timestamp"] for s in h["samples"]]
-    assert 10 <= len(ts) <= 17 and ts[-1] - ts[0] <= 0.5 and ts == sorted(ts)
+    # the window holds every frame set fused in the 0.5 s before its newest one, however many
+    # a busy machine fused (it held 10-17 at 30 fps, a count that failed under load)
+    wait_until(lambda: ts[-1] in fused.values(), 10)
+    assert ts == sorted(t for t in fused.values() if ts[-1] - 0.5 <= t <= ts[-1]) and len(ts) >= 2
     assert httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": -1}).status_code == 422
     assert httpx.get(live.base + "/v1/joints/joint1/history", params={"window_s": "abc"}).status_code == 422
     cams = httpx.get(live.base + "/v1/cameras").json()
     assert [c["name"] for c in cams] == ["cam0", "cam1", "cam2"] and all(c["state"] == "running" for c in cams)
-    assert all(25 < c["fps"] < 35 for c in cams)
+    # a camera's fps is its frames' arrival rate (wall clock: 30.4 after a catch-up, below 25 on
+    # a busy machine); that every camera delivers is what holds
+    assert all(c["fps"] > 0 and c["frames"] > 20 for c in cams), cams
     # the true rig: every camera agrees with the others to noise level, nothing is suspect
     assert all(not c["calibration_suspect"] and c["pair_agreement_px"] < 0.15 for c in cams), cams
     assert all(0 < c["residual_scale_px"] < 0.6 for c in cams), cams  # the noise model, prior or learnt
     assert httpx.get(live.base + "/v1/health").json()["warnings"] == []
     s = httpx.get(live.base + "/v1/stats").json()
-    assert 25 < s["fps"] < 35 and s["latency_ms"]["p50_ms"] > 0
+    # sets per second of capture time: at most the cameras' 30 (a set is never counted twice),
+    # fewer when a busy machine skips some (24.9 once, which the old 25 < fps failed)
+    assert 0 < s["fps"] <= 30.0 + 1e-6 and s["latency_ms"]["p50_ms"] > 0
     m = httpx.get(live.base + "/metrics").text
     assert "armtrack_frame_sets_total" in m and 'armtrack_camera_up{camera="cam1"} 1.0' in m
     assert "armtrack_latency_seconds_bucket" in m
@@ -94,21 +108,26 @@ def test_websocket_consecutive_frame_sets_and_filter(live):
         got = [json.loads(ws.recv(timeout=5)) for _ in range(8)]
         dt = time.monotonic() - t0
     assert all([j["name"] for j in g["joints"]] == ["joint3"] for g in got)
-    assert dt > 0.6  # 8 messages at <= 10 Hz
+    # 8 messages at <= 10 Hz take at least 0.7 s of the server's clock (max_rate_hz is a
+    # wall-clock limit); a lower bound, which a busy machine only makes easier to meet
+    assert dt > 0.6
 
 
 def test_stalled_client_does_not_slow_another(live):
+    hub = live.server.config.app.state.hub
     with connect(f"ws://127.0.0.1:{live.port}/v1/stream"):  # this client never reads
-        time.sleep(1.0)
+        stalled = wait_until(lambda: next(iter(hub.clients), None), 10)
+        wait_until(lambda: stalled.sent + stalled.skipped >= 30, 30)  # 30 sets it has not read
         with connect(f"ws://127.0.0.1:{live.port}/v1/stream") as ws:
-            t0 = time.monotonic()
-            n = 0
-            while time.monotonic() - t0 < 3.0:
-                ws.recv(timeout=5)
-                n += 1
-        rate = n / 3.0
-        fps = httpx.get(live.base + "/v1/stats").json()["fps"]
-        assert rate >= 0.9 * fps, (rate, fps)
+            frames = [json.loads(ws.recv(timeout=5))["frame"] for _ in range(60)]
+        # the reader gets the sets as they come, not at the stalled one's pace: frame numbers
+        # consecutive, as test_websocket_consecutive_frame_sets_and_filter holds for one client
+        # (it compared the rate over a 3 s wall-clock window with /v1/stats' fps)
+        assert frames == sorted(frames) and len(set(frames)) == 60
+        steps = [b - a for a, b in zip(frames, frames[1:])]
+        print(f"consecutive {sum(d == 1 for d in steps)}/59, largest gap {max(steps)}")
+        assert sum(d == 1 for d in steps) >= 50, steps
+        assert stalled in hub.clients  # still connected: it was not dropped to make room
         assert httpx.get(live.base + "/v1/health").json()["status"] == "ok"
 
 

@@ -30,8 +30,10 @@ def test_nominal_nview_accuracy(nominal_tracked):
     _, s = res["nview"]
     print("nview", s, "pairwise_centroid", res["pairwise_centroid"][1])
     assert s["n"] == 60 * 3  # every joint in every frame set
-    assert s["median_mm"] < 1.0
-    assert s["p96_mm"] < 3.0
+    # measured (seeded renders, the same on every run): median 0.048 mm, p96 0.112 mm, max 0.148
+    # mm; was < 1 mm and < 3 mm
+    assert s["median_mm"] < 0.1
+    assert s["p96_mm"] < 0.25
 
 
 def test_nview_at_least_as_accurate_as_the_paper(nominal_tracked):

@@ -170,23 +170,31 @@ def test_near_parallel_rays_are_never_a_confident_number():
         assert none is None
 
 
-def test_reported_covariance_matches_the_scatter():
-    rng = np.random.default_rng(21)
+def _trace_ratio(rng, shift_px: float) -> float:
+    """Reported / empirical position covariance trace over 300 noisy fusions of one tag: 0.3 px
+    independent per corner, plus a shift of the whole tag image per view (shift_px per axis)."""
     T = tag_pose(rng)
     pos, covs = [], []
     for _ in range(300):
-        est = fuse_joint("j", 1, SIZE, detections(T, RIG.names, 0.3, rng), RIG.cameras, "nview")
+        offsets = {n: rng.normal(0, shift_px, 2) for n in RIG.names} if shift_px else None
+        est = fuse_joint("j", 1, SIZE, detections(T, RIG.names, 0.3, rng, offsets), RIG.cameras, "nview")
         pos.append(est.position_w)
         covs.append(est.covariance_m2)
-    emp = np.cov(np.array(pos).T)
-    rep = np.mean(covs, axis=0)
-    # traces agree within a factor of 1.6 either way (the 0.1 px floor and robust loss bias
-    # it), 2.2 on the cautious side: these cameras have no calibration figure, so each has the
-    # prior scale (0.15 px), which the covariance counts as a shift common to a tag's corners
-    # (tracker/fuse/noise.py) that this noise, independent per corner, does not have
-    # (measured 1.81; within 1.6 while the scale was counted as independent per corner)
-    ratio = np.trace(rep) / np.trace(emp)
-    assert 1 / 1.6 < ratio < 2.2, ratio
+    return float(np.trace(np.mean(covs, axis=0)) / np.trace(np.cov(np.array(pos).T)))
+
+
+def test_reported_covariance_matches_the_scatter():
+    """These cameras have no calibration figure, so each has the prior scale (0.15 px), which
+    the covariance counts as a shift common to a tag's corners (tracker/fuse/noise.py). With
+    that shift in the noise, the covariance matches the scatter: measured 0.94 (0.92-1.01 over
+    seeds 21-23). Without it (noise independent per corner only) the covariance is cautious by
+    what it assumes: measured 1.81 (1.72-1.81). Held near both figures; the bound had been
+    widened from 1.6 to 2.2 to pass the second case as if it were the first."""
+    matched = _trace_ratio(np.random.default_rng(21), 0.15)
+    independent = _trace_ratio(np.random.default_rng(21), 0.0)
+    print(f"trace ratio {matched:.3f} with the common shift, {independent:.3f} without")
+    assert 1 / 1.3 < matched < 1.3, matched
+    assert 1.5 < independent < 2.1, independent
 
 
 @pytest.mark.parametrize("loss", ["linear", "huber"])

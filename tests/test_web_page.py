@@ -88,7 +88,7 @@ def true_mm(log: StreamLog, shown: dict, world) -> dict[str, np.ndarray] | None:
 def check_joints_as_streamed(shown: dict, log: StreamLog, world) -> dict[str, np.ndarray]:
     """Every number in the joints table is that of the frame set it says it shows, rounded as
     shown (positions 0.01 mm, sigmas 0.001 mm, reprojection 0.001 px); positions within
-    3 mm of the truth. Returns joint -> shown position (mm)."""
+    0.2 mm of the truth. Returns joint -> shown position (mm)."""
     frame = int(shown["frame"])
     msg = wait_until(lambda: log.by_frame.get(frame), 5)
     assert shown["timestamp"] == f"{msg['timestamp']:.3f}"
@@ -99,7 +99,9 @@ def check_joints_as_streamed(shown: dict, log: StreamLog, world) -> dict[str, np
         name, tag, x, y, z, sig, views, method, err = shown["joints"][j["name"]]
         pos_mm = np.array([float(x), float(y), float(z)])
         assert np.all(np.abs(pos_mm - 1000 * np.array(j["position_m"])) <= 0.005 + 1e-9), (pos_mm, j)
-        assert np.linalg.norm(pos_mm / 1000 - truth[j["tag_id"]]) < 0.003
+        # the live service of tests/test_server.py (the same LIVE_SIM, pipeline and frames) measures
+        # max 0.095 mm, two-view sets 0.136 mm; shown rounded to 0.01 mm; was < 3 mm
+        assert np.linalg.norm(pos_mm / 1000 - truth[j["tag_id"]]) < 0.0002
         sig_mm = np.array([float(v) for v in sig.split()])
         assert np.allclose(sig_mm, 1000 * np.sqrt(np.diag(j["covariance_m2"])), atol=0.0005 + 1e-9)
         assert np.all((sig_mm > 0.001) & (sig_mm < 5.0))  # 1-sigma of a triangulated tag: fractions of a mm
