@@ -319,8 +319,9 @@ def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Pat
 
 
 def _scene_for_arm(arm):
-    """A scene holding just the arm's tags (the kinematics need only the chain and mounts)."""
+    """A scene holding just the arm's tags (the kinematics need only the chain and mounts; the
+    tag ids are placeholders, in tag36h11's range as the scene requires)."""
     from tracker.io.scene import SceneSpec
 
     return SceneSpec(cameras=["-"], world_tags=[{"id": 0, "size_m": 1.0}],
-                     joints=[{"name": n, "tag_id": 1000 + i, "size_m": 0.05} for i, n in enumerate(arm.tags)], arm=arm)
+                     joints=[{"name": n, "tag_id": 1 + i, "size_m": 0.05} for i, n in enumerate(arm.tags)], arm=arm)
