@@ -147,3 +147,118 @@ def test_bad_input_is_one_line_naming_the_field_exit_2(name, args, says, simulat
     assert lines[0].startswith(f"armtrack {args(tmp_path, simulated)[0]}: error: ")
     for s in says:
         assert s in lines[0], lines[0]
+
+
+def _table_inputs(t: Path, ds: Path) -> dict:
+    """name -> a function making (arguments, what the one line must say), each a bad input a
+    user can give; t: a scratch folder, ds: a good data set (rig_true.yaml, scene.json, gt.csv,
+    frames/)."""
+    import yaml
+
+    def cfg(name, **blocks):
+        d = {"rig": str(ds / "rig_true.yaml"), "scene_file": str(ds / "scene.json"),
+             "cameras": {c: {"source": str(ds / "frames" / c)} for c in ("cam0", "cam1", "cam2")}, **blocks}
+        p = t / f"{name}.yaml"
+        p.write_text(json.dumps(d))
+        return p
+
+    def text(name, body):
+        (t / name).write_text(body)
+        return t / name
+
+    def rig(name, change):
+        d = yaml.safe_load((ds / "rig_true.yaml").read_text())
+        change(d["cameras"])
+        return text(f"{name}.yaml", yaml.safe_dump(d))
+
+    def scene(name, change):
+        d = json.loads((ds / "scene.json").read_text())
+        change(d)
+        return text(f"{name}.json", json.dumps(d))
+
+    def poses():
+        return text("p.jsonl", '{"frame": 0, "timestamp": 0.0, "joints": []}\n')
+
+    out = ["--out", t / "o.jsonl"]
+    return {
+        "track --dataset without --rig": lambda: (["track", "--dataset", ds, *out], ["--rig: required"]),
+        "track without a source": lambda: (["track", *out], ["give --dataset"]),
+        "config not found": lambda: (["track", "--config", t / "none.yaml", *out], ["none.yaml: config file not found"]),
+        "config invalid YAML": lambda: (["track", "--config", text("b.yaml", "a: [1, 2\n"), *out],
+                                ["b.yaml: invalid YAML at line 2"]),
+        "config not a mapping": lambda: (["track", "--config", text("l.yaml", "- 1\n"), *out], ["l.yaml: expected a mapping"]),
+        "fusion.gate_px": lambda: (["track", "--config", cfg("c", fusion={"gate_px": -1}), *out],
+                           ["c.yaml: fusion.gate_px: Input should be greater than 0 (got -1)"]),
+        "unknown key": lambda: (["track", "--config", cfg("c", fusion={"gate_pix": 2}), *out], ["c.yaml: fusion.gate_pix: Extra"]),
+        "rig not found": lambda: (["track", "--config", cfg("c", rig=str(t / "norig.yaml")), *out], ["norig.yaml: rig file not found"]),
+        "rig R": lambda: (["track", "--config", cfg("c", rig=str(rig("r", lambda c: c["cam0"].update(R=[[2, 0, 0], [0, 1, 0],
+                                                                                          [0, 0, 1]])))), *out],
+                  ["r.yaml: cameras.cam0: ", "not a rotation matrix"]),
+        "rig camera_matrix": lambda: (["track", "--config", cfg("c", rig=str(rig("r", lambda c: c["cam0"].update(
+            camera_matrix=[[1, 0], [0, 1]])))), *out], ["r.yaml: cameras.cam0: camera_matrix: expected 3x3"]),
+        "rig time_offset_s": lambda: (["track", "--config", cfg("c", rig=str(rig("r", lambda c: c["cam0"].update(
+            time_offset_s="soon")))), *out], ["r.yaml: cameras.cam0: time_offset_s: expected seconds"]),
+        "rig residual_scale_px": lambda: (["track", "--config", cfg("c", rig=str(rig("r", lambda c: c["cam0"].update(
+            residual_scale_px=-1)))), *out], ["r.yaml: cameras.cam0: residual_scale_px: expected a positive"]),
+        "rig lacks a camera": lambda: (["track", "--config", cfg("c", rig=str(rig("r", lambda c: c.pop("cam2")))), *out],
+                               ["cameras ['cam2']", "not in the rig"]),
+        "scene not found": lambda: (["track", "--config", cfg("c", scene_file=str(t / "none.json")), *out],
+                            ["none.json: scene file not found"]),
+        "scene invalid JSON": lambda: (["track", "--config", cfg("c", scene_file=str(text("b.json", '{"a": ]'))), *out],
+                               ["b.json: invalid JSON at line 1 column 7"]),
+        "scene joints repeated": lambda: (["track", "--config", cfg("c", scene_file=str(scene("s", lambda d: d["joints"].append(
+            dict(d["joints"][0]))))), *out], ["s.json: joints: joint names and tag ids must be unique"]),
+        "scene size_m": lambda: (["track", "--config", cfg("c", scene_file=str(scene("s", lambda d: d["joints"][0].update(
+            size_m=-0.06)))), *out], ["s.json: joints.0.size_m: Input should be greater than 0"]),
+        "zenoh source": lambda: (["track", "--config", cfg("c", cameras={"cam0": {"source": "zenoh://a b/c"}}), *out],
+                         ["c.yaml: cameras.cam0: source: expected zenoh://<rig>/<camera>", "'zenoh://a b/c'"]),
+        "track --rerun mode": lambda: (["track", "--dataset", ds, "--rig", ds / "rig_true.yaml", *out, "--rerun", "spawn", "x"],
+                               ["--rerun: offline tracking supports"]),
+        "track --arm not found": lambda: (["track", "--dataset", ds, "--rig", ds / "rig_true.yaml", *out, "--arm", t / "a.json"],
+                                  ["a.json: arm file not found"]),
+        "report no truth": lambda: (["report", "--poses", poses(), "--out", t / "rep"], ["give a truth source"]),
+        "report poses not found": lambda: (["report", "--poses", t / "none.jsonl", "--gt", ds / "gt.csv", "--out", t / "rep"],
+                                   ["none.jsonl: poses file not found"]),
+        "report gt header": lambda: (["report", "--poses", poses(), "--gt", ds / "scene.json", "--out", t / "rep"],
+                             ["scene.json: expected the header frame,timestamp_s"]),
+        "serve config not found": lambda: (["serve", "--config", t / "none.yaml"], ["none.yaml: config file not found"]),
+        "serve server.port": lambda: (["serve", "--config", cfg("c", server={"port": 70000})], ["c.yaml: server.port:"]),
+        "serve live.camera_nice": lambda: (["serve", "--config", cfg("c", live={"camera_nice": 30})], ["c.yaml: live.camera_nice:"]),
+        "calibrate --squares": lambda: (["calibrate", "intrinsics", "--images", t, "--squares", "2x2", "--square-m", 0.03,
+                                 "--out", t / "i.yaml"], ["--squares: a board needs at least 3x3"]),
+        "calibrate without --squares": lambda: (["calibrate", "intrinsics", "--images", t, "--out", t / "i.yaml"],
+                                        ["--squares and --square-m are required"]),
+        "calibrate --square-m": lambda: (["calibrate", "intrinsics", "--images", t, "--squares", "12x9", "--square-m", -1,
+                                  "--out", t / "i.yaml"], ["--square-m: expected a positive edge length"]),
+        "calibrate --frames": lambda: (["calibrate", "extrinsics", "--scene", ds / "scene.json", "--frames", "cam0",
+                                "--out", t / "r.yaml"], ["--frames: expected CAMERA=PATH, got 'cam0'"]),
+        "calibrate without a step": lambda: (["calibrate"], ["give --dataset DIR --out rig.yaml, or a subcommand"]),
+        "calibrate --dataset not found": lambda: (["calibrate", "--dataset", t / "nods", "--out", t / "r.yaml"],
+                                          ["nods/scene.json: scene file not found"]),
+        "camera zenoh source": lambda: (["camera", "--config", cfg("c", cameras={"cam0": {"source": "zenoh://x/y"}})],
+                                ["a camera host runs local sources, not zenoh://"]),
+        "camera config not found": lambda: (["camera", "--config", t / "none.yaml"], ["none.yaml: config file not found"]),
+        "sim config without sim": lambda: (["sim", "--config", cfg("c"), "--out", t / "s"], ["c.yaml: no 'sim' block"]),
+    }
+
+
+TABLE = list(_table_inputs(Path("t"), Path("ds")))
+
+
+@pytest.mark.parametrize("name", TABLE)
+def test_bad_input_table_one_line_exit_2(name, simulated, tmp_path, capsys):
+    """35 more bad inputs across track, report, serve, calibrate, camera and sim through the
+    CLI's own main() in this process (the subprocess test above holds the installed command):
+    exit 2 and one line naming the file and field. Found so: a YAML error took 8 lines, a rig's
+    time_offset_s or residual_scale_px error named its file and camera twice, a validator's
+    message carried "Value error," and the whole input."""
+    from tracker.cli import main
+
+    assert simulated[0].returncode == 0, simulated[0].stderr
+    args, says = _table_inputs(tmp_path, simulated[1])[name]()
+    rc = main([str(a) for a in args])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, lines
+    assert lines[0].startswith(f"armtrack {args[0]}: error: ")
+    for s in says:
+        assert s in lines[0], lines[0]

@@ -19,17 +19,26 @@ def format_validation_error(path: str | Path, exc: ValidationError) -> str:
     """One line per problem: 'FILE: field.path: what was expected (got VALUE)'."""
     lines = []
     for e in exc.errors():
-        if e["type"] == "value_error" and not e["loc"]:
-            # a check across fields (a model validator): its message names the fields itself
-            lines.append(f"{path}: {e['msg'].removeprefix('Value error, ')}")
+        loc = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "value_error":
+            # a validator's own check: its message says what it expected and got (a model
+            # validator's names the fields itself: no location)
+            lines.append(f"{path}: {loc + ': ' if loc else ''}{e['msg'].removeprefix('Value error, ')}")
             continue
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        loc = loc or "(top level)"
         got = e.get("input")
         got_s = repr(got)
         if len(got_s) > 60:
             got_s = got_s[:57] + "..."
         lines.append(f"{path}: {loc}: {e['msg']} (got {got_s})")
     return "\n".join(lines)
+
+
+def yaml_problem(exc: Exception) -> str:
+    """A YAML parser error in one line: where it broke and why (PyYAML's text spans lines)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    return f"at line {mark.line + 1} column {mark.column + 1}: {problem}" if mark is not None else problem
 
 
 def load_yaml_file(path: str | Path, what: str, error: type[ValueError] = ConfigError) -> object:
@@ -42,7 +51,7 @@ def load_yaml_file(path: str | Path, what: str, error: type[ValueError] = Config
     try:
         return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise error(f"{path}: invalid YAML ({exc})") from None
+        raise error(f"{path}: invalid YAML {yaml_problem(exc)}") from None
 
 
 def load_json_file(path: str | Path, what: str, error: type[ValueError] = ConfigError) -> object:

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import yaml
 
-from tracker.errors import load_yaml_file
+from tracker.errors import load_yaml_file, yaml_problem
 from tracker.geometry.camera import Camera, Intrinsics
 
 
@@ -114,7 +114,7 @@ def _read_ros_camera_info(path: Path, text: str) -> Intrinsics:
     try:
         d = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise CalibrationFileError(f"{path}: invalid YAML ({exc})") from None
+        raise CalibrationFileError(f"{path}: invalid YAML {yaml_problem(exc)}") from None
     try:
         K = np.array(d["camera_matrix"]["data"], dtype=np.float64).reshape(3, 3)
         dist = np.array(d["distortion_coefficients"]["data"], dtype=np.float64)
@@ -204,6 +204,8 @@ def rig_from_dict(d: object, source: str) -> CameraRig:
                     _residual_scale(c, where),
                 )
             )
+        except CalibrationFileError:
+            raise  # it names the file and field already
         except (ValueError, TypeError) as exc:
             raise CalibrationFileError(f"{where}: {exc}") from None
     return CameraRig.from_cameras(cams)
