@@ -9,7 +9,7 @@ tie the relative poses that triangulation depends on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -115,6 +115,6 @@ def refine_rig(rig: CameraRig, frames: list[dict[str, list[TagDetection]]], worl
                         xtol=1e-10, ftol=1e-10)
     after = per_camera_rms(sol.x)
     cams = sol.x[: 6 * n_cam].reshape(n_cam, 6)
-    new = [Camera(n, rig[n].intrinsics, rotvec_to_matrix(cams[i, :3]), cams[i, 3:], after[n], rig[n].time_offset_s)
+    new = [replace(rig[n], R=rotvec_to_matrix(cams[i, :3]), t=cams[i, 3:], reprojection_error_px=after[n], residual_scale_px=None)
            for i, n in enumerate(names)]
     return RefineResult(CameraRig.from_cameras(new), before, after, len(joint_obs))

@@ -49,6 +49,10 @@ class CameraTimeline:
     jitter_s: float | None = None  # timestamp noise (std, s); None: estimated from times_s
     period_s: float | None = None  # median frame interval (s); None: from times_s
     same_instant_s: float = EXACT_S  # a frame this close to an instant is the camera's view at it
+    # rolling shutter (tracker/align/rolling.py): times_s are row 0's, row v is v x line_delay_s later
+    line_delay_s: float = 0.0
+    line_delay_sigma_s: float = 0.0  # its uncertainty (s per row)
+    row_center_px: float = 0.0  # the row whose time the line delay's error leaves unchanged (the image's middle)
 
     def __post_init__(self) -> None:
         self.times_s = np.asarray(self.times_s, dtype=np.float64)
@@ -162,6 +166,10 @@ def align_camera(tl: CameraTimeline, tag_ids: list[int], t: float, max_gap_s: fl
     cannot say where it was then is left out. max_after: frames after t to use (live
     interpolation uses one, so as not to wait for a second). Tags brought through the same
     frames (the usual case) share one set of interpolation weights and one batched pass."""
+    if tl.line_delay_s or tl.line_delay_sigma_s:
+        from tracker.align.rolling import align_camera_rolling
+
+        return align_camera_rolling(tl, tag_ids, t, max_gap_s, extrapolate, detector_sigma_px, max_after)
     i = int(np.searchsorted(tl.times_s, t, side="right"))  # times[i-1] <= t < times[i]
     out: list[TagDetection] = []
     groups: dict[tuple[int, ...], list[int]] = {}

@@ -7,7 +7,7 @@ pixel coordinates put the centre of the top-left pixel at (0, 0) (OpenCV's conve
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import cv2
@@ -92,6 +92,11 @@ class Camera:
     # px per image axis: how far a good view of this camera is from the fused point's projection
     # (calibration residue plus detection noise), tracker/fuse/noise.py; None = not known
     residual_scale_px: float | None = None
+    # rolling shutter: seconds from one row's exposure to the next (0: a global shutter); its
+    # timestamps are row 0's, a point at row v was captured v x line_delay_s later
+    line_delay_s: float = 0.0
+    # the line delay's uncertainty (s per row): the alignment noise grows with it (timeline.py)
+    line_delay_sigma_s: float = 0.0
 
     def __post_init__(self) -> None:
         R = _as_rotation(self.R, f"camera {self.name!r} R")
@@ -134,11 +139,13 @@ class Camera:
         return A
 
     def with_pose(self, R: np.ndarray, t: np.ndarray, reprojection_error_px: float | None = None) -> Camera:
-        return Camera(self.name, self.intrinsics, R, t, reprojection_error_px, self.time_offset_s, self.residual_scale_px)
+        return replace(self, R=R, t=t, reprojection_error_px=reprojection_error_px)
 
     def with_time_offset(self, time_offset_s: float) -> Camera:
-        return Camera(self.name, self.intrinsics, self.R, self.t, self.reprojection_error_px, float(time_offset_s),
-                      self.residual_scale_px)
+        return replace(self, time_offset_s=float(time_offset_s))
+
+    def with_line_delay(self, line_delay_s: float, line_delay_sigma_s: float = 0.0) -> Camera:
+        return replace(self, line_delay_s=float(line_delay_s), line_delay_sigma_s=float(line_delay_sigma_s))
 
     def world_to_camera(self, points_w: np.ndarray) -> np.ndarray:
         """points_w: (N, 3) metres -> (N, 3) metres in the camera frame."""

@@ -41,6 +41,9 @@ class SimCameraSpec(_Strict):
     timestamp_jitter_s: float = Field(default=0.0, ge=0, description="std of the noise on its reported capture times")
     time_offset_s: float = Field(default=0.0, description="its reported capture times are late by this constant "
                                  "(driver and transport latency), unknown to the tracker")
+    line_delay_s: float = Field(default=0.0, ge=0, lt=1e-3, description="rolling shutter: seconds from one row's "
+                                "exposure to the next (readout = line_delay_s x image height; 0: a global shutter); "
+                                "its timestamps are row 0's")
 
     @property
     def triggered(self) -> bool:

@@ -165,6 +165,10 @@ def rig_to_dict(rig: CameraRig) -> dict:
             entry["time_offset_s"] = float(cam.time_offset_s)
         if cam.residual_scale_px is not None:
             entry["residual_scale_px"] = float(cam.residual_scale_px)
+        if cam.line_delay_s != 0.0:
+            entry["line_delay_s"] = float(cam.line_delay_s)
+        if cam.line_delay_sigma_s != 0.0:
+            entry["line_delay_sigma_s"] = float(cam.line_delay_sigma_s)
         cams[cam.name] = entry
     return {"cameras": cams}
 
@@ -202,6 +206,8 @@ def rig_from_dict(d: object, source: str) -> CameraRig:
                     None if c.get("reprojection_error_px") is None else float(c["reprojection_error_px"]),
                     _time_offset(c, where),
                     _residual_scale(c, where),
+                    _line_delay(c, where, "line_delay_s"),
+                    abs(_line_delay(c, where, "line_delay_sigma_s")),
                 )
             )
         except (ValueError, TypeError) as exc:
@@ -218,6 +224,24 @@ def _time_offset(c: dict, where: str) -> float:
     if not np.isfinite(v) or abs(v) > 10.0:
         raise CalibrationFileError(f"{where}: time_offset_s: expected a finite offset under 10 s, got {v}")
     return v
+
+
+def _line_delay(c: dict, where: str, key: str) -> float:
+    """A rolling shutter's seconds from one row to the next (negative: read bottom to top)."""
+    v = c.get(key, 0.0)
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{where}: {key}: expected seconds per image row (a number), got {v!r}") from None
+    if not np.isfinite(v) or abs(v) >= 1e-3:
+        raise CalibrationFileError(f"{where}: {key}: expected seconds per row under 1e-3 (a 720-row readout of "
+                                   f"0.72 s), got {v}")
+    return v
+
+
+def line_delays(rig: CameraRig) -> dict[str, float]:
+    """camera -> line_delay_s (s per row; 0: a global shutter)."""
+    return {c.name: c.line_delay_s for c in rig}
 
 
 def _residual_scale(c: dict, where: str) -> float | None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from tracker.align.rolling import rolling_shutter
 from tracker.align.timeline import (
     CameraTimeline,
     align_sequence,
@@ -128,8 +129,9 @@ def _read_images(sources: dict[str, FolderSource | VideoSource], idx: int, rig: 
 
 
 def needs_time_alignment(rig: CameraRig, timestamps: dict[str, dict[int, float]] | None, sync: SyncConfig) -> bool:
-    """Frame index pairing is exact only for triggered cameras with no clock offsets."""
-    return bool(timestamps) or any(c.time_offset_s != 0.0 for c in rig) or sync.output_rate_hz is not None
+    """Frame index pairing is exact only for triggered global-shutter cameras with no clock offsets."""
+    return (bool(timestamps) or any(c.time_offset_s != 0.0 or c.line_delay_s != 0.0 or c.line_delay_sigma_s != 0.0
+                                    for c in rig) or sync.output_rate_hz is not None)
 
 
 def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
@@ -264,14 +266,16 @@ def detect_timelines(rig: CameraRig, scene: SceneSpec, sources: dict[str, Folder
 
 def build_timelines(frames: dict[str, list[tuple[float, int, list]]], rig: CameraRig) -> dict[str, CameraTimeline]:
     """camera -> its frames [(reported capture time s, frame index, detections)] as a
-    CameraTimeline on the common clock (the rig's time_offset_s taken off)."""
+    CameraTimeline on the common clock (the rig's time_offset_s taken off; its line delay, if
+    a rolling shutter, kept for the alignment of each point from its own row's time)."""
     out = {}
     for cam, rows in frames.items():
         if not rows:
             continue
         rows = sorted(rows, key=lambda r: r[0])
         times = corrected_times(np.array([r[0] for r in rows]), rig[cam].time_offset_s)
-        out[cam] = CameraTimeline(cam, times, [tags_by_id(r[2]) for r in rows], [r[1] for r in rows])
+        out[cam] = CameraTimeline(cam, times, [tags_by_id(r[2]) for r in rows], [r[1] for r in rows],
+                                  **rolling_shutter(rig[cam]))
     return out
 
 

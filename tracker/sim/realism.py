@@ -13,6 +13,8 @@ calibration_error_px RMS off (2-D distances). Deterministic from realism.seed.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -66,7 +68,7 @@ def _perturbed(cam: Camera, anchors: np.ndarray, rng: np.random.Generator, scale
     ok, rvec, tvec = cv2.solvePnP(anchors, px, K, dist, flags=cv2.SOLVEPNP_ITERATIVE,
                                   rvec=cv2.Rodrigues(cam.R)[0], tvec=cam.t.reshape(3, 1).copy(), useExtrinsicGuess=True)
     R = rotvec_to_matrix(scale * rot) @ cv2.Rodrigues(rvec)[0]
-    return Camera(cam.name, intr, R, tvec.reshape(3), None, cam.time_offset_s)
+    return replace(cam, intrinsics=intr, R=R, t=tvec.reshape(3), reprojection_error_px=None, residual_scale_px=None)
 
 
 def reprojection_rms_px(true: Camera, given: Camera, points_w: np.ndarray) -> float:
@@ -139,5 +141,4 @@ def knocked(rig: CameraRig, name: str, deg: float) -> CameraRig:
     cam = rig[name]
     axis = np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])
     R = rotvec_to_matrix(np.radians(deg) * axis) @ cam.R
-    return CameraRig({**rig.cameras, name: Camera(name, cam.intrinsics, R, -R @ cam.center_w, cam.reprojection_error_px,
-                                                  cam.time_offset_s, cam.residual_scale_px)})
+    return CameraRig({**rig.cameras, name: cam.with_pose(R, -R @ cam.center_w, cam.reprojection_error_px)})

@@ -34,6 +34,9 @@ class TexturedQuad:
     # bow_m (m, along +z) at x = 0 and by 0 at x = +-bow_half_m (the tag's corners), z ~ 1 - (x / half)^2
     bow_m: float = 0.0
     bow_half_m: float = 1.0
+    # (3, 3) quad-local (x, y, 1) metres -> ideal pixels, for one camera, instead of the pose's
+    # projection: a rolling shutter's image of a moving quad, each corner at its own row's time
+    H_local_px: np.ndarray | None = None
 
     def texel_to_local(self) -> np.ndarray:
         """(3, 3): texel (u, v, 1) (OpenCV pixel centres) -> quad-local (x, y, 1) metres."""
@@ -87,7 +90,11 @@ def render_ideal(
         # Only the side facing the camera is textured; a quad seen from behind is grey.
         normal_c = R_cw @ q.T_world_quad[:3, 2]
         facing = float(normal_c @ cc.mean(axis=0)) < 0
-        uv = cc[:, :2] / cc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+        if q.H_local_px is None:
+            uv = cc[:, :2] / cc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+        else:
+            hc = np.column_stack([q.corners_local()[:, :2], np.ones(4)]) @ q.H_local_px.T
+            uv = hc[:, :2] / hc[:, 2:3]
         x0 = int(np.floor(uv[:, 0].min())) - 1
         y0 = int(np.floor(uv[:, 1].min())) - 1
         x1 = int(np.ceil(uv[:, 0].max())) + 2
@@ -95,7 +102,7 @@ def render_ideal(
         x0c, y0c, x1c, y1c = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         if x1c <= x0c or y1c <= y0c:
             continue
-        H = quad_homography(q, K, R_cw, t_cw)
+        H = quad_homography(q, K, R_cw, t_cw) if q.H_local_px is None else q.H_local_px @ q.texel_to_local()
         # shift so the ROI's top-left ideal pixel is (0, 0), then supersample
         shift = np.array([[1, 0, -x0c], [0, 1, -y0c], [0, 0, 1.0]])
         Hss = S @ shift @ H

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from tracker.detect.tags import black_cells, tag_bitmap
@@ -29,7 +30,7 @@ def camera_from_spec(spec: SimCameraSpec, image_size: tuple[int, int]) -> Camera
     K = np.array([[spec.fx_px, 0, cx], [0, spec.fy_px, cy], [0, 0, 1.0]])
     intr = Intrinsics(K, np.array(spec.distortion), (w, h))
     R, t = look_at(np.array(spec.position_m), np.array(spec.look_at_m))
-    return Camera(spec.name, intr, R, t)
+    return Camera(spec.name, intr, R, t, line_delay_s=spec.line_delay_s)
 
 
 def true_rig(sim: SimSettings) -> CameraRig:
@@ -37,13 +38,15 @@ def true_rig(sim: SimSettings) -> CameraRig:
 
 
 def tag_quad(tag_id: int, size_m: float, T_world_tag: np.ndarray, family: str = "tag36h11",
-             border_cells: int = PLATE_BORDER_CELLS, layer: int = 0, bow_m: float = 0.0) -> TexturedQuad:
-    """bow_m: the printed tag's bow (m), its centre raised off the plane of its corners."""
+             border_cells: int = PLATE_BORDER_CELLS, layer: int = 0, bow_m: float = 0.0,
+             H_local_px: np.ndarray | None = None) -> TexturedQuad:
+    """bow_m: the printed tag's bow (m), its centre raised off the plane of its corners;
+    H_local_px: a rolling shutter's sheared image of it (SimWorld.rolling_tag_homographies)."""
     cells = tag_bitmap(tag_id, family, border_cells)
     tex = np.kron(cells, np.ones((TEXELS_PER_CELL, TEXELS_PER_CELL), np.uint8))
     n = cells.shape[0]
     plate_m = size_m * n / black_cells(family)
-    return TexturedQuad(tex, T_world_tag, (plate_m, plate_m), layer, bow_m, size_m / 2)
+    return TexturedQuad(tex, T_world_tag, (plate_m, plate_m), layer, bow_m, size_m / 2, H_local_px)
 
 
 def plain_quad(width_m: float, height_m: float, T_world_quad: np.ndarray, grey: int = 128, layer: int = 0) -> TexturedQuad:
@@ -254,8 +257,8 @@ class SimWorld:
     def quads(self, frame: int, camera: str | None = None) -> list[TexturedQuad]:
         """What `camera` sees in its frame `frame` (at its own exposure time when free-running;
         with camera None, the scene at nominal frame `frame`)."""
-        return self._quads(self.truth_at_nominal(float(frame) if camera is None else self._nominal(camera, frame)),
-                           camera)
+        u = float(frame) if camera is None else self._nominal(camera, frame)
+        return self._quads(self.truth_at_nominal(u), camera, u)
 
     def nominal(self, camera: str, frame: int) -> float:
         """Camera's frame as a nominal frame number u (the middle of its exposure)."""
@@ -263,14 +266,37 @@ class SimWorld:
 
     def quads_at_nominal(self, u: float, camera: str) -> list[TexturedQuad]:
         """What `camera` sees at nominal frame u (any instant: motion blur samples its exposure)."""
-        return self._quads(self.truth_at_nominal(u), camera)
+        return self._quads(self.truth_at_nominal(u), camera, u)
 
-    def _quads(self, tr: SimFrameTruth, camera: str | None) -> list[TexturedQuad]:
+    def rolling_tag_homographies(self, camera: str, u: float) -> dict[int, np.ndarray]:
+        """A rolling-shutter camera's frame whose row 0 is exposed at nominal frame u: joint
+        tag id -> (3, 3) homography from the tag's own plane (x, y, 1 metres) to ideal pixels
+        through its black square's four corners, each where the tag was when that corner's
+        row was exposed (the row is the corner's distorted y; a fixed point, found in a few
+        steps since a row's time moves the corner by far less than a row)."""
+        cam = self.rig[camera]
+        rows_per_u = cam.line_delay_s * self.sim.fps  # nominal frames per row
+        out = {}
+        for j in self.sim.joints:
+            h = j.size_m / 2
+            local = np.array([[-h, -h, 0.0, 1.0], [h, -h, 0.0, 1.0], [h, h, 0.0, 1.0], [-h, h, 0.0, 1.0]])
+            us = np.full(4, u)
+            for _ in range(4):
+                pts = np.array([(self.truth_at_nominal(uc).T_world_tags[j.tag_id] @ c)[:3] for uc, c in zip(us, local)])
+                us = u + rows_per_u * cam.project(pts)[:, 1]
+            cc = pts @ cam.R.T + cam.t
+            ideal = cc[:, :2] / cc[:, 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
+            out[j.tag_id] = cv2.getPerspectiveTransform(local[:, :2].astype(np.float32), ideal.astype(np.float32))
+        return out
+
+    def _quads(self, tr: SimFrameTruth, camera: str | None, u: float | None = None) -> list[TexturedQuad]:
         quads = list(self.static_quads)
+        rolling = (camera is not None and u is not None and self.rig[camera].line_delay_s > 0)
+        H = self.rolling_tag_homographies(camera, u) if rolling else {}
         for j in self.sim.joints:
             # layer 1: mounted on the links' front faces, so never behind a link
             quads.append(tag_quad(j.tag_id, j.size_m, tr.T_world_tags[j.tag_id], self.sim.tag_family, layer=1,
-                                  bow_m=self.bows.get(j.tag_id, 0.0)))
+                                  bow_m=self.bows.get(j.tag_id, 0.0), H_local_px=H.get(j.tag_id)))
         # arm links: grey bars behind the tags (tags are mounted on the links' front faces)
         Ts = [tr.T_world_tags[j.tag_id] for j in self.sim.joints]
         for a, b in zip(Ts[:-1], Ts[1:]):
