@@ -56,9 +56,24 @@ class RigCalibration:
         if self.time_offsets:
             out.append(f"## clock offsets (temporal calibration against {self.reference_camera}, moving joint tags)")
             for e in self.time_offsets.values():
-                out.append(f"{e.camera}: time_offset_s {e.time_offset_s * 1e3:+.2f} ms (its capture times are that late); "
-                           f"pair residual {e.cost_at_zero_px:.3f} px at 0 ms -> {e.cost_px:.3f} px, "
-                           f"{e.observations} tag centres")
+                if e.camera != self.reference_camera:
+                    out.append(f"{e.camera}: time_offset_s {e.time_offset_s * 1e3:+.2f} ms (its capture times are that "
+                               f"late); pair residual {e.cost_at_zero_px:.3f} px at 0 ms -> {e.cost_px:.3f} px, "
+                               f"{e.observations} tag centres")
+            rolling = [e for e in self.time_offsets.values() if e.cost_without_line_delay_px is not None]
+            if rolling:
+                e0 = rolling[0]
+                out.append("## rolling shutters (line delays, fitted with the clock offsets to the joint tags' shape: "
+                           f"square-fit residual {e0.tag_shape_rms_start_px:.3f} px with none -> "
+                           f"{e0.tag_shape_rms_px:.3f} px)")
+            for e in rolling:
+                est = (f"line delay {e.line_delay_estimate_s * 1e6:.3f} +- {e.line_delay_sigma_s * 1e6:.3f} us/row "
+                       f"(readout {e.line_delay_estimate_s * self.rig[e.camera].image_size[1] * 1e3:.1f} ms)")
+                if e.line_delay_significant:
+                    out.append(f"{e.camera}: line_delay_s {e.line_delay_s:.4e}: {est}; pair residual "
+                               f"{e.cost_without_line_delay_px:.3f} px without it -> {e.cost_px:.3f} px")
+                else:
+                    out.append(f"{e.camera}: global shutter (written without line_delay_s): {est}, not told from none")
         out += [f"WARNING: {w}" for w in self.warnings]
         return out
 
@@ -107,10 +122,13 @@ def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, 
 def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
                       max_frames: int = 60, progress: bool = True, refine: bool = False,
-                      time_offsets: bool | None = None, offset_frames: int = 300) -> tuple[RigCalibration, SceneSpec]:
+                      time_offsets: bool | None = None, offset_frames: int = 300,
+                      rolling_shutter: bool | None = None) -> tuple[RigCalibration, SceneSpec]:
     """time_offsets: estimate each camera's clock offset from the moving joint tags (None:
     when the data set has timestamps.csv files, i.e. free-running cameras), from the first
-    offset_frames frames."""
+    offset_frames frames. rolling_shutter: estimate each camera's line delay with the offsets
+    (None: as time_offsets); a camera whose delay is not significant is written as a global
+    shutter."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
@@ -167,14 +185,24 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
                                "capture times (timestamps.csv): only the arm's holds are consistent there")
     if time_offsets is None:
         time_offsets = bool(timestamps)
-    if time_offsets and len(cams) >= 2 and joint_sizes:
+    if rolling_shutter is None:
+        rolling_shutter = time_offsets
+    if (time_offsets or rolling_shutter) and len(cams) >= 2 and joint_sizes:
         timelines = detect_timelines(result.rig, scene, sources, timestamps, scene.fps, detector_cfg, offset_frames,
                                      progress)
         ref = next(c for c in scene.cameras if c in timelines)
         result.reference_camera = ref
-        result.time_offsets = estimate_time_offsets(timelines, result.rig.cameras, sorted(joint_sizes), ref)
-        result.rig = CameraRig.from_cameras([c.with_time_offset(result.time_offsets[c.name].time_offset_s)
-                                             if c.name in result.time_offsets else c for c in result.rig])
+        est = estimate_time_offsets(timelines, result.rig.cameras, sorted(joint_sizes), ref,
+                                    line_delays=rolling_shutter, tag_sizes_m=joint_sizes)
+        result.time_offsets = est
+        cams_out = []
+        for c in result.rig:
+            e = est.get(c.name)
+            if e is not None:
+                c = c.with_time_offset(e.time_offset_s if time_offsets else 0.0)
+                c = c.with_line_delay(e.line_delay_s, e.line_delay_sigma_s if e.line_delay_significant else 0.0)
+            cams_out.append(c)
+        result.rig = CameraRig.from_cameras(cams_out)
     return result, scene
 
 

@@ -105,6 +105,7 @@ def test_remote_cameras_fuse_the_same_numbers_as_local_ones(zenoh_rig):
     info = [json.loads(r.ok.payload.to_bytes()) for r in session.get("armtrack/cell/camera/cam1/info", timeout=10)]
     assert info and np.allclose(info[0]["camera_matrix"], tracker.rig["cam1"].intrinsics.K)
     assert (info[0]["width_px"], info[0]["height_px"]) == tracker.rig["cam1"].image_size
+    assert info[0]["line_delay_s"] == tracker.rig["cam1"].line_delay_s  # its rolling shutter (0: global)
 
     def preview():
         return [r for r in session.get("armtrack/cell/camera/cam1/preview", timeout=10)]

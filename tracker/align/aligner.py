@@ -47,9 +47,10 @@ class AlignedSet:
 
 
 class _Camera:
-    def __init__(self, name: str, time_offset_s: float):
+    def __init__(self, name: str, time_offset_s: float, rolling: dict[str, float] | None = None):
         self.name = name
         self.offset = time_offset_s
+        self.rolling = rolling or {}  # CameraTimeline's rolling-shutter fields (tracker/align/rolling.py)
         self.times: deque[float] = deque(maxlen=HISTORY)  # common clock, increasing
         self.frames: deque = deque(maxlen=HISTORY)
         self.tags: deque[dict] = deque(maxlen=HISTORY)
@@ -88,7 +89,7 @@ class _Camera:
 
     def timeline(self) -> CameraTimeline:
         return CameraTimeline(self.name, np.array(self.times), list(self.tags), jitter_s=self.jitter_s,
-                              period_s=self.period_s, same_instant_s=self.same_instant_s)
+                              period_s=self.period_s, same_instant_s=self.same_instant_s, **self.rolling)
 
     def has_frame_at_or_after(self, t: float) -> bool:
         return bool(self.times) and self.times[-1] >= t - self.same_instant_s
@@ -100,13 +101,15 @@ class TimeAligner:
     def __init__(self, cameras: list[str], tag_ids: list[int], mode: str = "interpolate",
                  time_offsets_s: dict[str, float] | None = None, reference: str | None = None,
                  rate_hz: float | None = None, max_gap_s: float | None = None, timeout_s: float = 0.1,
-                 detector_sigma_px: float = 0.3):
+                 detector_sigma_px: float = 0.3, rolling: dict[str, dict[str, float]] | None = None):
+        """rolling: camera -> its rolling shutter (tracker/align/rolling.py: rolling_shutter);
+        a camera not in it has a global shutter."""
         if mode not in MODES:
             raise ValueError(f"sync.mode: expected one of {MODES}, got {mode!r}")
         if reference is not None and reference not in cameras:
             raise ValueError(f"sync.reference_camera: {reference!r} is not one of the cameras {cameras}")
         offsets = time_offsets_s or {}
-        self.cameras = {c: _Camera(c, offsets.get(c, 0.0)) for c in cameras}
+        self.cameras = {c: _Camera(c, offsets.get(c, 0.0), (rolling or {}).get(c)) for c in cameras}
         self.order = list(cameras)
         self.tag_ids = list(tag_ids)
         self.mode = mode

@@ -24,6 +24,7 @@ from operator import itemgetter
 import numpy as np
 
 from tracker.align.aligner import AlignedSet, TimeAligner
+from tracker.align.rolling import rolling_shutter
 from tracker.datatypes import FrameSet
 from tracker.detect.detector import DetectorSettings
 from tracker.fuse.pipeline import Tracker
@@ -139,7 +140,8 @@ class LivePipeline:
         names = [s.name for s in sources]
         self.aligner = TimeAligner(names, [j.tag_id for j in tracker.scene.joints], sync.mode,
                                    {n: tracker.rig[n].time_offset_s for n in names}, sync.reference_camera,
-                                   sync.output_rate_hz, sync.max_gap_s, sync.timeout_s, tracker.fusion.pixel_sigma_px)
+                                   sync.output_rate_hz, sync.max_gap_s, sync.timeout_s, tracker.fusion.pixel_sigma_px,
+                                   {n: rolling_shutter(tracker.rig[n]) for n in names})
         self.sinks: list[Sink] = []
         self.stats = LoopStats()
         self.latest = LatestValue()  # (FrameSet, PosesFrame, images) for slow consumers

@@ -143,7 +143,11 @@ def camera_info(cfg: ArmtrackConfig, name: str, rig) -> dict:
         intr = rig[name].intrinsics
         out.update(width_px=intr.image_size[0], height_px=intr.image_size[1], model=intr.model,
                    camera_matrix=np.asarray(intr.K).tolist(),
-                   distortion_coefficients=np.asarray(intr.dist).ravel().tolist())
+                   distortion_coefficients=np.asarray(intr.dist).ravel().tolist(),
+                   # rolling shutter (s per row, 0: global): a detection's corner at distorted
+                   # row y (the corners are sent in full-frame distorted pixels) was captured
+                   # y x line_delay_s after the frame's capture time
+                   line_delay_s=float(rig[name].line_delay_s))
     return out
 
 
