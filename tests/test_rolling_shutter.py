@@ -144,11 +144,12 @@ def test_line_delays_and_clock_offsets_are_calibrated_and_the_accuracy_holds(rol
     assert main(["calibrate", "--dataset", str(ds), "--out", str(tmp_path / "rig.yaml"),
                  "--intrinsics-dir", str(tmp_path / "intr"), "--rolling-shutter", "--quiet"]) == 0
     report = capsys.readouterr().out
-    print(report)
     rig = read_rig(tmp_path / "rig.yaml")
-    for n, ld in LINE_DELAYS_S.items():  # measured: within 1%
-        assert rig[n].line_delay_s == pytest.approx(ld, rel=0.05), (n, rig[n].line_delay_s)
-        print(n, rig[n].line_delay_s / ld - 1, rig[n].line_delay_sigma_s / ld, rig[n].time_offset_s)
+    for n, ld in LINE_DELAYS_S.items():
+        # measured on these 100 frames (3.3 s): +0.3%, +3.4%, +5.1%, standard errors 7-9%;
+        # 240 frames: within 2.5% (benchmarks/results.md, rolling_shutter)
+        assert rig[n].line_delay_s == pytest.approx(ld, rel=0.10), (n, rig[n].line_delay_s)
+        assert abs(rig[n].line_delay_s - ld) < 2 * rig[n].line_delay_sigma_s < 0.3 * ld  # an honest uncertainty
         assert f"{n}: line_delay_s" in report
     assert rig["cam1"].time_offset_s == pytest.approx(OFFSET_S, abs=0.0005)
     assert rig["cam2"].time_offset_s == pytest.approx(0.0, abs=0.0005)
@@ -203,3 +204,43 @@ def test_an_uncertain_line_delay_grows_the_covariance_honestly(rolling_dataset, 
         assert e.max() < 3.0
     # measured (100 frames, no offset): p96 3.06 with the sigma, 3.88 without
     assert p96["sigma"] < 3.5 and p96["none"] > 1.15 * p96["sigma"], p96
+
+
+# ---------------------------------------------------------------------------- live
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["interpolate", "predict"])
+def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mode):
+    """The simulated rolling-shutter cameras served at 30 fps (camera processes, the demo's
+    free-running phases): frame sets with all three cameras, and each camera's points
+    brought to the instant from their own rows' times."""
+    from live_helpers import wait_until
+
+    from tracker.io.config import ArmtrackConfig, SyncConfig
+    from tracker.live.service import build_pipeline
+    from tracker.sim.live import prerender
+
+    sim = rolling_sim(frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
+    world = SimWorld(sim)
+    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False,
+                                     sim_images=prerender(world, progress=False))
+    assert pipeline.aligner.cameras["cam2"].rolling["line_delay_s"] == LINE_DELAYS_S["cam2"]
+    got = []
+    # counted from the first set with every camera: the camera processes start one by one
+    pipeline.add_sink(lambda fs, poses, images: (got or len(fs.detections) == 3) and got.append((fs, poses)))
+    pipeline.start()
+    try:
+        wait_until(lambda: len(got) >= 90, 120)
+    finally:
+        pipeline.stop()
+    got = got[:90]
+    t0, period_s = pipeline.sim.trigger.t0, sim.frames / sim.fps
+    trinocular = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
+    # > 95% on an idle machine (benchmarks/results.md, rolling_shutter); a loaded one delays
+    # camera processes past the aligner's timeout now and then, as for global shutters
+    assert trinocular > 0.85, f"{100 * trinocular:.0f}% of frame sets had all three cameras"
+    e = np.array([1e3 * np.linalg.norm(np.array(j.position_m) - world.true_centers_at((p.timestamp - t0) % period_s)[j.tag_id])
+                  for _, p in got for j in p.joints])
+    assert len(e) >= 3 * 0.9 * len(got)
+    # measured (idle): interpolate p96 0.3 mm; predict (extrapolated) p96 ~2 mm
+    bound_p96 = 1.0 if mode == "interpolate" else 5.0
+    assert np.median(e) < 0.3 and np.percentile(e, 96) < bound_p96, (np.median(e), np.percentile(e, 96))

@@ -28,6 +28,8 @@ from tracker.geometry.triangulation import project_points_views
 
 STEP_OFFSET_S = 0.5e-3  # finite-difference steps
 STEP_LINE_DELAY_S = 1e-6
+HUBER_MEDIANS = 2.0  # squares whose RMS residual is beyond this many times the median weigh less
+CLUSTER_INSTANTS = 10  # blocks of instants taken as independent for the standard errors
 
 
 @dataclass(frozen=True)
@@ -41,9 +43,11 @@ class ShutterFit:
 
 
 def _residuals(timelines: dict[str, CameraTimeline], cameras: dict[str, Camera], sizes: dict[int, float],
-               instants: np.ndarray, keys: list[tuple[int, int]] | None) -> tuple[list[tuple[int, int]], np.ndarray]:
+               instants: np.ndarray, keys: list[tuple[int, int]] | None
+               ) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
     """The square fits' residuals (K, V, 4, 2) px, for keys (instant index, tag id) seen by
-    every camera (keys None: all such, found here), NaN where a key is not seen now."""
+    every camera (keys None: all such, found here), NaN where a key is not seen now; and
+    the tags' centres (K, V, 2) ideal px."""
     names = list(timelines)
     tag_ids = sorted(sizes)
     per: dict[tuple[int, int], dict[str, np.ndarray]] = {}
@@ -81,7 +85,7 @@ def _residuals(timelines: dict[str, CameraTimeline], cameras: dict[str, Camera],
         r = proj - corners[good]
         r[~ok] = np.nan
         res[good] = r
-    return keys, res
+    return keys, res, corners.mean(axis=2)
 
 
 def _apply(timelines: dict[str, CameraTimeline], offsets: dict[str, float], delays: dict[str, float]
@@ -93,14 +97,15 @@ def _apply(timelines: dict[str, CameraTimeline], offsets: dict[str, float], dela
 
 
 def fit_shutters(timelines: dict[str, CameraTimeline], cameras: dict[str, Camera], sizes: dict[int, float],
-                 reference: str, fit_delays: list[str], iterations: int = 4, max_instants: int = 300) -> ShutterFit:
+                 reference: str, fit_delays: list[str], iterations: int = 4, max_instants: int = 300, all_instants: bool = False) -> ShutterFit:
     """Offsets (every camera but the reference) and line delays (fit_delays, from the
     timelines' own) that make the joint tags' corners, brought to the reference camera's
     frame instants, most nearly squares of their sizes in all views at once."""
     ref = timelines[reference]
     lo = max(tl.times_s[0] for tl in timelines.values())
     hi = min(tl.times_s[-1] for tl in timelines.values())
-    instants = ref.times_s[(ref.times_s > lo + 0.1) & (ref.times_s < hi - 0.1)][:max_instants]
+    times = np.unique(np.concatenate([tl.times_s for tl in timelines.values()])) if all_instants else ref.times_s
+    instants = times[(times > lo + 0.1) & (times < hi - 0.1)][:max_instants]
     offs = [n for n in timelines if n != reference]
     params = [("off", n) for n in offs] + [("ld", n) for n in fit_delays]
     steps = np.array([STEP_OFFSET_S if k == "off" else STEP_LINE_DELAY_S for k, _ in params])
@@ -112,31 +117,45 @@ def fit_shutters(timelines: dict[str, CameraTimeline], cameras: dict[str, Camera
         d = {n: xv[i] for i, (k, n) in enumerate(params) if k == "ld"}
         return _residuals(_apply(timelines, o, d), cameras, sizes, instants, keys)
 
-    keys, r0 = evaluate(x, None)
+    keys, r0, _ = evaluate(x, None)
     rms_start = float(np.sqrt(np.nanmean(np.sum(r0**2, axis=-1))))
     cov = np.full((len(params), len(params)), np.inf)
     for _ in range(iterations):
-        keys, r = evaluate(x, keys)
+        keys, r, _ = evaluate(x, keys)
         cols = []
         for i in range(len(params)):
             xp = x.copy()
             xp[i] += steps[i]
             cols.append(((evaluate(xp, keys)[1] - r) / steps[i]).reshape(-1))
         J = np.column_stack(cols)
-        rv = r.reshape(-1)
+        # Huber weights per square: a few fast instants whose interpolation is off (or a
+        # detection outlier) must not pull the clocks
+        rms_k = np.sqrt(np.nanmean(np.sum(r**2, axis=-1), axis=(1, 2)))
+        c = HUBER_MEDIANS * float(np.nanmedian(rms_k))
+        w = np.sqrt(np.where(rms_k > c, c / np.maximum(rms_k, 1e-12), 1.0))
+        per_square = r[0].size
+        wv = np.repeat(w, per_square)
+        cluster = np.repeat(np.array([i for i, _ in keys]) // CLUSTER_INSTANTS, per_square)
+        rv = r.reshape(-1) * wv
+        J = J * wv[:, None]
         ok = np.isfinite(rv) & np.all(np.isfinite(J), axis=1)
-        J, rv = J[ok], rv[ok]
+        J, rv, cluster = J[ok], rv[ok], cluster[ok]
         scale = np.sqrt((J**2).sum(axis=0)) + 1e-30
         Jn = J / scale
         A = Jn.T @ Jn
         dx = -np.linalg.solve(A, Jn.T @ rv) / scale
         x = x + dx
-        dof = max(len(rv) - 6 * len(keys) - len(params), 1)
-        s2 = float((rv**2).sum()) / dof
-        cov = s2 * np.linalg.inv(A) / np.outer(scale, scale)
+        # standard errors robust to the residuals' correlation: each detection enters up to
+        # four instants' interpolation, so neighbouring instants are not independent; the
+        # scores are summed over blocks of CLUSTER_INSTANTS consecutive instants (a sandwich)
+        g = Jn * rv[:, None]
+        blocks = np.array([g[cluster == b].sum(axis=0) for b in np.unique(cluster)])
+        Ainv = np.linalg.inv(A)
+        n_b = len(blocks)
+        cov = Ainv @ (blocks.T @ blocks) @ Ainv * (n_b / max(n_b - len(params), 1)) / np.outer(scale, scale)
         if np.all(np.abs(dx) < 0.02 * steps):
             break
-    keys, r = evaluate(x, keys)
+    keys, r, _ = evaluate(x, keys)
     rms = float(np.sqrt(np.nanmean(np.sum(r**2, axis=-1))))
     return ShutterFit({n: float(x[i]) for i, (k, n) in enumerate(params) if k == "off"},
                       {n: float(x[i]) for i, (k, n) in enumerate(params) if k == "ld"},
