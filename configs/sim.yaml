@@ -57,16 +57,19 @@ sim:
   image_size: [1280, 720]
   tag_family: tag36h11
   cameras:               # name, optical centre, the point it looks at, intrinsics, distortion, clock
-    - {name: cam0, position_m: [1.05, -0.85, 0.95], phase_s: 0.0, timestamp_jitter_s: 0.0005}
+    - {name: cam0, position_m: [1.05, -0.85, 0.95], phase_s: 0.0, timestamp_jitter_s: 0.0005, line_delay_s: 2.9e-5}
     - {name: cam1, position_m: [0.0, -1.3, 1.2], fx_px: 1100.0, fy_px: 1100.0, cx_px: 645.0, cy_px: 355.0,
-       phase_s: 0.011, timestamp_jitter_s: 0.0005}
+       phase_s: 0.011, timestamp_jitter_s: 0.0005, line_delay_s: 3.5e-5}
     - {name: cam2, position_m: [-1.2, -1.0, 0.85], distortion: [-0.1, 0.04, -0.0003, 0.0005, 0.0],
-       phase_s: 0.022, timestamp_jitter_s: 0.0005}
+       phase_s: 0.022, timestamp_jitter_s: 0.0005, line_delay_s: 4.1e-5}
   # defaults of each camera: look_at_m [0.0, 0.25, 0.2], fx_px = fy_px = 1050, principal point
   # at the image centre, distortion [-0.12, 0.06, 0.0004, -0.0003, 0.0] (k1 k2 p1 p2 k3).
   # Clock: free-running like real USB cameras: frame k exposed at phase_s + k / fps (fps: default
   # sim.fps), reported with timestamp_jitter_s of noise and time_offset_s late (unknown to the
   # tracker; `armtrack calibrate --dataset` estimates it). All zero: triggered together.
+  # Rolling shutter, like most USB webcams: line_delay_s, seconds from one row's exposure to the
+  # next (x 720 rows: readouts of 21, 25 and 30 ms); its timestamps are row 0's; 0 or absent: a
+  # global shutter. The true rig (sim's) has them; `calibrate --dataset` estimates them.
   world_tags:            # id 0 is the world origin; the others are anchors with known poses
     - {id: 0, size_m: 0.2}
     - {id: 10, size_m: 0.12, T_world_tag: [[1, 0, 0, 0.38], [0, 1, 0, -0.05], [0, 0, 1, 0], [0, 0, 0, 1]]}
