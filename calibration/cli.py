@@ -204,10 +204,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--time-offsets", dest="time_offsets", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate each camera's clock offset (time_offset_s) from the moving joint tags "
                         "(default: when the data set has timestamps.csv files)")
-    c.add_argument("--rolling-shutter", dest="rolling_shutter", action=argparse.BooleanOptionalAction, default=None,
+    c.add_argument("--rolling-shutter", dest="rolling_shutter", action="store_true",
                    help="estimate each camera's rolling-shutter line delay (line_delay_s) with its clock offset "
                         "from the moving joint tags' shape; a camera whose delay is not significant is written "
-                        "as a global shutter (default: as --time-offsets)")
+                        "as a global shutter")
     c.add_argument("--dataset", help="data-set folder: calib/<camera>/ board images, frames/<camera>/, scene.json")
     c.add_argument("--out", help="rig YAML to write (with --dataset)")
     c.add_argument("--intrinsics-dir", help="use <camera>.yaml intrinsics from this folder instead of calib/")

@@ -123,12 +123,12 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
                       detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
                       max_frames: int = 60, progress: bool = True, refine: bool = False,
                       time_offsets: bool | None = None, offset_frames: int = 300,
-                      rolling_shutter: bool | None = None) -> tuple[RigCalibration, SceneSpec]:
+                      rolling_shutter: bool = False) -> tuple[RigCalibration, SceneSpec]:
     """time_offsets: estimate each camera's clock offset from the moving joint tags (None:
     when the data set has timestamps.csv files, i.e. free-running cameras), from the first
-    offset_frames frames. rolling_shutter: estimate each camera's line delay with the offsets
-    (None: as time_offsets); a camera whose delay is not significant is written as a global
-    shutter."""
+    offset_frames frames. rolling_shutter: estimate each camera's line delay too (only when
+    asked: on global-shutter data the shape fit has found a spurious delay, see README); a
+    camera whose delay is not significant is written as a global shutter."""
     dataset = Path(dataset)
     scene = read_scene(dataset / "scene.json")
     intrinsics_given = intrinsics_given or {}
@@ -185,8 +185,6 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
                                "capture times (timestamps.csv): only the arm's holds are consistent there")
     if time_offsets is None:
         time_offsets = bool(timestamps)
-    if rolling_shutter is None:
-        rolling_shutter = time_offsets
     if (time_offsets or rolling_shutter) and len(cams) >= 2 and joint_sizes:
         timelines = detect_timelines(result.rig, scene, sources, timestamps, scene.fps, detector_cfg, offset_frames,
                                      progress)

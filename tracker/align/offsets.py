@@ -231,26 +231,26 @@ def estimate_time_offsets(timelines: dict[str, CameraTimeline], cameras: dict[st
         estimate.update(fit.line_delays_s)
         sigma.update({n: fit.sigmas[("ld", n)] for n in fitting})
         kept = [n for n in fitting if line_delay_significant(estimate[n], sigma[n], cameras[n].image_size[1])]
-        if kept != fitting:
+        if kept and kept != fitting:
             fit = fit_shutters(current, cameras, sizes, reference, kept)
             sigma.update({n: fit.sigmas[("ld", n)] for n in kept})
             estimate.update(fit.line_delays_s)
         shape = (fit.rms_px, fit.rms_start_px)
         for n in timelines:
-            total[n] = fit.time_offsets_s.get(n, 0.0)
-            current[n] = replace(current[n], times_s=current[n].times_s - total[n],
-                                 line_delay_s=fit.line_delays_s.get(n, 0.0))
-    else:
-        for _ in range(iterations):
-            step_fit = _joint_fit(current, cameras, tag_ids, offsets)
-            if step_fit is None:
-                break
-            step = step_fit[0]
-            for i, n in enumerate(offsets):
-                total[n] -= step[i]  # lateness: the times gain the step
-                current[n] = replace(current[n], times_s=current[n].times_s + step[i])
-            if np.abs(step).max() < 1e-5:
-                break
+            current[n] = replace(current[n], line_delay_s=fit.line_delays_s.get(n, 0.0) if n in kept else 0.0)
+    # the offsets, with the line delays as fitted: the centres' epipolar regression measures
+    # the cameras' relative timing better than the shape (global-shutter data: the shape fit
+    # left cam2 1.5 ms off, the regression 0.1 ms)
+    for _ in range(iterations):
+        step_fit = _joint_fit(current, cameras, tag_ids, offsets)
+        if step_fit is None:
+            break
+        step = step_fit[0]
+        for i, n in enumerate(offsets):
+            total[n] -= step[i]  # lateness: the times gain the step
+            current[n] = replace(current[n], times_s=current[n].times_s + step[i])
+        if np.abs(step).max() < 1e-5:
+            break
     out = {}
     for n in timelines:
         if n == reference and not line_delays:
