@@ -210,11 +210,22 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--calib", nargs="+", default=["100x3", "240x5"], help="calibration sequences: FRAMESxPOSES")
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--live-only", action="store_true", help="re-measure the live rows only (the section's others kept)")
     a = ap.parse_args()
     import subprocess
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             cwd=Path(__file__).resolve().parents[1]).stdout.strip()
+    if a.live_only:
+        from _common import RESULTS
+
+        text = RESULTS.read_text()
+        begin, end = "<!-- rolling_shutter:begin -->", "<!-- rolling_shutter:end -->"
+        body = text[text.index(begin) + len(begin):text.index(end)].strip()
+        live = live_section(a.seconds)
+        body = body[: body.index("### Live")] + f"Live rows re-measured at commit {commit}; machine: {machine_info()}\n\n" + live
+        write_section("rolling_shutter", body)
+        return
     with tempfile.TemporaryDirectory() as d:
         off = offline_section(a.frames, Path(d))
         print(off, flush=True)

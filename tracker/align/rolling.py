@@ -39,14 +39,12 @@ def point_times_s(t_frame_s: np.ndarray, points_px: np.ndarray, line_delay_s: fl
 
 
 def lagrange_weights_per_point(t_nodes: np.ndarray, t: float) -> np.ndarray:
-    """(n, P) weights for points whose n node times t_nodes (n, P) differ from point to point."""
+    """(n, ...) weights for points whose n node times t_nodes (n, ...) differ from point to point."""
     n = t_nodes.shape[0]
-    w = np.ones_like(t_nodes)
-    for i in range(n):
-        for j in range(n):
-            if i != j:
-                w[i] *= (t - t_nodes[j]) / (t_nodes[i] - t_nodes[j])
-    return w
+    diff = t_nodes[:, None] - t_nodes[None, :]  # (n, n, ...): t_i - t_j
+    eye = np.eye(n, dtype=bool).reshape((n, n) + (1,) * (t_nodes.ndim - 1))
+    ratio = np.where(eye, 1.0, (t - t_nodes)[None] / np.where(eye, 1.0, diff))
+    return ratio.prod(axis=1)
 
 
 def _window(tl: CameraTimeline, t: float) -> tuple[int, int]:
@@ -87,34 +85,46 @@ def align_camera_rolling(tl: CameraTimeline, tag_ids: list[int], t: float, max_g
                          extrapolate: bool = False, detector_sigma_px: float = 0.3,
                          max_after: int = 2) -> list[TagDetection]:
     """The rolling-shutter camera's detections of the tags brought to instant t (s), each
-    point from its own row's time; a tag whose frames cannot say where it was is left out."""
+    point from its own row's time; a tag whose frames cannot say where it was is left out.
+    Tags brought through as many frames (the usual case) are computed in one batched pass,
+    each through its own frames."""
     lo, hi = _window(tl, t)
     ld = tl.line_delay_s
-    out: list[TagDetection] = []
+    groups: dict[int, list[tuple[int, list[int]]]] = {}
     for tid in tag_ids:
         nodes = _tag_nodes(tl, tid, t, lo, hi, max_gap_s, extrapolate, max_after)
-        if nodes is None:
-            continue
-        pts = np.array([tl.tags[k][tid].points_px for k in nodes])  # (n, 5, 2)
-        tau = point_times_s(tl.times_s[nodes], pts, ld)  # (n, 5)
-        n = len(nodes)
+        if nodes is not None:
+            groups.setdefault(len(nodes), []).append((tid, nodes))
+    out: list[TagDetection] = []
+    for n, members in groups.items():
+        tids = [tid for tid, _ in members]
+        node_idx = np.array([nodes for _, nodes in members]).T  # (n, G) each tag's frames
+        g = len(tids)
+        pts = np.array([[tl.tags[k][tid].points_px for tid, k in zip(tids, row)] for row in node_idx.tolist()])
+        tau = point_times_s(tl.times_s[node_idx], pts, ld)  # (n, G, 5)
         w = lagrange_weights_per_point(tau, t)
-        p = np.einsum("np,npc->pc", w, pts)
+        p = np.einsum("ngp,ngpc->gpc", w, pts)
         if n >= 3:
-            far = int(np.argmax(np.abs(tau[:, 0] - t)))
-            keep = [k for k in range(n) if k != far]
-            p_lower = np.einsum("np,npc->pc", lagrange_weights_per_point(tau[keep], t), pts[keep])
-            model_px2 = float(((p - p_lower) ** 2).sum(axis=1).max())
+            far = np.argmax(np.abs(tau[:, :, 0] - t), axis=0)  # (G,) each tag's farthest node
+            keep = np.array([[k for k in range(n) if k != f] for f in far])  # (G, n - 1)
+            gi = np.arange(g)[None, :]
+            tau_l, pts_l = tau[keep.T, gi], pts[keep.T, gi]
+            p_lower = np.einsum("ngp,ngpc->gpc", lagrange_weights_per_point(tau_l, t), pts_l)
+            model_px2 = ((p - p_lower) ** 2).sum(axis=2).max(axis=1)
         else:
-            model_px2 = 0.0
-        noise_gain2 = max(float((w * w).sum(axis=0).max()) - 1.0, 0.0)
-        dt = float(tau[-1, 0] - tau[0, 0])
-        speed2 = float(((pts[-1] - pts[0]) ** 2).sum(axis=1).max()) / dt**2 if n > 1 and dt > 0 else 0.0
-        row_spread = float(np.abs(pts[:, :, 1] - tl.row_center_px).max())
+            model_px2 = np.zeros(g)
+        noise_gain2 = np.maximum((w * w).sum(axis=0).max(axis=1) - 1.0, 0.0)
+        dt = tau[-1, :, 0] - tau[0, :, 0]
+        d2 = ((pts[-1] - pts[0]) ** 2).sum(axis=2).max(axis=1)
+        speed2 = np.divide(d2, dt**2, out=np.zeros(g), where=(dt > 0)) if n > 1 else np.zeros(g)
+        row_spread = np.abs(pts[:, :, :, 1] - tl.row_center_px).max(axis=(0, 2))
         timing_px2 = speed2 * (tl.jitter_s**2 + (row_spread * tl.line_delay_sigma_s) ** 2)
-        sigma = float(np.sqrt(timing_px2 + model_px2 + noise_gain2 * detector_sigma_px**2))
-        nearest = nodes[int(np.argmin(np.abs(tau[:, 0] - t)))]
-        d0 = tl.tags[nearest][tid]
-        margin = min(tl.tags[k][tid].decision_margin for k in nodes)
-        out.append(TagDetection.from_points(tl.name, d0.frame, tid, p, margin, d0.hamming, sigma))
+        sigma = np.sqrt(timing_px2 + model_px2 + noise_gain2 * detector_sigma_px**2).tolist()
+        nearest = np.argmin(np.abs(tau[:, :, 0] - t), axis=0)
+        for j, (tid, nodes) in enumerate(members):
+            d0 = tl.tags[nodes[int(nearest[j])]][tid]
+            margin = min(tl.tags[k][tid].decision_margin for k in nodes)
+            out.append(TagDetection.from_points(tl.name, d0.frame, tid, p[j], margin, d0.hamming, sigma[j]))
+    order = {tid: k for k, tid in enumerate(tag_ids)}
+    out.sort(key=lambda d: order[d.tag_id])
     return out
