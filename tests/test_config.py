@@ -10,7 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_sim_yaml_is_the_default_rig():
     cfg = load_config(REPO / "configs" / "sim.yaml")
-    assert cfg.sim == default_sim_settings(free_running=True)
+    assert cfg.sim == default_sim_settings(free_running=True, rolling_shutter=True)
     assert cfg.fusion.method == "nview"
 
 

@@ -11,7 +11,8 @@ frame instants with the current clocks (timeline.py, rolling.py), fits the known
 all views at once (the multi-view square fit of fusion, tracker/geometry/square_fit.py)
 and adjusts the clocks (offsets of the non-reference cameras, line delays of all) to
 minimise the fits' pixel residuals: Gauss-Newton with a finite-difference Jacobian, since
-the residuals go through the interpolation. Standard errors from the residuals' spread.
+the residuals go through the interpolation, Huber-weighted per square; standard errors
+robust to the correlation of neighbouring instants (a sandwich over blocks of instants).
 """
 
 from __future__ import annotations
@@ -97,15 +98,14 @@ def _apply(timelines: dict[str, CameraTimeline], offsets: dict[str, float], dela
 
 
 def fit_shutters(timelines: dict[str, CameraTimeline], cameras: dict[str, Camera], sizes: dict[int, float],
-                 reference: str, fit_delays: list[str], iterations: int = 4, max_instants: int = 300, all_instants: bool = False) -> ShutterFit:
+                 reference: str, fit_delays: list[str], iterations: int = 4, max_instants: int = 300) -> ShutterFit:
     """Offsets (every camera but the reference) and line delays (fit_delays, from the
     timelines' own) that make the joint tags' corners, brought to the reference camera's
     frame instants, most nearly squares of their sizes in all views at once."""
     ref = timelines[reference]
     lo = max(tl.times_s[0] for tl in timelines.values())
     hi = min(tl.times_s[-1] for tl in timelines.values())
-    times = np.unique(np.concatenate([tl.times_s for tl in timelines.values()])) if all_instants else ref.times_s
-    instants = times[(times > lo + 0.1) & (times < hi - 0.1)][:max_instants]
+    instants = ref.times_s[(ref.times_s > lo + 0.1) & (ref.times_s < hi - 0.1)][:max_instants]
     offs = [n for n in timelines if n != reference]
     params = [("off", n) for n in offs] + [("ld", n) for n in fit_delays]
     steps = np.array([STEP_OFFSET_S if k == "off" else STEP_LINE_DELAY_S for k, _ in params])

@@ -361,6 +361,7 @@ def load_config(path: str | Path) -> ArmtrackConfig:
 
 FREE_RUNNING_PHASES_S = (0.0, 0.011, 0.022)  # three untriggered 30 fps cameras, a third of a period apart
 FREE_RUNNING_JITTER_S = 0.0005  # timestamp noise of a host-stamped USB camera
+ROLLING_LINE_DELAYS_S = (2.9e-5, 3.5e-5, 4.1e-5)  # s/row: readouts of 21, 25, 30 ms at 720 rows, USB webcams'
 
 
 POOR_LIGHT = dict(light_level=0.45, noise_sigma_dn=6.0, blur_sigma_px=1.0, shutter_s=1 / 60)
@@ -372,12 +373,16 @@ def poor_light(sim: SimSettings) -> SimSettings:
     return sim.model_copy(update=POOR_LIGHT)
 
 
-def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings:
+def default_sim_settings(free_running: bool = False, rolling_shutter: bool = False, **overrides) -> SimSettings:
     """The three-camera rig of configs/sim.yaml (free_running=True: as there, the cameras
     untriggered at phases 0 / 11 / 22 ms with 0.5 ms timestamp noise; False: triggered
-    together), for tests and benchmarks."""
+    together; rolling_shutter=True: as there, line delays of 29 / 35 / 41 us per row), for
+    tests and benchmarks."""
     clock = [dict(phase_s=p, timestamp_jitter_s=FREE_RUNNING_JITTER_S) if free_running else {}
              for p in FREE_RUNNING_PHASES_S]
+    for c, ld in zip(clock, ROLLING_LINE_DELAYS_S):
+        if rolling_shutter:
+            c["line_delay_s"] = ld
     base = dict(
         cameras=[
             SimCameraSpec(name="cam0", position_m=(1.05, -0.85, 0.95), **clock[0]),
