@@ -173,7 +173,8 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     if a.intrinsics_dir:
         given = load_intrinsics_dir(Path(a.intrinsics_dir), read_scene(Path(a.dataset) / "scene.json").cameras)
     result, _ = calibrate_dataset(a.dataset, given, model=a.model, progress=not a.quiet, refine=a.refine_with_joints,
-                                  time_offsets=a.time_offsets, refine_intrinsics=a.refine_intrinsics)
+                                  time_offsets=a.time_offsets, refine_intrinsics=a.refine_intrinsics,
+                                  rolling_shutter=a.rolling_shutter)
     for line in result.report_lines():
         print(line)
     for p in write_calibration(result, a.out):
@@ -205,6 +206,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--time-offsets", dest="time_offsets", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate each camera's clock offset (time_offset_s) from the moving joint tags "
                         "(default: when the data set has timestamps.csv files)")
+    c.add_argument("--rolling-shutter", dest="rolling_shutter", action="store_true",
+                   help="estimate each camera's rolling-shutter line delay (line_delay_s) with its clock offset "
+                        "from the moving joint tags' shape; a camera whose delay is not significant is written "
+                        "as a global shutter")
     c.add_argument("--dataset", help="data-set folder: scene.json, calib/<camera>/ board images, frames/<camera>/, "
                                      "wave/<camera>.mp4 (a board waved through the volume: extrinsics from it)")
     c.add_argument("--out", help="rig YAML to write (with --dataset)")

@@ -41,6 +41,9 @@ class SimCameraSpec(_Strict):
     timestamp_jitter_s: float = Field(default=0.0, ge=0, description="std of the noise on its reported capture times")
     time_offset_s: float = Field(default=0.0, description="its reported capture times are late by this constant "
                                  "(driver and transport latency), unknown to the tracker")
+    line_delay_s: float = Field(default=0.0, ge=0, lt=1e-3, description="rolling shutter: seconds from one row's "
+                                "exposure to the next (readout = line_delay_s x image height; 0: a global shutter); "
+                                "its timestamps are row 0's")
 
     @property
     def triggered(self) -> bool:
@@ -362,6 +365,7 @@ def load_config(path: str | Path) -> ArmtrackConfig:
 
 FREE_RUNNING_PHASES_S = (0.0, 0.011, 0.022)  # three untriggered 30 fps cameras, a third of a period apart
 FREE_RUNNING_JITTER_S = 0.0005  # timestamp noise of a host-stamped USB camera
+ROLLING_LINE_DELAYS_S = (2.9e-5, 3.5e-5, 4.1e-5)  # s/row: readouts of 21, 25, 30 ms at 720 rows, USB webcams'
 
 
 POOR_LIGHT = dict(light_level=0.45, noise_sigma_dn=6.0, blur_sigma_px=1.0, shutter_s=1 / 60)
@@ -373,12 +377,16 @@ def poor_light(sim: SimSettings) -> SimSettings:
     return sim.model_copy(update=POOR_LIGHT)
 
 
-def default_sim_settings(free_running: bool = False, **overrides) -> SimSettings:
+def default_sim_settings(free_running: bool = False, rolling_shutter: bool = False, **overrides) -> SimSettings:
     """The three-camera rig of configs/sim.yaml (free_running=True: as there, the cameras
     untriggered at phases 0 / 11 / 22 ms with 0.5 ms timestamp noise; False: triggered
-    together), for tests and benchmarks."""
+    together; rolling_shutter=True: as there, line delays of 29 / 35 / 41 us per row), for
+    tests and benchmarks."""
     clock = [dict(phase_s=p, timestamp_jitter_s=FREE_RUNNING_JITTER_S) if free_running else {}
              for p in FREE_RUNNING_PHASES_S]
+    for c, ld in zip(clock, ROLLING_LINE_DELAYS_S):
+        if rolling_shutter:
+            c["line_delay_s"] = ld
     base = dict(
         cameras=[
             SimCameraSpec(name="cam0", position_m=(1.05, -0.85, 0.95), **clock[0]),
