@@ -156,7 +156,7 @@ def sim_rows(opts: dict[str, dict]) -> list[list]:
     """The realistic simulator (four cameras at 1.7 m, 24 sets; and three of them), tag centres
     as single points, clean and with one genuine outlier view per joint and set: p96 of the
     error against the truth (mm), plain DLT and the options named in SIM_OPTIONS."""
-    from tracker.sim.evaluate import four_camera_scene
+    from tracker.sim.evaluate import centre_observations, four_camera_scene
     from tracker.sim.realism import knocked, spoilt_views
 
     world, rig, sets = four_camera_scene(24, realistic=True)
@@ -166,14 +166,7 @@ def sim_rows(opts: dict[str, dict]) -> list[list]:
         for kind in ("clean", "5px_tag", "wrong_place", "knocked 1 deg"):
             sub = (knocked(rig, names[-1], 1.0) if kind.startswith("knocked") else rig).subset(names)
             spoilt = sets if kind in ("clean", "knocked 1 deg") else spoilt_views(sets, kind, names, seed=k)
-            obs, truth = {}, {}
-            for fs in spoilt:
-                tc = world.true_centers(fs.frame)
-                for c in names:
-                    for d in fs.detections.get(c, []):
-                        if d.tag_id in tc:
-                            obs.setdefault((fs.frame, d.tag_id), {})[c] = d.center_px
-                            truth[(fs.frame, d.tag_id)] = tc[d.tag_id]
+            obs, truth = centre_observations(world, spoilt, names)
             row = [k, kind]
             for m, kw in [("dlt", {})] + [("nview", opts[o]) for o in SIM_OPTIONS]:
                 pts = triangulate_observations(sub, obs, m, **kw)[0]

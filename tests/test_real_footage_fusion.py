@@ -130,18 +130,12 @@ def test_point_gate_still_rejects_genuine_outliers_with_four_cameras(four_camera
     points, four cameras, one view per joint and set spoilt. Measured p96: a whole tag 5 px
     off 0.42 mm (DLT 5.27), a tag decoded elsewhere 0.44 (DLT 128). (A metric part of the gate's
     noise, 0.75 mm, which also mended the footage, let the 5 px tag in: 5.27, as DLT.)"""
+    from tracker.sim.evaluate import centre_observations
     from tracker.sim.realism import spoilt_views
 
     world, rig, sets = four_camera_realistic
     names = rig.names[:4]
-    obs, truth = {}, {}
-    for fs in spoilt_views(sets, kind, names, seed=4):
-        tc = world.true_centers(fs.frame)
-        for c in names:
-            for d in fs.detections.get(c, []):
-                if d.tag_id in tc:
-                    obs.setdefault((fs.frame, d.tag_id), {})[c] = d.center_px
-                    truth[(fs.frame, d.tag_id)] = tc[d.tag_id]
+    obs, truth = centre_observations(world, spoilt_views(sets, kind, names, seed=4), names)
     sub = rig.subset(names)
     err = {m: np.array([np.linalg.norm(p - truth[q]) for q, p in triangulate_observations(sub, obs, m)[0].items()])
            for m in ("dlt", "nview")}

@@ -209,3 +209,20 @@ def dlt_center_errors(world: SimWorld, rig: CameraRig, sets: list[FrameSet], cam
                 uv = np.array([[rig[c].undistort_pixels(dets[c].center_px[None])[0] for c in ns]])
                 out.append(np.linalg.norm(dlt_points(Ms, uv)[0] - truth[tid]))
     return np.array(out)
+
+
+def centre_observations(world: SimWorld, sets: list[FrameSet], cameras: list[str]
+                        ) -> tuple[dict[tuple[int, int], dict[str, np.ndarray]], dict[tuple[int, int], np.ndarray]]:
+    """Every tag centre of the frame sets as a single point (tracker/offline/real_points.py's
+    observations): key (frame, tag id) -> {camera: (2,) distorted px}, and key -> (3,) its
+    true position, metres."""
+    obs: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    truth: dict[tuple[int, int], np.ndarray] = {}
+    for fs in sets:
+        tc = world.true_centers(fs.frame)
+        for c in cameras:
+            for d in fs.detections.get(c, []):
+                if d.tag_id in tc:
+                    obs.setdefault((fs.frame, d.tag_id), {})[c] = d.center_px
+                    truth[(fs.frame, d.tag_id)] = tc[d.tag_id]
+    return obs, truth
