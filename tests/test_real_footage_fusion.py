@@ -50,7 +50,11 @@ def footage(shared_data):
 
 
 # measured board-distance RMS (mm), plain DLT / nview: 1st half, 2nd half, whole
-MEASURED = {"ours": ((0.258, 0.258), (0.474, 0.482), (0.381, 0.407)),
+# (our rig: the one the wave calibration gives now. An intermediate one of this session, its
+# adjustment converged but the clock offsets estimated camera by camera, lost the 2nd half
+# and the whole, 0.482 / 0.407 against 0.474 / 0.381: instant 37's corner 0, four views all
+# 1.1-2.4 px off at a fast moment, lost one and landed 5 mm off. The rule is that close.)
+MEASURED = {"ours": ((0.257, 0.257), (0.480, 0.480), (0.384, 0.381)),
             "caliscope": ((0.394, 0.394), (0.546, 0.556), (0.476, 0.476))}
 NOT_MET = pytest.mark.xfail(strict=True, reason="not met: through caliscope's rig (which fits this footage "
                             "worse: learnt scales up to 0.95 px) the gate drops cam0 from corner 7 of instant 42, where "
@@ -59,18 +63,7 @@ NOT_MET = pytest.mark.xfail(strict=True, reason="not met: through caliscope's ri
 HALVES = ("1st half", "2nd half", "whole")
 
 
-NOT_MET_OURS = pytest.mark.xfail(strict=True, reason="not met since the wave's bundle adjustment converges (soft L1; "
-                                 "the rule above was chosen on its unconverged rig, where every half held): 2nd half "
-                                 "0.482 against DLT's 0.474 mm, whole 0.407 against 0.381: instant 37's corner 0, "
-                                 "all four views 1.1-2.4 px off at a fast moment of the free-running wave, loses a "
-                                 "view and lands 5 mm off. Measured and not mending it: the views left within 2-5x "
-                                 "of all views' sigma, the dropped view standing out 2x at the all-view point (that "
-                                 "one lets the simulator's 5 px tag in)")
-
-
 @pytest.mark.parametrize("which, half", [pytest.param(w, h, marks=NOT_MET) if (w, h) == ("caliscope", "2nd half")
-                                         else pytest.param(w, h, marks=NOT_MET_OURS)
-                                         if (w, h) in (("ours", "2nd half"), ("ours", "whole"))
                                          else (w, h) for w in ("ours", "caliscope") for h in HALVES])
 def test_footage_nview_no_worse_than_dlt_on_each_half(footage, which, half):
     """Measured beside MEASURED; before this change nview was 0.348, 0.492, 0.412 (our rig)

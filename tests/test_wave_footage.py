@@ -45,17 +45,17 @@ def test_footage_with_given_intrinsics_beats_caliscope_on_the_same_detections(fo
           f"caliscope's rig {ref_mm:.3f} mm")
     assert wave.board_distance_pairs == ref_pairs > 3000  # measured 3119 (the data README: 3157 with its detector)
     assert ref_mm == pytest.approx(0.49, abs=0.03)  # the data README's reference figure (measured 0.476)
-    assert wave.board_distance_rms_mm <= ref_mm  # measured 0.381 vs 0.476 mm
+    assert wave.board_distance_rms_mm <= ref_mm  # measured 0.384 vs 0.476 mm
     no_cam1 = ["cam0", "cam2", "cam3"]
     only = [{c: v for c, v in m.items() if c in no_cam1} for m in wave.moments]
     ours3, _ = board_distance_rms(with_intrinsics.rig.subset(no_cam1), only)
     ref3, _ = board_distance_rms(caliscope.subset(no_cam1), only)
     assert ours3 <= ref3 and ref3 == pytest.approx(0.62, abs=0.03)  # measured 0.523 vs 0.605 mm
     # the poses' uncertainty in the world frame, itself one board pose seen from 1.5 m: measured
-    # 4.1-7.0 mm and 0.41-0.54 degrees (cluster-robust: a view's corners move together)
+    # 5.1-8.6 mm and 0.49-0.65 degrees (cluster-robust: a view's corners move together)
     for c in with_intrinsics.rig.names:
         assert 2.0 < wave.bundle.centre_sigma_mm[c] < 14.0 and 0.2 < wave.bundle.rotation_sigma_deg[c] < 1.1
-    # the clock offsets from the moving board lower each camera's disagreement (measured 0.513 -> 0.403 px for cam1)
+    # the clock offsets from the moving board lower each camera's disagreement (measured 0.439 -> 0.406 px for cam1)
     for c in ("cam1", "cam2", "cam3"):
         e = wave.time_offsets[c]
         assert e.cost_px <= e.cost_at_zero_px and abs(e.time_offset_s) < 0.05
@@ -64,7 +64,8 @@ def test_footage_with_given_intrinsics_beats_caliscope_on_the_same_detections(fo
     assert text.startswith("# ArmTrack calibration. World frame: the board's own frame")
     assert read_rig(tmp_path / "rig.yaml").names == with_intrinsics.rig.names
     report = written[-1].read_text()
-    assert "| cam3 | 22 |" in report and "board-distance RMS of the wave through this rig" in report
+    assert f"| cam3 | {wave.board_views['cam3']} |" in report and 20 <= wave.board_views["cam3"] <= 23
+    assert "board-distance RMS of the wave through this rig" in report
 
 
 def test_footage_alone_intrinsics_too(footage):
