@@ -63,3 +63,19 @@ def four_camera_ideal():
     from tracker.sim.evaluate import four_camera_scene
 
     return four_camera_scene(FOUR_CAMERA_SETS, realistic=False)
+
+
+@pytest.fixture(scope="session")
+def footage_calibration(shared_data):
+    """(folder, RigCalibration) of caliscope-4cam's real footage calibrated from its board wave
+    with caliscope's intrinsics given, once for the session (~20 s): test_wave_footage.py and
+    test_real_footage_fusion.py read it."""
+    from calibration.dataset import calibrate_dataset, load_intrinsics_dir
+    from tracker.io.scene import read_scene
+
+    d = shared_data / "caliscope-4cam" / "footage"
+    if not (d / "wave").is_dir():
+        pytest.skip(f"caliscope-4cam footage not found at {d}")
+    scene = read_scene(d / "scene.json")
+    result, _ = calibrate_dataset(d, load_intrinsics_dir(d / "intrinsics", scene.cameras), progress=False)
+    return d, result

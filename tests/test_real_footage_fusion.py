@@ -31,25 +31,17 @@ def halves(obs: dict) -> dict[str, dict]:
 
 
 @pytest.fixture(scope="module")
-def footage(shared_data):
-    """(our rig, caliscope's rig, observations, board points) of the footage: one board-wave
-    calibration (~12-20 s) for the module."""
-    from calibration.dataset import load_intrinsics_dir
+def footage(footage_calibration):
+    """(our rig, caliscope's rig, observations, board points) of the footage (the session's
+    one board-wave calibration, conftest.py)."""
     from calibration.wave import observations_by_moment
-    from calibration.wave_calibration import calibrate_wave
     from tracker.io.rig import read_rig
-    from tracker.io.scene import read_scene
 
-    ds = shared_data / "caliscope-4cam" / "footage"
-    if not (ds / "wave").is_dir():
-        pytest.skip(f"caliscope-4cam footage not found at {ds}")
-    sc = read_scene(ds / "scene.json")
-    r = calibrate_wave(ds, sc, load_intrinsics_dir(ds / "intrinsics", sc.cameras), progress=False)
-    obs, board = observations_by_moment(r.moments)
-    return r.rig, read_rig(ds / "caliscope_rig.yaml"), obs, board
+    ds, result = footage_calibration
+    obs, board = observations_by_moment(result.wave.moments)
+    return result.rig, read_rig(ds / "caliscope_rig.yaml"), obs, board
 
 
-# measured board-distance RMS (mm), plain DLT / nview: 1st half, 2nd half, whole
 # (our rig: the one the wave calibration gives now. An intermediate one of this session, its
 # adjustment converged but the clock offsets estimated camera by camera, lost the 2nd half
 # and the whole, 0.482 / 0.407 against 0.474 / 0.381: instant 37's corner 0, four views all

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.dataset import calibrate_dataset, load_intrinsics_dir, write_calibration
+from calibration.dataset import calibrate_dataset, write_calibration
 from calibration.wave_calibration import board_distance_rms
 from tracker.io.rig import read_rig
 from tracker.io.scene import read_scene, write_scene
@@ -21,18 +21,13 @@ BIN = Path(sys.executable).parent / "armtrack"
 
 
 @pytest.fixture(scope="module")
-def footage(shared_data):
-    d = shared_data / "caliscope-4cam" / "footage"
-    if not d.is_dir():
-        pytest.skip(f"caliscope-4cam footage not found at {d}")
-    return d
+def footage(footage_calibration):
+    return footage_calibration[0]
 
 
 @pytest.fixture(scope="module")
-def with_intrinsics(footage):
-    scene = read_scene(footage / "scene.json")
-    result, _ = calibrate_dataset(footage, load_intrinsics_dir(footage / "intrinsics", scene.cameras), progress=False)
-    return result
+def with_intrinsics(footage_calibration):
+    return footage_calibration[1]
 
 
 def test_footage_with_given_intrinsics_beats_caliscope_on_the_same_detections(footage, with_intrinsics, tmp_path):
