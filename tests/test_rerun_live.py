@@ -39,7 +39,7 @@ def sim_config(tmp_path: Path, frames: int = 20) -> tuple[Path, SimWorld]:
     d = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
     d["sim"]["frames"] = frames
     for cam in d["sim"]["cameras"]:  # triggered together: each pose's truth is that of its source_frame
-        cam.update(phase_s=0.0, timestamp_jitter_s=0.0)
+        cam.update(phase_s=0.0, timestamp_jitter_s=0.0, line_delay_s=0.0)  # and global shutters
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(yaml.safe_dump(d))
     return cfg, SimWorld(load_config(cfg).sim)
