@@ -16,7 +16,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from tracker.datatypes import TagDetection
-from tracker.geometry.camera import Camera, undistort_pixels
+from tracker.geometry.camera import undistort_pixels
 from tracker.geometry.transforms import (
     matrix_to_rotvec,
     rotvec_to_matrix,
