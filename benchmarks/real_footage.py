@@ -142,8 +142,7 @@ def tracked_rows(tmp: Path) -> list:
 
 def main() -> None:
     t0 = time.time()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
-    out = [f"## Board-wave calibration (benchmarks/real_footage.py)\n\nCommit {commit}; machine: {machine_info()}\n"]
+    out = [f"## Board-wave calibration (benchmarks/real_footage.py)\n\nMachine: {machine_info()}\n"]
     if (SHARED / "caliscope-4cam" / "footage").is_dir():
         rows, note = footage_rows()
         out.append("### Real footage: caliscope-4cam's four webcams, 48 frames each at 6 fps, free-running\n\n"

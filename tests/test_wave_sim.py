@@ -49,8 +49,8 @@ def test_free_running_wave_recovers_the_true_rig(calibrated):
     err = _errors(result.rig, true)
     print({c: (f"{e[0]:.3f} mm", f"{e[1]:.4f} deg", f"sigma {wave.bundle.centre_sigma_mm[c]:.3f} mm") for c, e in err.items()})
     for c in ("cam0", "cam1", "cam2"):
-        assert err[c][0] < 1.0  # measured 0.57-0.93 mm (the bound; triggered cameras: 0.14-0.24 mm)
-        assert err[c][1] < 0.05  # measured 0.022-0.038 deg
+        assert err[c][0] < 1.0  # measured 0.43-0.83 mm (the bound; triggered cameras: 0.14-0.24 mm)
+        assert err[c][1] < 0.05  # measured 0.015-0.031 deg
         assert wave.board_views[c] >= 50  # measured 53-60 of 60
     for c, (mm, _) in err.items():  # the pose uncertainty is honest: each error within 3 sigma
         assert mm < 3 * wave.bundle.centre_sigma_mm[c]
@@ -60,9 +60,9 @@ def test_clock_offset_from_the_moving_board(calibrated):
     result, _ = calibrated
     offsets = result.wave.time_offsets
     print({c: f"{e.time_offset_s * 1e3:.3f} ms" for c, e in offsets.items()})
-    assert abs(offsets["cam1"].time_offset_s - OFFSET_S) < 0.5e-3  # measured 8.095 ms
-    assert abs(offsets["cam2"].time_offset_s) < 0.5e-3  # measured 0.11 ms
-    assert offsets["cam1"].cost_px < 0.5 * offsets["cam1"].cost_at_zero_px  # measured 0.572 -> 0.111 px
+    assert abs(offsets["cam1"].time_offset_s - OFFSET_S) < 0.5e-3  # measured 8.11 ms
+    assert abs(offsets["cam2"].time_offset_s) < 0.5e-3  # measured 0.06 ms
+    assert offsets["cam1"].cost_px < 0.5 * offsets["cam1"].cost_at_zero_px  # measured 0.557 -> 0.120 px
     assert result.rig["cam1"].time_offset_s == offsets["cam1"].time_offset_s
 
 
@@ -72,5 +72,5 @@ def test_camera_seeing_the_board_five_times_is_calibrated_with_a_larger_uncertai
     assert "cam3" in result.rig.names and wave.board_views["cam3"] <= 5
     others = max(wave.bundle.centre_sigma_mm[c] for c in ("cam0", "cam1", "cam2"))
     assert wave.bundle.centre_sigma_mm["cam3"] > 1.5 * others  # measured 1.17 mm vs 0.54-0.71 mm
-    mm, deg = _errors(result.rig, true)["cam3"]  # measured 0.87 mm, 0.021 deg
+    mm, deg = _errors(result.rig, true)["cam3"]  # measured 2.29 mm, 0.066 deg
     assert mm < 3 * wave.bundle.centre_sigma_mm["cam3"] and deg < 3 * wave.bundle.rotation_sigma_deg["cam3"]
