@@ -332,7 +332,8 @@ def test_health_is_503_while_not_measuring(live_sim_frames, mode):
     else:
         srv.thread.start()
     try:
-        assert wait_until(health, 60) == (503, "starting")
+        # the process server says "down" until the tracking process's first status reaches it
+        assert wait_until(lambda: health() == (503, "starting"), 60)
         for c in cams:
             pipeline.sim.trigger.replug(c)
         wait_until(lambda: health() == (200, "ok"), 60)
