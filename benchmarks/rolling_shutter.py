@@ -168,7 +168,7 @@ def calibration_section(sequences: list[tuple[int, int]], tmp: Path) -> str:
 def live_section(seconds: float) -> str:
     from throughput import run
 
-    from live_helpers import wait_until
+    from live_helpers import full_sets
     from tracker.io.config import ArmtrackConfig, SyncConfig
     from tracker.live.service import build_pipeline
     from tracker.sim.live import prerender
@@ -183,14 +183,7 @@ def live_section(seconds: float) -> str:
                     warmup_s=15.0)  # camera processes take ~11 s to come up on a loaded machine
             pipeline, world = build_pipeline(ArmtrackConfig(sim=sims[rolling], sync=SyncConfig(mode="interpolate")),
                                              progress=False, sim_images=frames[rolling])
-            got = []
-            pipeline.add_sink(lambda fs, poses, images: (got or len(fs.detections) == 3) and got.append((fs, poses)))
-            pipeline.start()
-            try:
-                wait_until(lambda: len(got) >= 300, 120)
-            finally:
-                pipeline.stop()
-            got = got[:300]
+            got = full_sets(pipeline, 300, 3)
             tri = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
             t0, period = pipeline.sim.trigger.t0, sims[rolling].frames / 30.0
             e = np.array([1e3 * np.linalg.norm(np.array(j.position_m)

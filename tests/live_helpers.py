@@ -175,3 +175,17 @@ class BusyCores:
         for p in self.procs:
             p.kill()
             p.wait()
+
+
+def full_sets(pipeline, n: int, n_cameras: int, timeout_s: float = 120) -> list:
+    """Run the pipeline until it has fused n frame sets counted from the first one with every
+    camera (the camera processes start one by one), stop it, and return those n (frame set,
+    poses) pairs."""
+    got: list = []
+    pipeline.add_sink(lambda fs, poses, images: (got or len(fs.detections) == n_cameras) and got.append((fs, poses)))
+    pipeline.start()
+    try:
+        wait_until(lambda: len(got) >= n, timeout_s)
+    finally:
+        pipeline.stop()
+    return got[:n]

@@ -213,7 +213,7 @@ def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mod
     """The simulated rolling-shutter cameras served at 30 fps (camera processes, the demo's
     free-running phases): frame sets with all three cameras, and each camera's points
     brought to the instant from their own rows' times."""
-    from live_helpers import wait_until
+    from live_helpers import full_sets
 
     from tracker.io.config import ArmtrackConfig, SyncConfig
     from tracker.live.service import build_pipeline
@@ -224,15 +224,7 @@ def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mod
     pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False,
                                      sim_images=prerender(world, progress=False))
     assert pipeline.aligner.cameras["cam2"].rolling["line_delay_s"] == LINE_DELAYS_S["cam2"]
-    got = []
-    # counted from the first set with every camera: the camera processes start one by one
-    pipeline.add_sink(lambda fs, poses, images: (got or len(fs.detections) == 3) and got.append((fs, poses)))
-    pipeline.start()
-    try:
-        wait_until(lambda: len(got) >= 90, 120)
-    finally:
-        pipeline.stop()
-    got = got[:90]
+    got = full_sets(pipeline, 90, 3)
     t0, period_s = pipeline.sim.trigger.t0, sim.frames / sim.fps
     trinocular = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
     # > 95% on an idle machine (benchmarks/results.md, rolling_shutter); a loaded one delays
