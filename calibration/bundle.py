@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix, lil_matrix
+from scipy.spatial.transform import Rotation
 
 from calibration.camera_graph import BoardPose
 from calibration.wave import WaveView
@@ -56,9 +57,13 @@ def _intrinsic_vector(intr: Intrinsics) -> np.ndarray:
     return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], intr.dist])
 
 
+def _camera_matrix(vec: np.ndarray, skew: float) -> np.ndarray:
+    """K (3, 3) from (fx, fy, cx, cy, ...), the skew kept as it was."""
+    return np.array([[vec[0], skew, vec[2]], [0, vec[1], vec[3]], [0, 0, 1]])
+
+
 def _intrinsics_from(vec: np.ndarray, like: Intrinsics) -> Intrinsics:
-    K = np.array([[vec[0], like.K[0, 1], vec[2]], [0, vec[1], vec[3]], [0, 0, 1]])
-    return Intrinsics(K, vec[4:], like.image_size, like.model)
+    return Intrinsics(_camera_matrix(vec, like.K[0, 1]), vec[4:], like.image_size, like.model)
 
 
 def _project(points_c: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str) -> np.ndarray:
@@ -124,8 +129,6 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
     def board_rt(p):
         """(n_moments, 3, 3), (n_moments, 3) board -> world; index by mi."""
         b = p[board_off:].reshape(-1, 6)
-        from scipy.spatial.transform import Rotation
-
         R = Rotation.from_rotvec(b[:, :3]).as_matrix() if len(b) else np.zeros((0, 3, 3))
         return R, b[:, 3:]
 
@@ -151,7 +154,7 @@ def bundle_adjust(intrinsics: dict[str, Intrinsics], T_cam_world0: dict[str, np.
             Xc = Xw @ R.T + p[o + 3:o + 6]
             if n_intr[c]:
                 vec = p[o + 6:o + 6 + n_intr[c]]
-                K = np.array([[vec[0], 0, vec[2]], [0, vec[1], vec[3]], [0, 0, 1]])
+                K = _camera_matrix(vec, intrinsics[c].K[0, 1])
                 dist = vec[4:]
             else:
                 K, dist = intrinsics[c].K, intrinsics[c].dist

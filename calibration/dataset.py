@@ -156,13 +156,13 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
                         "need world tags seen in the frames, or a board waved through the volume (wave/<camera>.mp4)")
     board = Board(scene.board) if scene.board is not None else None
     intr, intr_results = dataset_intrinsics(dataset, scene.cameras, intrinsics_given, board, model)
-    for cam in scene.cameras:
-        if cam not in intr and board is None:
-            raise DataError(f"{dataset / 'scene.json'}: no 'board' given, so intrinsics of {cam!r} cannot be "
-                            f"calibrated from {dataset / 'calib' / cam}; give --intrinsics-dir")
-        if cam not in intr:
-            raise DataError(f"{dataset / 'calib' / cam}: image folder not found (intrinsics of {cam!r}: give "
-                            "calib/<camera>/ board images or --intrinsics-dir)")
+    missing = next((cam for cam in scene.cameras if cam not in intr), None)
+    if missing is not None and board is None:
+        raise DataError(f"{dataset / 'scene.json'}: no 'board' given, so intrinsics of {missing!r} cannot be "
+                        f"calibrated from {dataset / 'calib' / missing}; give --intrinsics-dir")
+    if missing is not None:
+        raise DataError(f"{dataset / 'calib' / missing}: image folder not found (intrinsics of {missing!r}: give "
+                        "calib/<camera>/ board images or --intrinsics-dir)")
     result = RigCalibration(rig=CameraRig({}), intrinsics=intr_results)
     sources = dataset_sources(dataset, scene.cameras)
     world_ids = {t.id for t in scene.world_tags}

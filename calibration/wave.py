@@ -9,6 +9,7 @@ that camera and file; the other cameras are still read.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from calibration.boards import Board
+from tracker.align.timeline import MAX_SAME_INSTANT_S, lagrange_weights
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
 from tracker.errors import DataError
@@ -23,7 +25,6 @@ from tracker.io.timestamps import read_timestamps
 from tracker.live.sources import VIDEO_SUFFIXES, FolderSource, VideoSource
 
 MIN_CORNERS = 6  # fewer ChArUco corners in a view give no reliable board pose
-MAX_SAME_INSTANT_S = 0.5e-3  # a view this close to an instant is used as taken (tracker/align/timeline.py's)
 
 
 class BoardNotFound(DataError):
@@ -92,7 +93,8 @@ def read_camera_wave(wave: Path, camera: str, board: Board, fps: float, progress
     indices = src.indices
     times = read_timestamps(ts_path, indices or None) if ts_path is not None else None
     views, size, read_times, seen = [], None, [], {}
-    for i in tqdm(indices or iter(int, 1), desc=f"board in {camera}", unit="frame", disable=not progress):
+    # a video that does not say its length is read until it ends
+    for i in tqdm(indices or itertools.count(), desc=f"board in {camera}", unit="frame", disable=not progress):
         img = src.read(i)
         if img is None:
             if isinstance(src, VideoSource) and src.ended:
@@ -184,23 +186,16 @@ def group_moments(cameras: dict[str, WaveCamera], max_skew_s: float | None = Non
     return [slots[k] for k in sorted(slots)] + alone
 
 
-def interpolate_view(cam: WaveCamera, t: float, max_gap_s: float | None = None) -> tuple[WaveView, np.ndarray] | None:
+def interpolate_view(cam: WaveCamera, t: float, max_gap_s: float | None = None) -> WaveView | None:
     """The camera's board corners brought to instant t (s): per corner, Lagrange
     interpolation (tracker/align/timeline.py's weights) through up to two of the camera's
-    consecutive frames before t and two after it in which the corner is seen; a view at t
-    itself is used as taken. Returns (the view at t, (N,) px: each corner's truncation
-    error, the change from one node fewer), or None where no corner can be interpolated
-    (no extrapolation over a gap)."""
-    from tracker.align.timeline import lagrange_weights
-
+    consecutive frames before t and two after it in which the corner is seen; None where
+    fewer than MIN_CORNERS can be (no extrapolation over a gap)."""
     by_frame = {v.frame: v for v in cam.views}
     frames = sorted(by_frame)
     if not frames:
         return None
     times = np.array([by_frame[f].time_s for f in frames])
-    for v in cam.views:
-        if abs(v.time_s - t) <= 1e-6:
-            return v, np.zeros(len(v.corner_ids))
     if max_gap_s is None:
         max_gap_s = 1.5 * float(np.median(np.diff(cam.frame_times_s))) if len(cam.frame_times_s) > 1 else np.inf
     i = int(np.searchsorted(times, t))
@@ -221,30 +216,20 @@ def interpolate_view(cam: WaveCamera, t: float, max_gap_s: float | None = None) 
     if not nb or not na:
         return None
     nodes = nb[::-1] + na
-    ids, px, err, obj = [], [], [], []
+    ids, px, obj = [], [], []
     for cid in sorted({int(c) for k in nodes for c in by_frame[frames[k]].corner_ids}):
         use = [k for k in nodes if cid in by_frame[frames[k]].corner_ids]
         if not any(k in nb for k in use) or not any(k in na for k in use):
             continue
         pts = np.array([by_frame[frames[k]].image_px[list(by_frame[frames[k]].corner_ids).index(cid)] for k in use])
-        tn = times[use]
-        p = lagrange_weights(tn, t) @ pts
-        if len(use) >= 3:
-            far = int(np.argmax(np.abs(tn - t)))
-            keep = [k for k in range(len(use)) if k != far]
-            e = float(np.linalg.norm(p - lagrange_weights(tn[keep], t) @ pts[keep]))
-        else:
-            e = 0.0  # linear through two frames: no lower order to compare with
         v0 = by_frame[frames[use[0]]]
         ids.append(cid)
-        px.append(p)
-        err.append(e)
+        px.append(lagrange_weights(times[use], t) @ pts)
         obj.append(v0.object_m[list(v0.corner_ids).index(cid)])
     if len(ids) < MIN_CORNERS:
         return None
     nearest = by_frame[frames[min(nodes, key=lambda k: abs(times[k] - t))]]
-    view = WaveView(cam.name, nearest.frame, float(t), np.array(ids), np.array(px), np.array(obj), nearest.mirrored)
-    return view, np.array(err)
+    return WaveView(cam.name, nearest.frame, float(t), np.array(ids), np.array(px), np.array(obj), nearest.mirrored)
 
 
 def align_moments(cameras: dict[str, WaveCamera], moments: list[dict[str, WaveView]]) -> list[dict[str, WaveView]]:
@@ -265,6 +250,6 @@ def align_moments(cameras: dict[str, WaveCamera], moments: list[dict[str, WaveVi
             if abs(v.time_s - t) <= MAX_SAME_INSTANT_S:
                 aligned[c] = v
             elif (got := interpolate_view(cameras[c], t)) is not None:
-                aligned[c] = got[0]
+                aligned[c] = got
         out.append(aligned)
     return out
