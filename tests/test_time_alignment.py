@@ -341,6 +341,30 @@ def test_a_camera_starved_for_long_keeps_its_period():
     assert al.cameras["b"].period_s < 1.5 / 30
 
 
+def test_a_camera_just_started_is_not_interpolated_over_a_gap():
+    """At start-up a camera's period is not known yet: its first frames five periods apart
+    (a slow first render under load) bridge nothing, and the instants between them are fused
+    without it; at its own frames it joins. (CI, a busy machine: an unknown period bridged
+    any gap, and a live set fused a camera interpolated over 160 ms, 1.5 mm off.)"""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
+    sets = []
+    for k in range(12):
+        now = k / 30
+        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
+        if k in (0, 5) or k >= 8:  # b: a frame, four lost, then every frame from k = 8
+            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
+        sets += al.ready({"a", "b"}, now=now)
+    with_b = [round(s.frame_set.timestamp * 30) for s in sets if "b" in s.frame_set.detections]
+    assert with_b == [0, 5, 8, 9, 10, 11], with_b
+    for s in sets:
+        for d in s.frame_set.detections.get("b", []):  # b's tag where b saw it at that instant
+            assert np.allclose(d.center_px, 10.0 + round(s.frame_set.timestamp * 30))
+
+
 def test_slow_free_running_cameras_are_waited_for_one_period():
     """10 fps free-running cameras (period 0.1 s = sync.timeout_s): an instant waits for the
     other camera's next frame (up to 1.2 periods), instead of timing out just before it and

@@ -35,6 +35,11 @@ if TYPE_CHECKING:
 HISTORY = 16  # frames kept per camera: enough for timeout_s at up to ~100 fps
 JITTER_WINDOW = 120  # capture times per camera behind the running timestamp-noise estimate
 PERIOD_RISE = 1.05  # the most a camera's frame period estimate may grow per refresh (every 30 frames)
+# frames before a camera's period is estimated: until then it bridges no gap (only its frames
+# at an instant are used). A first interval may already span a dropped frame (camera processes
+# start seconds apart, the first renders are slow), and an unknown period bridged any gap: at
+# start-up, under load, a camera's frames five periods apart were interpolated as if one
+MIN_PERIOD_FRAMES = 5
 
 
 @dataclass
@@ -79,11 +84,12 @@ class _Camera:
             # drops) delivers every second or third frame for a while, and a median of those
             # intervals would let max_gap_s (1.5 periods) bridge them, interpolating over
             # three frame periods of motion as if it were one
-            p10 = float(np.percentile(np.diff(rt), 10)) if rt.size >= 2 else 0.0
-            # and a starvation that lasts (every interval of the window two periods long)
-            # must not become the period either: it may rise only PERIOD_RISE per refresh
-            # (a rate that really fell is taken within ~15 refreshes, 450 frames)
-            self.period_s = min(p10, self.period_s * PERIOD_RISE) if self.period_s > 0 else p10
+            if rt.size >= MIN_PERIOD_FRAMES:
+                p10 = float(np.percentile(np.diff(rt), 10))
+                # and a starvation that lasts (every interval of the window two periods long)
+                # must not become the period either: it may rise only PERIOD_RISE per refresh
+                # (a rate that really fell is taken within ~15 refreshes, 450 frames)
+                self.period_s = min(p10, self.period_s * PERIOD_RISE) if self.period_s > 0 else p10
             if rt.size >= 10:
                 self.jitter_s = timestamp_jitter_s(rt)
         return t

@@ -254,10 +254,11 @@ def covering_frame(tl: CameraTimeline, t: float, max_gap_s: float, extrapolate: 
 
 
 def max_gap_for(tl: CameraTimeline, max_gap_s: float | None) -> float:
-    """The largest frame interval bridged: max_gap_s, or 1.5 frame periods of the camera."""
+    """The largest frame interval bridged: max_gap_s, or 1.5 frame periods of the camera
+    (none while its period is unknown: only its frames at an instant are used)."""
     if max_gap_s is not None:
         return max_gap_s
-    return 1.5 * tl.period_s if tl.period_s > 0 else np.inf
+    return 1.5 * tl.period_s if tl.period_s > 0 else 0.0
 
 
 def align_frame_set(timelines: dict[str, CameraTimeline], tag_ids: list[int], frame: int, t: float,
