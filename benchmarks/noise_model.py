@@ -25,7 +25,8 @@ from tracker.datatypes import FrameSet  # noqa: E402
 from tracker.fuse.fusion import FusionSettings  # noqa: E402
 from tracker.fuse.noise import NoiseModel, RunningNoise  # noqa: E402
 from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
-from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
+from tracker.fuse.observations import triangulate_observations  # noqa: E402
+from tracker.offline.real_points import board_distance_errors, read_caliscope  # noqa: E402
 from tracker.sim.realism import knocked, spoilt_views  # noqa: E402
 from tracker.sim.evaluate import dlt_center_errors, four_camera_scene  # noqa: E402
 
@@ -82,7 +83,7 @@ def real_rows(data: str, rig, obs, board_points, digits: int) -> list[list]:
     rows = []
     for label, m, g in (("plain DLT", "dlt", "chi2"), ("nview threshold gate", "nview", "threshold"),
                         ("nview chi2 gate", "nview", "chi2")):
-        pts, covs, _ = triangulate_observations(rig, obs, m, gate=g)
+        pts, covs, _ = triangulate_observations(rig.cameras, obs, m, gate=g)
         e, z = board_distance_errors(pts, board_points, covs if m == "nview" else None)
         rows.append([data, label, len(e), f"{1e3 * np.sqrt(np.mean(e**2)):.{digits}f}",
                      f"{1e3 * np.percentile(np.abs(e), 96):.{digits}f}", "-" if z is None else f"{np.median(np.abs(z)):.2f}"])

@@ -26,7 +26,8 @@ from _common import machine_info, md_table, write_section  # noqa: E402
 from tracker.fuse.points import (  # noqa: E402
     _residuals_jacobian, dlt_of_kept, dlt_points, information, lateral_px_per_m, nview_points)
 from tracker.fuse.stat_gate import weighted_dlt  # noqa: E402
-from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
+from tracker.fuse.observations import triangulate_observations  # noqa: E402
+from tracker.offline.real_points import board_distance_errors, read_caliscope  # noqa: E402
 
 SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
 
@@ -169,7 +170,7 @@ def sim_rows(opts: dict[str, dict]) -> list[list]:
             obs, truth = centre_observations(world, spoilt, names)
             row = [k, kind]
             for m, kw in [("dlt", {})] + [("nview", opts[o]) for o in SIM_OPTIONS]:
-                pts = triangulate_observations(sub, obs, m, **kw)[0]
+                pts = triangulate_observations(sub.cameras, obs, m, **kw)[0]
                 row.append(f"{1e3 * np.percentile([np.linalg.norm(pts[q] - truth[q]) for q in pts], 96):.2f}")
             rows.append(row)
     return rows

@@ -33,7 +33,8 @@ from tracker.geometry.transforms import invert_transform, make_transform
 from tracker.io.config import DetectorConfig
 from tracker.io.rig import CameraRig
 from tracker.io.scene import SceneSpec
-from tracker.offline.real_points import board_distance_errors, triangulate_observations
+from tracker.fuse.observations import triangulate_observations
+from tracker.offline.real_points import board_distance_errors
 
 log = logging.getLogger("armtrack.calibration")
 
@@ -293,6 +294,6 @@ def board_distance_rms(rig: CameraRig, moments: list[dict[str, WaveView]]) -> tu
     """The wave's board corners of one instant triangulated by plain DLT through the rig:
     RMS of (distance between two corners - the board's) in mm, and the number of pairs."""
     obs, board = observations_by_moment(moments)
-    pts, _, _ = triangulate_observations(rig, obs, "dlt")
+    pts, _, _ = triangulate_observations(rig.cameras, obs, "dlt")
     e, _ = board_distance_errors(pts, board)
     return (float(np.sqrt(np.mean(e**2))) * 1e3 if len(e) else float("nan")), len(e)

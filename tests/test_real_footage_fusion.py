@@ -16,7 +16,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracker.offline.real_points import board_distance_errors, triangulate_observations
+from tracker.fuse.observations import triangulate_observations
+from tracker.offline.real_points import board_distance_errors
 
 
 def rms_mm(e: np.ndarray) -> float:
@@ -64,8 +65,8 @@ def test_footage_nview_no_worse_than_dlt_on_each_half(footage, which, half):
     ours, theirs, obs, board = footage
     rig = ours if which == "ours" else theirs
     part = halves(obs)[half]
-    dlt, _, _ = triangulate_observations(rig, part, "dlt")
-    nv, covs, scales = triangulate_observations(rig, part, "nview")
+    dlt, _, _ = triangulate_observations(rig.cameras, part, "dlt")
+    nv, covs, scales = triangulate_observations(rig.cameras, part, "nview")
     e_dlt, _ = board_distance_errors(dlt, board)
     e_nv, z = board_distance_errors(nv, board, covs)
     print(f"footage through {which} rig, {half}: {len(e_nv)} distances, DLT {rms_mm(e_dlt):.4f} mm, nview "
@@ -85,8 +86,8 @@ def test_footage_needs_the_test_of_the_views_a_drop_leaves(footage):
     0.4776)."""
     ours, _, obs, board = footage
     part = halves(obs)["2nd half"]
-    e_dlt, _ = board_distance_errors(triangulate_observations(ours, part, "dlt")[0], board)
-    e_all, _ = board_distance_errors(triangulate_observations(ours, part, "nview", clean_tail=None)[0], board)
+    e_dlt, _ = board_distance_errors(triangulate_observations(ours.cameras, part, "dlt")[0], board)
+    e_all, _ = board_distance_errors(triangulate_observations(ours.cameras, part, "nview", clean_tail=None)[0], board)
     print(f"2nd half, our rig: DLT {rms_mm(e_dlt):.4f} mm, every drop kept {rms_mm(e_all):.4f} mm")
     assert rms_mm(e_all) > rms_mm(e_dlt) + 0.002
 
@@ -101,9 +102,9 @@ def test_footage_chose_the_dlt_of_the_kept_views(footage):
     ours, theirs, obs, board = footage
     part = halves(obs)["1st half"]
     for name, rig in (("ours", ours), ("caliscope", theirs)):
-        e_dlt, _ = board_distance_errors(triangulate_observations(rig, part, "dlt")[0], board)
+        e_dlt, _ = board_distance_errors(triangulate_observations(rig.cameras, part, "dlt")[0], board)
         for label, kw in (("gate", {}), ("all views", {"tail": 1e9})):
-            e_h, _ = board_distance_errors(triangulate_observations(rig, part, "nview", fit="huber", clean_tail=None,
+            e_h, _ = board_distance_errors(triangulate_observations(rig.cameras, part, "nview", fit="huber", clean_tail=None,
                                                                     **kw)[0], board)
             print(f"1st half, {name} rig: DLT {rms_mm(e_dlt):.3f} mm, Huber pixel fit ({label}) {rms_mm(e_h):.3f} mm")
             assert rms_mm(e_h) > 1.15 * rms_mm(e_dlt)
@@ -122,7 +123,7 @@ def test_point_gate_still_rejects_genuine_outliers_with_four_cameras(four_camera
     names = rig.names[:4]
     obs, truth = centre_observations(world, spoilt_views(sets, kind, names, seed=4), names)
     sub = rig.subset(names)
-    err = {m: np.array([np.linalg.norm(p - truth[q]) for q, p in triangulate_observations(sub, obs, m)[0].items()])
+    err = {m: np.array([np.linalg.norm(p - truth[q]) for q, p in triangulate_observations(sub.cameras, obs, m)[0].items()])
            for m in ("dlt", "nview")}
     p96 = {m: 1e3 * np.percentile(e, 96) for m, e in err.items()}
     print(f"4 cams {kind}, tag centres as points: p96 DLT {p96['dlt']:.2f} mm, nview {p96['nview']:.2f} mm")

@@ -5,7 +5,8 @@ plain DLT, and its covariances against the actual errors."""
 import numpy as np
 import pytest
 
-from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations
+from tracker.fuse.observations import triangulate_observations
+from tracker.offline.real_points import board_distance_errors, read_caliscope
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +19,8 @@ def caliscope(shared_data):
 
 def test_caliscope_nview_no_worse_than_dlt_and_covariance_honest(caliscope):
     rig, obs, board = caliscope
-    dlt, _, _ = triangulate_observations(rig, obs, "dlt")
-    nv, covs, scales = triangulate_observations(rig, obs, "nview")
+    dlt, _, _ = triangulate_observations(rig.cameras, obs, "dlt")
+    nv, covs, scales = triangulate_observations(rig.cameras, obs, "nview")
     e_dlt, _ = board_distance_errors(dlt, board)
     e_nv, z = board_distance_errors(nv, board, covs)
     rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
@@ -50,8 +51,8 @@ def test_caliscope_gain_holds_on_each_half_of_the_recording(caliscope):
     mid = keys[len(keys) // 2][0]
     rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
     for half in ({k: v for k, v in obs.items() if k[0] < mid}, {k: v for k, v in obs.items() if k[0] >= mid}):
-        dlt, _, _ = triangulate_observations(rig, half, "dlt")
-        nv, _, _ = triangulate_observations(rig, half, "nview")
+        dlt, _, _ = triangulate_observations(rig.cameras, half, "dlt")
+        nv, _, _ = triangulate_observations(rig.cameras, half, "nview")
         e_dlt, _ = board_distance_errors(dlt, board)
         e_nv, _ = board_distance_errors(nv, board)
         print(f"half of {len(half)} points: DLT {rms(e_dlt):.3f} mm, nview {rms(e_nv):.3f} mm RMS")
@@ -69,8 +70,8 @@ def test_caliscope_drop_needs_one_subset_of_clean_views(caliscope):
     mid = keys[len(keys) // 2][0]
     half = {k: v for k, v in obs.items() if k[0] >= mid}
     rms = lambda e: float(np.sqrt(np.mean(e**2))) * 1e3  # noqa: E731
-    with_rule = rms(board_distance_errors(triangulate_observations(rig, half, "nview")[0], board)[0])
-    without = rms(board_distance_errors(triangulate_observations(rig, half, "nview", unique=False)[0], board)[0])
+    with_rule = rms(board_distance_errors(triangulate_observations(rig.cameras, half, "nview")[0], board)[0])
+    without = rms(board_distance_errors(triangulate_observations(rig.cameras, half, "nview", unique=False)[0], board)[0])
     print(f"2nd half: nview {with_rule:.3f} mm RMS, without the one-subset rule {without:.3f} mm")
     assert with_rule <= 0.93 * without
 
@@ -90,8 +91,8 @@ def test_real_chessboard_stereo_corners_match_the_board(shared_data, tmp_path):
     sp = stereo_from_photos(src, board, tmp_path)
     st, rig, obs, pts_board = sp.stereo, sp.rig, sp.observations, sp.board_points
     assert st.pairs == 13 and abs(st.rms_px - 0.447) < 0.05  # the data README's reference
-    dlt, _, _ = triangulate_observations(rig, obs, "dlt")
-    nv, covs, _ = triangulate_observations(rig, obs, "nview")
+    dlt, _, _ = triangulate_observations(rig.cameras, obs, "dlt")
+    nv, covs, _ = triangulate_observations(rig.cameras, obs, "nview")
     e_dlt, _ = board_distance_errors(dlt, pts_board)
     e_nv, z = board_distance_errors(nv, pts_board, covs)
     rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731

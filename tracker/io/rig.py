@@ -12,6 +12,7 @@ import numpy as np
 import yaml
 
 from tracker.errors import load_yaml_file, yaml_problem
+from tracker.fuse.observations import triangulate_pixels
 from tracker.geometry.camera import Camera, Intrinsics
 
 
@@ -54,6 +55,14 @@ class CameraRig:
 
     def subset(self, names: list[str]) -> CameraRig:
         return CameraRig({n: self[n] for n in names})
+
+    def triangulate(self, points_by_camera: Mapping[str, np.ndarray], method: str = "nview", **options) -> np.ndarray:
+        """Raw pixels -> world points: points_by_camera, camera name -> (N, 2) distorted pixels
+        with NaN where that camera did not see the point -> points_w (N, 3) metres, NaN where
+        fewer than two views agree. method "nview" (views that disagree with the rest left
+        out, each camera's noise learnt from the points) or "dlt" (every view). Covariances:
+        tracker.fuse.observations.triangulate_pixels."""
+        return triangulate_pixels(self.cameras, points_by_camera, method, **options)[0]
 
 
 # ---------------------------------------------------------------------------- intrinsics files
