@@ -68,3 +68,16 @@ def test_bad_points_name_the_camera_and_what_was_expected(points):
         rig.triangulate({**px, "cam0": px["cam0"][:10]})
     with pytest.raises(ValueError, match="method: expected one of"):
         rig.triangulate(px, "svd")
+
+
+def test_readme_python_example_runs(nominal_dataset, tmp_path, monkeypatch):
+    """README's "From Python" block, as a doctest, in a folder where ds/ is a simulated data set."""
+    text = (REPO / "README.md").read_text()
+    block = re.search(r"## From Python.*?```python\n(.*?)```", text, re.S).group(1)
+    (tmp_path / "ds").symlink_to(nominal_dataset)
+    monkeypatch.chdir(tmp_path)
+    test = doctest.DocTestParser().get_doctest(block, {}, "README.md", "README.md", 0)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    out: list[str] = []
+    runner.run(test, out=out.append)
+    assert runner.failures == 0 and runner.tries >= 8, "".join(out)

@@ -105,6 +105,12 @@ class Tracker:
         for d in self.detectors.values():
             d.close()
 
+    def __enter__(self) -> Tracker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def detect(self, camera: str, image: np.ndarray, frame: int) -> list[TagDetection]:
         return self.detectors[camera].detect(image, camera, frame)
 
@@ -213,3 +219,9 @@ class Tracker:
         missing = tuple(c for c in self.rig.names if c not in dets)
         fs = FrameSet(frame, timestamp, dets, missing)
         return fs, self.fuse(fs)
+
+    def track(self, images: dict[str, np.ndarray | None], timestamp: float = 0.0, frame: int = 0) -> PosesFrame:
+        """One frame set: camera name -> image (taken together at timestamp, s) -> the poses of
+        the first method (the user's five-line path; process() gives every method and the
+        FrameSet)."""
+        return self.process(frame, timestamp, images)[1][self.methods[0]]
