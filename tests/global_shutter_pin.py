@@ -1,6 +1,11 @@
 """Today's positions on global-shutter data, pinned bit for bit (tests/data/global_shutter_pin.json,
 written before rolling shutters were modelled): the offline path on a rendered free-running
-sequence, fused by nview and pairwise_centroid, and the live aligner in both sync modes."""
+sequence, fused by nview and pairwise_centroid, and the live aligner in both sync modes.
+
+Re-pinned once, the live part only: a live camera bridges no gap until its period is known
+(its 5th frame; tracker/align/aligner.py MIN_PERIOD_FRAMES), so the first three instants of
+each mode lost their interpolated or extrapolated cameras (24 rows of 468); every other row
+was bit for bit the old pin's."""
 
 from __future__ import annotations
 
