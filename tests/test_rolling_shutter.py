@@ -221,15 +221,16 @@ def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mod
 
     sim = rolling_sim(frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
     world = SimWorld(sim)
-    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False,
+    # sync.timeout_s 0.5 s (default 0.1): on a loaded machine a camera process delayed past the
+    # default timeout leaves its sets, which says nothing of the rolling shutters; waiting for it does
+    pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode, timeout_s=0.5)), progress=False,
                                      sim_images=prerender(world, progress=False))
     assert pipeline.aligner.cameras["cam2"].rolling["line_delay_s"] == LINE_DELAYS_S["cam2"]
     got = full_sets(pipeline, 90, 3)
     t0, period_s = pipeline.sim.trigger.t0, sim.frames / sim.fps
     trinocular = sum(len(fs.detections) == 3 and not fs.missing for fs, _ in got) / len(got)
-    # > 95% on an idle machine (benchmarks/results.md, rolling_shutter); a loaded one delays
-    # camera processes past the aligner's timeout now and then, as for global shutters
-    assert trinocular > 0.85, f"{100 * trinocular:.0f}% of frame sets had all three cameras"
+    # the bound; measured 100% (idle, default timeout: benchmarks/results.md rolling_shutter)
+    assert trinocular > 0.95, f"{100 * trinocular:.0f}% of frame sets had all three cameras"
     e = np.array([1e3 * np.linalg.norm(np.array(j.position_m) - world.true_centers_at((p.timestamp - t0) % period_s)[j.tag_id])
                   for _, p in got for j in p.joints])
     assert len(e) >= 3 * 0.9 * len(got)
