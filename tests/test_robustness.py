@@ -48,7 +48,7 @@ def collect(pipeline, n, timeout_s=60.0, until=None):
 
 
 @pytest.mark.parametrize("mode,state", [("raise", "retrying"), ("empty", "retrying"), ("wrong_size", "retrying"),
-                                        ("stall", "stalled"), ("out_of_order", "running")])
+                                        ("stall", "stalled"), ("out_of_order", "stalled")])
 def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
     pipeline, world, sources = sim_pipeline(SIM, frames, wrap=FaultySource)
     bad = next(s for s in sources if s.name == "cam2")
@@ -58,12 +58,12 @@ def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
         bad.mode = mode
         wait_until(lambda: pipeline.camera_status()["cam2"].state == state and
                    (mode != "out_of_order" or "not after" in (pipeline.camera_status()["cam2"].last_error or "")), 30)
-        t0 = time.monotonic()
+        waited = pipeline.aligner.cameras["cam2"].waited_for
         got = collect(pipeline, 40)
-        # the first few may still have waited for cam2; then no set waits for it (sync.timeout_s
-        # 0.1 s each would cap the rate at 10 sets/s)
-        rate = 39 / (time.monotonic() - t0)
-        assert rate > 12, f"{rate:.1f} frame sets/s with cam2 {mode}"
+        # once cam2 is reported, no instant waits for it (each would wait sync.timeout_s); the
+        # first one or two may still have been pending when its state changed
+        waited = pipeline.aligner.cameras["cam2"].waited_for - waited
+        assert waited <= 2, f"{waited} of 40 instants waited for cam2 ({mode})"
         recent = got[-20:]
         errors_m = []
         for p in recent:

@@ -64,6 +64,7 @@ class _Camera:
         self.jitter_s = 0.0
         self.period_s = 0.0
         self.late = 0  # its frames that arrived after every instant they could serve
+        self.waited_for = 0  # instants that timed out while it, live, had no frame at or after them
         self.same_instant_s = EXACT_S  # its clock's uncertainty, within [EXACT_S, MAX_SAME_INSTANT_S]
         self._n = 0
 
@@ -180,8 +181,13 @@ class TimeAligner:
             if t <= self.last_emitted_t + EXACT_S:
                 self.pending.popleft()
                 continue
-            if not (self._complete(t, live) or now - arrived >= self._timeout_s(live)):
+            complete = self._complete(t, live)
+            if not (complete or now - arrived >= self._timeout_s(live)):
                 break
+            if not complete:
+                for c in live:
+                    if c in self.cameras and not self.cameras[c].has_frame_at_or_after(t):
+                        self.cameras[c].waited_for += 1
             self.pending.popleft()
             out.append(self._emit(t))
         return out
