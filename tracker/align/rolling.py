@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracker.align.timeline import CameraTimeline, _run
+from tracker.align.camera_timeline import CameraTimeline, consecutive_frames
 from tracker.datatypes import TagDetection
 from tracker.geometry.camera import Camera
 
@@ -70,8 +70,8 @@ def _tag_nodes(tl: CameraTimeline, tag_id: int, t: float, lo: int, hi: int, max_
             break
     if j == hi and hi < tl.times_s.size:
         return None  # the window did not reach past t: cannot happen for readouts under 4000 rows
-    before = _run(tl, tag_id, j - 1, -1, 2, max_gap_s) if j >= 1 else []
-    after = _run(tl, tag_id, j, 1, max_after, max_gap_s) if max_after > 0 and j < tl.times_s.size else []
+    before = consecutive_frames(tl, tag_id, j - 1, -1, 2, max_gap_s) if j >= 1 else []
+    after = consecutive_frames(tl, tag_id, j, 1, max_after, max_gap_s) if max_after > 0 and j < tl.times_s.size else []
     if before and after and tl.times_s[after[0]] - tl.times_s[before[0]] <= max_gap_s:
         return before[::-1] + after
     if extrapolate and len(before) == 2 and not after:
