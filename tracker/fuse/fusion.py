@@ -18,27 +18,23 @@ from itertools import combinations
 import numpy as np
 
 from tracker.datatypes import JointEstimate, TagDetection
-from tracker.geometry.camera import Camera
-from tracker.geometry.mono import mono_position
-from tracker.geometry.transforms import matrix_to_quat_xyzw, quad_center_jacobian, tag_corners_local
-from tracker.geometry.square_fit import fit_tag_squares, kabsch
-from tracker.fuse.noise import NoiseModel, tag_side_px
+from tracker.fuse.estimates import Gated, confident, mono_estimate, nview_estimate, orientation_from_corners
+from tracker.fuse.noise import NoiseModel, pooled_scale, tag_side_px
 from tracker.fuse.nview_compiled import fuse_nview_compiled
-from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
 from tracker.fuse.stat_gate import DEFAULT_TAIL, prior_arrays, select_views_chi2
+from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
+from tracker.geometry.camera import Camera
+from tracker.geometry.square_fit import fit_tag_squares
+from tracker.geometry.transforms import quad_center_jacobian, tag_corners_local
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
     max_ray_angles_deg,
     pairwise_centroid,
     pairwise_centroid_covariance,
-    point_covariance,
     project_points_views,
-    refine_point,
-    reprojection_residuals,
     residual_variance_ratio,
     select_views_batch,
-    triangulate_points_dlt,
     two_view_residuals,
 )
 
@@ -89,39 +85,6 @@ class FusionSettings:
                              f"{self.false_rejection_rate}")
 
 
-def _orientation_from_corners(v: JointViews, local: np.ndarray) -> np.ndarray | None:
-    X = triangulate_points_dlt(v.Ms, v.corners_uv)
-    if not np.all(np.isfinite(X)):
-        return None
-    R, _ = kabsch(local, X)
-    return matrix_to_quat_xyzw(R)
-
-
-def _confident(cov: np.ndarray, settings: FusionSettings) -> bool:
-    if not np.all(np.isfinite(cov)):
-        return False
-    return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0))) <= settings.max_position_sigma_m
-
-
-def _mono(name: str, tag_id: int, v: JointViews, cameras: dict[str, Camera], local: np.ndarray,
-          settings: FusionSettings, rejected: tuple[str, ...]) -> JointEstimate | None:
-    """One view left: the camera whose tag looks largest (best depth from size)."""
-    if not settings.allow_mono or len(v.names) == 0:
-        return None
-    spans = [np.ptp(c, axis=0).max() for c in v.corners_uv]
-    i = int(np.argmax(spans))
-    cam = cameras[v.names[i]]
-    try:
-        pos, R_wt, cov, rms = mono_position(v.corners_uv[i], cam.K, cam.R, cam.t, local)
-    except (ValueError, np.linalg.LinAlgError):
-        return None
-    if not np.all(np.isfinite(pos)) or not _confident(cov, settings):
-        return None
-    others = tuple(n for n in v.names if n != v.names[i])
-    return JointEstimate(name, tag_id, pos, (v.names[i],), rms, "mono", cov, matrix_to_quat_xyzw(R_wt),
-                         rejected + others)
-
-
 def _usable_pairs(v: JointViews, settings: FusionSettings) -> list[tuple[int, int]]:
     rays = v.rays()
     return [(i, j) for i, j in combinations(range(len(v.names)), 2)
@@ -152,15 +115,15 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
                            cameras: dict[str, Camera], noise: NoiseModel | None = None) -> JointEstimate | None:
     """The paper's method on the views given (no outlier rejection, as in the paper)."""
     if len(v.names) < 2:
-        return _mono(name, tag_id, v, cameras, local, settings, ())
+        return mono_estimate(name, tag_id, v, cameras, local, settings, ())
     pairs = _usable_pairs(v, settings)
     if not pairs:
-        return _mono(name, tag_id, v, cameras, local, settings, ())
+        return mono_estimate(name, tag_id, v, cameras, local, settings, ())
     X, _ = pairwise_centroid(v.Ms, v.centers_uv, pairs)
     used = sorted({i for p in pairs for i in p})
     u = v.take(used)
     if np.any(depths(u.Ms, X) <= 0):
-        return _mono(name, tag_id, v, cameras, local, settings, ())
+        return mono_estimate(name, tag_id, v, cameras, local, settings, ())
     # the covariance of the centroid itself (pairwise_centroid_covariance: not that of a point
     # fitted to all views), each view's centre noise from the noise model, raised by the factor
     # the residuals show beyond it (as nview's square fit is); gate "threshold": the residuals'
@@ -182,49 +145,32 @@ def fuse_pairwise_centroid(name: str, tag_id: int, v: JointViews, local: np.ndar
         return None
     cov = pairwise_centroid_covariance(u.Ms, u.centers_uv, upairs, view_cov)
     rms = float(np.sqrt(np.mean(r**2)))
-    if not _confident(cov, settings):
+    if not confident(cov, settings):
         return None
     rejected = tuple(n for n in v.names if n not in u.names)
     return JointEstimate(name, tag_id, X, u.names, rms, "pairwise_centroid", cov,
-                         _orientation_from_corners(u, local), rejected)
-
-
-@dataclass(frozen=True)
-class _Gated:
-    """A joint whose views passed the gate and the ray-angle check: ready for the fit."""
-
-    views: JointViews
-    rejected: tuple[str, ...]
-    X0: np.ndarray  # (3,) metres, the DLT point of the centres
-    # gate chi2, per used view: the square fit's corner noise (px) and the variance (px^2) of
-    # the centre's noise that is not its camera's own (detection, alignment)
-    corner_sigma_px: np.ndarray | None = None
-    other_var_px2: np.ndarray | None = None
-    # and the parts of the corners' noise: independent per corner (detection, alignment) and
-    # common to a view's four corners (its camera's scale s_c), px; for the covariance
-    independent_px: np.ndarray | None = None
-    common_px: np.ndarray | None = None
+                         orientation_from_corners(u, local), rejected)
 
 
 def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
                 cameras: dict[str, Camera], noise: NoiseModel,
-                priors: tuple[np.ndarray, np.ndarray]) -> list[JointEstimate | _Gated | None]:
+                priors: tuple[np.ndarray, np.ndarray]) -> list[JointEstimate | Gated | None]:
     """Gate every joint's views on its centre's DLT residuals (joints with the same number of
     views in one batch); too few views or rays too parallel end in the mono fallback (a
     JointEstimate or None), else the views go on to the fit. priors: each joint's predicted
     position and its information (stat_gate.prior_arrays), the gate's tie-break."""
-    out: list[JointEstimate | _Gated | None] = [None] * len(joints)
+    out: list[JointEstimate | Gated | None] = [None] * len(joints)
     by_views: dict[int, list[int]] = {}
     for i, (name, tag_id, v, local) in enumerate(joints):
         if len(v.names) < 2:
-            out[i] = _mono(name, tag_id, v, cameras, local, settings, ())
+            out[i] = mono_estimate(name, tag_id, v, cameras, local, settings, ())
         else:
             by_views.setdefault(len(v.names), []).append(i)
     for idx in by_views.values():
         vs = [joints[i][2] for i in idx]
         Ms, uvs = np.array([v.Ms for v in vs]), np.array([v.centers_uv for v in vs])
         align = np.array([v.sigma_px for v in vs])
-        gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # JointViews.gates_px, batched
+        gates = np.sqrt(settings.gate_px**2 + (3.0 * align) ** 2)  # each view's gate widened by 3 sigma of its alignment noise
         corner_sig = other = indep = common = None
         if settings.gate == "chi2":  # every view's noise at once (noise.py): (B, V) arrays
             s_c = np.array([noise.camera_scales(v.names) for v in vs])
@@ -234,10 +180,7 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             inliers, X0, _ = select_views_chi2(Ms, uvs, np.sqrt(s_c**2 + other), gates, settings.false_rejection_rate,
                                                tail=settings.gate_tail, prior_pos=priors[0][idx],
                                                prior_info=priors[1][idx])
-            # the fit's weights: the kept views' scales pooled (see JointViews.noise_sigmas)
-            kept = inliers | ~inliers.any(axis=1, keepdims=True)
-            sv, n, rows = np.sort(np.where(kept, s_c, np.inf), axis=1), kept.sum(axis=1), np.arange(len(vs))
-            pooled = (sv[rows, (n - 1) // 2] + sv[rows, n // 2])[:, None] / 2  # the median of the kept
+            pooled = pooled_scale(s_c, inliers)[:, None]  # the fit's weights: the kept views' scales pooled
             corner_sig = np.sqrt(pooled**2 + det2 + align**2)
             indep, common = np.sqrt(det2 + align**2), np.broadcast_to(pooled, s_c.shape)
         else:
@@ -248,44 +191,19 @@ def _nview_gate(joints: list[tuple[str, int, JointViews, np.ndarray]], settings:
             name, tag_id, v, local = joints[i]
             keep = np.flatnonzero(inliers[k])
             if keep.size < 2:
-                out[i] = _mono(name, tag_id, v, cameras, local, settings, ())
+                out[i] = mono_estimate(name, tag_id, v, cameras, local, settings, ())
                 continue
             u = v.take(keep) if keep.size < len(v.names) else v
             rejected = tuple(n for n in v.names if n not in u.names)
             if angles[k] < settings.min_ray_angle_deg:
-                out[i] = _mono(name, tag_id, u, cameras, local, settings, rejected)
+                out[i] = mono_estimate(name, tag_id, u, cameras, local, settings, rejected)
             else:
-                out[i] = _Gated(u, rejected, X0[k], *(None if a is None else a[k, keep]
+                out[i] = Gated(u, rejected, X0[k], *(None if a is None else a[k, keep]
                                                        for a in (corner_sig, other, indep, common)))
     return out
 
 
-def _nview_finish(name: str, tag_id: int, g: _Gated, local: np.ndarray, settings: FusionSettings,
-                  square: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None,
-                  noise: NoiseModel) -> JointEstimate | None:
-    """The estimate from the square fit (R_world_tag, t, cov, rms), or, without corners or
-    when that fit failed, from the centre alone."""
-    u = g.views
-    if square is not None:
-        R_wt, X, cov, rms = square
-        quat = matrix_to_quat_xyzw(R_wt)
-    else:
-        X = refine_point(u.Ms, u.centers_uv, g.X0, f_scale_px=settings.robust_f_scale_px)
-        cov, rms = point_covariance(u.Ms, u.centers_uv, X, settings.pixel_sigma_px, u.sigma_px)
-        quat = _orientation_from_corners(u, local)
-    if not np.all(np.isfinite(X)) or np.any(depths(u.Ms, X) <= 0) or not _confident(cov, settings):
-        return None
-    # each used view's centre residual and the variance of its noise that is not its camera's
-    # own (detection at this tag size, alignment): what tracker/fuse/noise.py RunningNoise learns from
-    view_noise = None
-    if g.other_var_px2 is not None:
-        r = reprojection_residuals(u.Ms, u.centers_uv, X)
-        view_noise = dict(zip(u.names, zip(r.tolist(), g.other_var_px2.tolist())))
-    return JointEstimate(name, tag_id, X, u.names, float(rms), "nview", cov, quat, g.rejected,
-                         view_noise_px=view_noise)
-
-
-def _fit_squares(gated: list[_Gated], locals_: list[np.ndarray], settings: FusionSettings, noise: NoiseModel) -> list:
+def _fit_squares(gated: list[Gated], locals_: list[np.ndarray], settings: FusionSettings, noise: NoiseModel) -> list:
     """Square fits of the gated joints, batched by number of views: (R, t, cov, rms) or
     None where a fit failed."""
     out: list = [None] * len(gated)
@@ -321,14 +239,14 @@ def fuse_nview_joints(joints: list[tuple[str, int, JointViews, np.ndarray]], set
     its track's prediction (position (3,) m, covariance (3, 3) m^2) or None."""
     noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
     gated = _nview_gate(joints, settings, cameras, noise, prior_arrays(priors, len(joints)))
-    out: list[JointEstimate | None] = [None if isinstance(g, _Gated) else g for g in gated]
-    pending = [i for i, g in enumerate(gated) if isinstance(g, _Gated)]
+    out: list[JointEstimate | None] = [None if isinstance(g, Gated) else g for g in gated]
+    pending = [i for i, g in enumerate(gated) if isinstance(g, Gated)]
     if pending:
         squares = (_fit_squares([gated[i] for i in pending], [joints[i][3] for i in pending], settings, noise)
                    if settings.use_corners else [None] * len(pending))
         for i, sq in zip(pending, squares):
             name, tag_id = joints[i][0], joints[i][1]
-            out[i] = _nview_finish(name, tag_id, gated[i], joints[i][3], settings, sq, noise)
+            out[i] = nview_estimate(name, tag_id, gated[i], joints[i][3], settings, sq)
     return out
 
 
@@ -353,10 +271,7 @@ def fuse_joints(joints: list[tuple[str, int, float, dict[str, TagDetection]]], c
                for name, tag_id, v, local in prepared]
     elif settings.compiled and settings.gate == "chi2" and settings.use_corners:
         noise = noise if noise is not None else NoiseModel.from_cameras(cameras, settings.pixel_sigma_px)
-        return fuse_nview_compiled(prepared, settings, noise, prior_arrays(priors, len(prepared)),
-                                   lambda n, t, v, local, rej: _mono(n, t, v, cameras, local, settings, rej),
-                                   lambda n, t, u, rej, X0, corner_sig, other, local: _nview_finish(
-                                       n, t, _Gated(u, rej, X0, corner_sig, other), local, settings, None, noise))
+        return fuse_nview_compiled(prepared, settings, cameras, noise, prior_arrays(priors, len(prepared)))
     else:
         out = fuse_nview_joints(prepared, settings, cameras, noise, priors)
     return _with_pair_residuals(out, views)

@@ -92,14 +92,18 @@ class NoiseModel:
         """One corner's detection noise (px) for tags of image side side_px (any shape)."""
         return self.corner_sigma_px * np.sqrt(REF_SIDE_PX / np.maximum(np.asarray(side_px, dtype=np.float64), 4.0))
 
-    def center_sigma(self, s_c: np.ndarray, side_px: np.ndarray, align_px: np.ndarray, n_corners: int = 4) -> np.ndarray:
-        """sigma_v (px per axis) of a centre made of n_corners corners; arrays broadcast."""
-        return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 / n_corners + np.asarray(align_px) ** 2)
 
-    def corner_sigma_eff(self, s_c: np.ndarray, side_px: np.ndarray, align_px: np.ndarray) -> np.ndarray:
-        """Per-corner sigma (px) for the square fit's weights (its covariance takes s_c as
-        common to a view's corners: see the module doc)."""
-        return np.sqrt(s_c**2 + self.corner_sigma(side_px) ** 2 + np.asarray(align_px) ** 2)
+def pooled_scale(scale_px: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """scale_px (B, V) each view's camera scale s_c; kept (B, V) bool -> (B,) px: the median
+    of each row's kept views (of all its views where none is kept), the one scale that the
+    square fit's weights and covariance and the point fits give every view. Pooled, so that
+    the weights differ by tag size and alignment only: with 3-4 cameras the residuals cannot
+    tell which camera's calibration is off, and weights learnt per camera were measured to
+    cost accuracy. nview_kernel._median_used is this, compiled (tests/test_pooled_scale.py)."""
+    kept = kept | ~kept.any(axis=1, keepdims=True)
+    sv, n = np.sort(np.where(kept, scale_px, np.inf), axis=1), kept.sum(axis=1)
+    rows = np.arange(len(sv))
+    return (sv[rows, (n - 1) // 2] + sv[rows, n // 2]) / 2
 
 
 def tag_side_px(corners_uv: np.ndarray) -> np.ndarray:

@@ -6,19 +6,20 @@ path (FusionSettings.compiled False) as the reference the kernel is tested again
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tracker.datatypes import JointEstimate
+from tracker.fuse.estimates import Gated, mono_estimate, nview_estimate
 from tracker.fuse.noise import REF_SIDE_PX, NoiseModel
 from tracker.fuse.nview_kernel import CENTRE_ONLY, FITTED, MONO_ALL, MONO_USED, nview_set
 from tracker.fuse.stat_gate import chi2_limits
 from tracker.fuse.views import JointViews
+from tracker.geometry.camera import Camera
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # fusion.py imports this module: the settings' type only
     from tracker.fuse.fusion import FusionSettings
 
 MAX_VIEWS = 16  # stat_gate.select_views_chi2's limit
@@ -52,20 +53,19 @@ def kernel_params(settings: FusionSettings, noise: NoiseModel) -> np.ndarray:
 
 
 def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], settings: FusionSettings,
-                        noise: NoiseModel, priors: tuple[np.ndarray, np.ndarray], mono: Callable,
-                        centre_only: Callable) -> list[JointEstimate | None]:
+                        cameras: dict[str, Camera], noise: NoiseModel, priors: tuple[np.ndarray, np.ndarray]
+                        ) -> list[JointEstimate | None]:
     """fusion.fuse_nview_joints followed by fusion._with_pair_residuals, for gate chi2 and
     use_corners: one JointEstimate (or None) per joint (name, tag_id, views, local corners
     (4, 3) m), in order; priors: (positions (J, 3) m, NaN where none; information (J, 3, 3))
-    of the joints' tracks (stat_gate.prior_arrays). mono(name, tag_id, views, local,
-    rejected) is the one-view fallback; centre_only(name, tag_id, used_views, rejected, X0,
-    corner_sigma_px, other_var_px2, local) the estimate from the centre alone where the
-    corners could not be triangulated."""
+    of the joints' tracks (stat_gate.prior_arrays). The one-view fallback and the estimate
+    from the centre alone (where the corners could not be triangulated) are estimates.py's,
+    as on the numpy path."""
     out: list[JointEstimate | None] = [None] * len(joints)
     multi = [i for i, j in enumerate(joints) if len(j[2].names) >= 2]
     for i, (name, tag_id, v, local) in enumerate(joints):
         if len(v.names) < 2:
-            out[i] = mono(name, tag_id, v, local, ())
+            out[i] = mono_estimate(name, tag_id, v, cameras, local, settings, ())
     if not multi:
         return out
     if max(len(joints[i][2].names) for i in multi) > MAX_VIEWS:
@@ -84,7 +84,7 @@ def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], s
         pairs = {(names[a], names[b]): pk[a][b] for a in range(n) for b in range(a + 1, n) if pk[a][b] == pk[a][b]}
         keep = [c for c in range(n) if used_l[k][c]]
         if st == MONO_ALL:
-            e = mono(name, tag_id, v, local, ())
+            e = mono_estimate(name, tag_id, v, cameras, local, settings, ())
         else:
             u_names = tuple(names[c] for c in keep)
             rejected = tuple(names[c] for c in range(n) if not used_l[k][c])
@@ -94,8 +94,9 @@ def fuse_nview_compiled(joints: list[tuple[str, int, JointViews, np.ndarray]], s
                                   pair_residuals_px=pairs, view_noise_px=view_noise)
             elif st in (MONO_USED, CENTRE_ONLY):
                 u = v.take(keep) if len(keep) < n else v
-                e = (mono(name, tag_id, u, local, rejected) if st == MONO_USED else
-                     centre_only(name, tag_id, u, rejected, X0[k], corner_sig[k, keep], other[k, keep], local))
+                e = (mono_estimate(name, tag_id, u, cameras, local, settings, rejected) if st == MONO_USED else
+                     nview_estimate(name, tag_id, Gated(u, rejected, X0[k], corner_sig[k, keep], other[k, keep]),
+                                    local, settings, None))
             else:  # REJECTED: not finite, behind a camera or not confident
                 e = None
         if e is not None and st != FITTED:

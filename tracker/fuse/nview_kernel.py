@@ -150,7 +150,7 @@ def _side_px(kuv) -> float:
 
 @njit(cache=True)
 def _median_used(values, used, n) -> float:
-    """The median of values[:n] where used (of all n where none is)."""
+    """The median of values[:n] where used (of all n where none is): noise.pooled_scale."""
     anyused = False
     for i in range(n):
         anyused = anyused or used[i]
@@ -227,7 +227,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, prior_
             gates[v] = np.sqrt(gate_px ** 2 + (3.0 * align_px[j, v]) ** 2)
         if not _gate(Ms[j], cuv[j], n, sig, gates, limits, True, prior_pos[j], prior_info[j], used[j], X0[j], A, Q):
             _gate(Ms[j], cuv[j], n, sig, gates, limits, False, prior_pos[j], prior_info[j], used[j], X0[j], A, Q)
-        pooled[j] = _median_used(scale_px[j], used[j], n)
+        pooled[j] = _median_used(scale_px[j], used[j], n)  # noise.pooled_scale
         for v in range(n):
             corner_sig[j, v] = np.sqrt(pooled[j] ** 2 + det2[j, v] + align_px[j, v] ** 2)
         for v in range(n):
@@ -272,7 +272,7 @@ def nview_set(Ms, cuv, kuv, align_px, scale_px, ray_mats, n_views, local, prior_
 def _fit(Ms, cuv, kuv, n, used, local, corner_sig, common, floor, extra_any, robust_k, max_iter, max_sigma,
          R, t, cov, rms, quat, resid, A, Q):
     """One joint's square fit (square_fit.fit_tag_squares) and its checks
-    (fusion._nview_finish); returns its status. common: the part (px) of each corner's noise
+    (estimates.nview_estimate); returns its status. common: the part (px) of each corner's noise
     corner_sig shared by a view's four corners (the pooled camera scale). Scalar loops:
     numba compiles them fast."""
     k = 0

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.fuse.noise import NoiseModel, tag_side_px
 from tracker.geometry.camera import Camera
 
 
@@ -29,20 +28,6 @@ class JointViews:
         idx = list(idx)
         return JointViews(tuple(self.names[i] for i in idx), self.Ms[idx], self.centers_uv[idx], self.corners_uv[idx],
                       self.sigma_px[idx], self.ray_mats[idx])
-
-    def gates_px(self, gate_px: float) -> np.ndarray:
-        """(V,) the view gate, widened by 3 sigma of each view's alignment noise."""
-        return np.sqrt(gate_px**2 + (3.0 * self.sigma_px) ** 2)
-
-    def noise_sigmas(self, noise: NoiseModel, pooled: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(V,) each view's centre noise and (V,) its per-corner noise for the square fit (px).
-        pooled: the cameras' scales replaced by their RMS (the fit's weights then differ by tag
-        size and alignment only: with 3-4 cameras the residuals cannot tell which camera's
-        calibration is off, and weights learnt per camera were measured to cost accuracy)."""
-        s_c, side = noise.camera_scales(self.names), tag_side_px(self.corners_uv)
-        if pooled:
-            s_c = np.full_like(s_c, np.median(s_c))
-        return noise.center_sigma(s_c, side, self.sigma_px), noise.corner_sigma_eff(s_c, side, self.sigma_px)
 
     def rays(self) -> np.ndarray:
         """(V, 3) unit viewing rays of the tag centre."""
