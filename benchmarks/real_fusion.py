@@ -24,8 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.fuse.points import (  # noqa: E402
-    _residuals_jacobian, dlt_of_kept, dlt_points, information, lateral_px_per_m, nview_points)
+    dlt_of_kept, dlt_points, information, lateral_px_per_m, nview_points)
 from tracker.fuse.stat_gate import weighted_dlt  # noqa: E402
+from tracker.geometry.triangulation import residuals_jacobian  # noqa: E402
 from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
 
 SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
@@ -79,7 +80,7 @@ def robust_all_views(kind: str, k: float, weights: str = "pixel", start: str = "
             if weights == "dlt":
                 Xn = weighted_dlt(Ms, uvs, 1.0 / np.sqrt(w))
             else:
-                _, J = _residuals_jacobian(Ms, uvs, X)
+                _, J = residuals_jacobian(Ms, uvs, X)
                 W = w / s**2
                 A = np.einsum("bv,bvki,bvkj->bij", W, J, J)
                 g = np.einsum("bv,bvki,bvk->bi", W, J, r)

@@ -36,8 +36,10 @@ from itertools import combinations
 
 import numpy as np
 
+from tracker.fuse.noise import pooled_scale
 from tracker.fuse.stat_gate import DEFAULT_ALPHA, DEFAULT_TAIL, chi2_limits, select_views_chi2, weighted_dlt
-from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, select_views_batch
+from tracker.geometry.triangulation import (dehomogenise, dlt_homogeneous, refine_points, residuals_jacobian,
+                                            select_views_batch)
 
 # The views left by a drop must agree within their own noise: the chi2 test at 1 x sigma (the
 # learnt scale itself; the gate's 2 x allows for real residuals' heavy tail). Not tuned, but
@@ -53,58 +55,17 @@ def dlt_points(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
     return dehomogenise(dlt_homogeneous(Ms, uvs))
 
 
-def _residuals_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """r (B, V, 2) px and J (B, V, 2, 3) px/m at X (B, 3)."""
-    h = np.einsum("bvij,bj->bvi", Ms[..., :3], X) + Ms[..., 3]
-    w = h[..., 2:3]
-    proj = h[..., :2] / w
-    J = (Ms[..., :2, :3] - proj[..., :, None] * Ms[..., 2:3, :3]) / w[..., None]
-    return proj - uvs, J
-
-
-def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.ndarray, used: np.ndarray,
-                  robust_k: float = 4.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Huber fit of B points (iteratively reweighted Gauss-Newton) on residuals / sigma.
-
-    Ms (B, V, 3, 4); uvs (B, V, 2); X0 (B, 3) metres; sigma_px (B, V); used (B, V) bool.
-    Returns (X (B, 3) metres, cov (B, 3, 3) m^2): the inverse information of the noise
-    model, scaled up by chi2 / dof when the residuals show more noise than it says."""
-    X = X0.copy()
-    wv = np.where(used, 1.0 / sigma_px**2, 0.0)  # (B, V)
-    for _ in range(iterations):
-        r, J = _residuals_jacobian(Ms, uvs, X)
-        d = np.linalg.norm(r, axis=2) / sigma_px  # (B, V) normalised distance
-        hub = np.where(d > robust_k, robust_k / np.maximum(d, 1e-12), 1.0)
-        W = wv * hub
-        A = np.einsum("bv,bvki,bvkj->bij", W, J, J)
-        g = np.einsum("bv,bvki,bvk->bi", W, J, r)
-        ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
-        step = np.zeros_like(X)
-        step[ok] = np.linalg.solve(A[ok], g[ok][..., None])[..., 0]
-        X = X - step
-        if np.max(np.abs(step)) < 1e-9:
-            break
-    r, J = _residuals_jacobian(Ms, uvs, X)
-    A = np.einsum("bv,bvki,bvkj->bij", wv, J, J)
-    chi2 = np.sum(wv * np.sum(r**2, axis=2), axis=1)
-    dof = np.maximum(2 * used.sum(axis=1) - 3, 1)
-    cov = np.full((len(X), 3, 3), np.inf)
-    ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
-    cov[ok] = np.linalg.inv(A[ok]) * np.maximum(chi2[ok] / dof[ok], 1.0)[:, None, None]
-    return X, cov
-
-
 def lateral_px_per_m(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Ms (B, V, 3, 4); X (B, 3) m -> (B, V): how many pixels a metre of displacement across
     each view's ray moves the point's image (the RMS of the projection Jacobian's two singular
     values: f / depth for square pixels)."""
-    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
+    _, J = residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
     return np.sqrt(np.sum(J**2, axis=(2, 3)) / 2.0)
 
 
 def information(Ms: np.ndarray, X: np.ndarray, sigma_px: np.ndarray, used: np.ndarray) -> np.ndarray:
     """(B, 3, 3) m^-2: the information of the used views about X (B, 3) at noise sigma_px (B, V)."""
-    _, J = _residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
+    _, J = residuals_jacobian(Ms, np.zeros(Ms.shape[:2] + (2,)), X)
     return np.einsum("bv,bvki,bvkj->bij", np.where(used, 1.0 / sigma_px**2, 0.0), J, J)
 
 
@@ -185,8 +146,8 @@ def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px:
     X = np.full((B, 3), np.nan)
     cov = np.full((B, 3, 3), np.nan)
     ok = used.sum(axis=1) >= 2
-    if ok.any():  # the weights pooled over the views, as fusion's square fit (fusion.py noise_sigmas)
-        pooled = np.broadcast_to(np.median(sigma_px[ok], axis=1, keepdims=True), sigma_px[ok].shape)
+    if ok.any():  # one scale for every view: the kept views' pooled, as fusion's (noise.pooled_scale)
+        pooled = np.broadcast_to(pooled_scale(sigma_px[ok], used[ok])[:, None], sigma_px[ok].shape)
         if fit == "dlt":
             X = dlt_of_kept(Ms, uvs, used)
             _, cov[ok] = refine_points(Ms[ok], uvs[ok], X[ok], pooled, used[ok], robust_k, iterations=0)

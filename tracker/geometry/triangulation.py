@@ -223,25 +223,70 @@ def max_ray_angle_deg(rays: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------------------- nonlinear refinement
-def _point_residuals_and_jacobian(X: np.ndarray, Ms: np.ndarray, uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    h = Ms[:, :, :3] @ X + Ms[:, :, 3]  # (V, 3)
-    w = h[:, 2:3]
-    r = (h[:, :2] / w - uvs).reshape(-1)
+def residuals_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ms (..., V, 3, 4); uvs (..., V, 2) ideal pixels; X (..., 3) metres -> (r (..., V, 2) px,
+    each view's projection of X minus uvs; J (..., V, 2, 3) px/m, the projection's Jacobian)."""
+    h = np.einsum("...vij,...j->...vi", Ms[..., :3], X) + Ms[..., 3]
+    w = h[..., 2:3]
+    proj = h[..., :2] / w
     # d(h_k / w)/dX = (M_k - (h_k / w) M_3) / w
-    J = (Ms[:, :2, :3] - (h[:, :2] / w)[:, :, None] * Ms[:, 2:3, :3]) / w[:, :, None]
-    return r, J.reshape(-1, 3)
+    J = (Ms[..., :2, :3] - proj[..., :, None] * Ms[..., 2:3, :3]) / w[..., None]
+    return proj - uvs, J
+
+
+def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.ndarray, used: np.ndarray,
+                  robust_k: float = 4.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Huber fit of B points (iteratively reweighted Gauss-Newton) on each view's residual
+    distance / sigma: a view beyond robust_k counts as robust_k / distance of itself.
+
+    Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; X0 (B, 3) metres; sigma_px (B, V); used (B, V)
+    bool. Returns (X (B, 3) metres, cov (B, 3, 3) m^2): the inverse information of the noise
+    model, scaled up by chi2 / dof when the residuals show more noise than it says."""
+    X = X0.copy()
+    wv = np.where(used, 1.0 / sigma_px**2, 0.0)  # (B, V)
+    for _ in range(iterations):
+        r, J = residuals_jacobian(Ms, uvs, X)
+        d = np.linalg.norm(r, axis=2) / sigma_px  # (B, V) normalised distance
+        hub = np.where(d > robust_k, robust_k / np.maximum(d, 1e-12), 1.0)
+        W = wv * hub
+        A = np.einsum("bv,bvki,bvkj->bij", W, J, J)
+        g = np.einsum("bv,bvki,bvk->bi", W, J, r)
+        ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
+        step = np.zeros_like(X)
+        step[ok] = np.linalg.solve(A[ok], g[ok][..., None])[..., 0]
+        X = X - step
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    r, J = residuals_jacobian(Ms, uvs, X)
+    A = np.einsum("bv,bvki,bvkj->bij", wv, J, J)
+    chi2 = np.sum(wv * np.sum(r**2, axis=2), axis=1)
+    dof = np.maximum(2 * used.sum(axis=1) - 3, 1)
+    cov = np.full((len(X), 3, 3), np.inf)
+    ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
+    cov[ok] = np.linalg.inv(A[ok]) * np.maximum(chi2[ok] / dof[ok], 1.0)[:, None, None]
+    return X, cov
+
+
+def _flat_residuals_jacobian(X: np.ndarray, Ms: np.ndarray, uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """residuals_jacobian of one point flattened for least_squares: r (2 V,) px, J (2 V, 3)."""
+    r, J = residuals_jacobian(Ms, uvs, X)
+    return r.reshape(-1), J.reshape(-1, 3)
 
 
 def refine_point(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, loss: str = "huber", f_scale_px: float = 1.0) -> np.ndarray:
-    """Minimise the reprojection error of one point over all views.
+    """Minimise the reprojection error of one point over all views (scipy's least_squares).
 
     Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; X0: (3,) metres start -> (3,) metres.
-    A robust loss down-weights a view whose residual is far above f_scale_px.
+    A robust loss down-weights each pixel residual (u and v apart) far above f_scale_px.
+    Not refine_points with robust_k 1 at sigma f_scale_px: that Huber is on a view's residual
+    distance, and a kept outlier view moves the two apart (on the realistic four-camera scene,
+    centre only, a whole tag 5 px off: up to 2.4 mm); without one beyond f_scale_px they are
+    one least-squares point (tests/test_triangulation.py holds them equal there).
     """
     res = least_squares(
-        lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[0],
+        lambda X: _flat_residuals_jacobian(X, Ms, uvs)[0],
         X0,
-        jac=lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[1],
+        jac=lambda X: _flat_residuals_jacobian(X, Ms, uvs)[1],
         loss=loss,
         f_scale=f_scale_px,
         method="trf",
@@ -261,7 +306,7 @@ def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor
     (with the degrees of freedom left), never below sigma_floor_px, the detector's noise.
     view_sigma_px: (V,) extra noise per view (time alignment), weighting as in fit_tag_squares.
     """
-    r, J = _point_residuals_and_jacobian(X, Ms, uvs)
+    r, J = _flat_residuals_jacobian(X, Ms, uvs)
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
     if view_sigma_px is not None and np.any(view_sigma_px > 0):
         floor = max(sigma_floor_px, 1e-6)
