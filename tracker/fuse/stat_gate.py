@@ -26,7 +26,7 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
-from tracker.geometry.triangulation import dehomogenise, select_views_batch
+from tracker.geometry.triangulation import dehomogenise, dlt_homogeneous, select_views_batch
 
 DEFAULT_ALPHA = 1e-3  # the stated false-rejection rate: one good point in a thousand loses a view
 # Real rigs' residuals are heavy-tailed (calibration error that varies over the image, motion
@@ -57,12 +57,7 @@ def weighted_dlt(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray) -> np.nd
     Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels; sigma_px: (N, V) -> (N, 3) metres (NaN at
     infinity). Rows are normalised first (as dlt_homogeneous), so that a row's residual is
     close to a pixel residual times one factor for all views."""
-    N, V = uvs.shape[:2]
-    A = np.empty((N, 2 * V, 4))
-    A[:, 0::2] = uvs[:, :, 0:1] * Ms[:, :, 2] - Ms[:, :, 0]
-    A[:, 1::2] = uvs[:, :, 1:2] * Ms[:, :, 2] - Ms[:, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True) * np.repeat(sigma_px, 2, axis=1)[..., None]
-    return dehomogenise(np.linalg.svd(A)[2][:, -1])
+    return dehomogenise(dlt_homogeneous(Ms, uvs, sigma_px))
 
 
 def prior_arrays(priors: list | None, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -163,10 +163,6 @@ class Camera:
         """pixels: (N, 2) distorted -> (N, 2) ideal (undistorted) pixels in the same K."""
         return undistort_pixels(pixels, self.intrinsics)
 
-    def normalized_rays(self, pixels: np.ndarray) -> np.ndarray:
-        """pixels: (N, 2) distorted -> (N, 2) normalised image coordinates (x/z, y/z)."""
-        return normalize_pixels(pixels, self.intrinsics)
-
 
 def project_camera_points(points_c: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """points_c: (N, 3) metres in the camera frame -> (N, 2) distorted pixels."""

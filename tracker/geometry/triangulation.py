@@ -100,16 +100,21 @@ def pairwise_centroid_covariance(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tu
     return np.einsum("vij,vjk,vlk->il", Jv, sigma, Jv)
 
 
-def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray | None = None) -> np.ndarray:
     """N linear triangulations at once (smallest singular vector of the stacked rows).
 
     Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels -> (N, 4) homogeneous points. Rows are
-    normalised per view so that distant cameras are not under-weighted."""
+    normalised per view so that distant cameras are not under-weighted (a row's residual is
+    then close to a pixel residual times one factor for all views); sigma_px (N, V): each
+    view's rows divided by it as well (stat_gate.weighted_dlt)."""
     N, V = uvs.shape[:2]
     A = np.empty((N, 2 * V, 4))
     A[:, 0::2] = uvs[:, :, 0:1] * Ms[:, :, 2] - Ms[:, :, 0]
     A[:, 1::2] = uvs[:, :, 1:2] * Ms[:, :, 2] - Ms[:, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    if sigma_px is None:
+        A /= np.linalg.norm(A, axis=2, keepdims=True)
+    else:
+        A /= np.linalg.norm(A, axis=2, keepdims=True) * np.repeat(sigma_px, 2, axis=1)[..., None]
     return np.linalg.svd(A)[2][:, -1]
 
 
@@ -202,13 +207,6 @@ def depths(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
     """(V,) the third homogeneous coordinate of M X: > 0 means in front of the camera
     (for M = K [R | t] with K[2] = (0, 0, 1) it is the depth in metres)."""
     return Ms[:, 2, :3] @ X + Ms[:, 2, 3]
-
-
-def ray_directions(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (V, 3) unit viewing-ray directions in the world."""
-    h = np.concatenate([uvs, np.ones((len(uvs), 1))], axis=1)
-    d = np.array([np.linalg.solve(M[:, :3], x) for M, x in zip(Ms, h)])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def max_ray_angle_deg(rays: np.ndarray) -> float:
@@ -357,14 +355,6 @@ def select_views_batch(Ms: np.ndarray, uvs: np.ndarray, gate_px: np.ndarray, min
         if not todo.any():
             break
     return inliers, X
-
-
-def select_views(Ms: np.ndarray, uvs: np.ndarray, gate_px, min_views: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """One point: Ms (V, 3, 4); uvs (V, 2); gate_px one for every view or (V,) ->
-    (inlier indices (k,), X (3,) metres), k == 0 if no subset passes. See select_views_batch."""
-    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (len(Ms),))[None]
-    inl, X = select_views_batch(Ms[None], uvs[None], gate, min_views)
-    return np.flatnonzero(inl[0]), X[0]
 
 
 def max_ray_angles_deg(rays: np.ndarray, used: np.ndarray) -> np.ndarray:
