@@ -125,7 +125,7 @@ def nview_points(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray, gate_px:
     the test at clean_tail x sigma and, with unique, no other subset of as many views does
     (refused_drops; clean_tail None: every drop kept); gate "threshold": every view
     within gate_px instead (the older rule). fit "dlt": plain DLT of the kept views, "huber":
-    the older Huber fit of their pixel residuals (weights pooled over the views, at robust_k
+    the older Huber fit of their pixel residuals (weights pooled over the kept views, at robust_k
     sigma). motion_m: a metric part of the gate's noise, (motion_m x lateral_px_per_m)^2
     (measured, not the default: module doc)."""
     if fit not in FITS:
