@@ -100,16 +100,21 @@ def pairwise_centroid_covariance(Ms: np.ndarray, uvs: np.ndarray, pairs: list[tu
     return np.einsum("vij,vjk,vlk->il", Jv, sigma, Jv)
 
 
-def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+def dlt_homogeneous(Ms: np.ndarray, uvs: np.ndarray, sigma_px: np.ndarray | None = None) -> np.ndarray:
     """N linear triangulations at once (smallest singular vector of the stacked rows).
 
     Ms: (N, V, 3, 4); uvs: (N, V, 2) ideal pixels -> (N, 4) homogeneous points. Rows are
-    normalised per view so that distant cameras are not under-weighted."""
+    normalised per view so that distant cameras are not under-weighted (a row's residual is
+    then close to a pixel residual times one factor for all views); sigma_px (N, V): each
+    view's rows divided by it as well (stat_gate.weighted_dlt)."""
     N, V = uvs.shape[:2]
     A = np.empty((N, 2 * V, 4))
     A[:, 0::2] = uvs[:, :, 0:1] * Ms[:, :, 2] - Ms[:, :, 0]
     A[:, 1::2] = uvs[:, :, 1:2] * Ms[:, :, 2] - Ms[:, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    if sigma_px is None:
+        A /= np.linalg.norm(A, axis=2, keepdims=True)
+    else:
+        A /= np.linalg.norm(A, axis=2, keepdims=True) * np.repeat(sigma_px, 2, axis=1)[..., None]
     return np.linalg.svd(A)[2][:, -1]
 
 
@@ -204,13 +209,6 @@ def depths(Ms: np.ndarray, X: np.ndarray) -> np.ndarray:
     return Ms[:, 2, :3] @ X + Ms[:, 2, 3]
 
 
-def ray_directions(Ms: np.ndarray, uvs: np.ndarray) -> np.ndarray:
-    """Ms: (V, 3, 4); uvs: (V, 2) ideal pixels -> (V, 3) unit viewing-ray directions in the world."""
-    h = np.concatenate([uvs, np.ones((len(uvs), 1))], axis=1)
-    d = np.array([np.linalg.solve(M[:, :3], x) for M, x in zip(Ms, h)])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 def max_ray_angle_deg(rays: np.ndarray) -> float:
     """Largest angle (degrees) between any two viewing rays (V, 3) unit vectors. For rays
     that meet, it is the triangulation angle; small means near-parallel rays and a poorly
@@ -223,25 +221,70 @@ def max_ray_angle_deg(rays: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------------------- nonlinear refinement
-def _point_residuals_and_jacobian(X: np.ndarray, Ms: np.ndarray, uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    h = Ms[:, :, :3] @ X + Ms[:, :, 3]  # (V, 3)
-    w = h[:, 2:3]
-    r = (h[:, :2] / w - uvs).reshape(-1)
+def residuals_jacobian(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ms (..., V, 3, 4); uvs (..., V, 2) ideal pixels; X (..., 3) metres -> (r (..., V, 2) px,
+    each view's projection of X minus uvs; J (..., V, 2, 3) px/m, the projection's Jacobian)."""
+    h = np.einsum("...vij,...j->...vi", Ms[..., :3], X) + Ms[..., 3]
+    w = h[..., 2:3]
+    proj = h[..., :2] / w
     # d(h_k / w)/dX = (M_k - (h_k / w) M_3) / w
-    J = (Ms[:, :2, :3] - (h[:, :2] / w)[:, :, None] * Ms[:, 2:3, :3]) / w[:, :, None]
-    return r, J.reshape(-1, 3)
+    J = (Ms[..., :2, :3] - proj[..., :, None] * Ms[..., 2:3, :3]) / w[..., None]
+    return proj - uvs, J
+
+
+def refine_points(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, sigma_px: np.ndarray, used: np.ndarray,
+                  robust_k: float = 4.5, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Huber fit of B points (iteratively reweighted Gauss-Newton) on each view's residual
+    distance / sigma: a view beyond robust_k counts as robust_k / distance of itself.
+
+    Ms (B, V, 3, 4); uvs (B, V, 2) ideal pixels; X0 (B, 3) metres; sigma_px (B, V); used (B, V)
+    bool. Returns (X (B, 3) metres, cov (B, 3, 3) m^2): the inverse information of the noise
+    model, scaled up by chi2 / dof when the residuals show more noise than it says."""
+    X = X0.copy()
+    wv = np.where(used, 1.0 / sigma_px**2, 0.0)  # (B, V)
+    for _ in range(iterations):
+        r, J = residuals_jacobian(Ms, uvs, X)
+        d = np.linalg.norm(r, axis=2) / sigma_px  # (B, V) normalised distance
+        hub = np.where(d > robust_k, robust_k / np.maximum(d, 1e-12), 1.0)
+        W = wv * hub
+        A = np.einsum("bv,bvki,bvkj->bij", W, J, J)
+        g = np.einsum("bv,bvki,bvk->bi", W, J, r)
+        ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
+        step = np.zeros_like(X)
+        step[ok] = np.linalg.solve(A[ok], g[ok][..., None])[..., 0]
+        X = X - step
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    r, J = residuals_jacobian(Ms, uvs, X)
+    A = np.einsum("bv,bvki,bvkj->bij", wv, J, J)
+    chi2 = np.sum(wv * np.sum(r**2, axis=2), axis=1)
+    dof = np.maximum(2 * used.sum(axis=1) - 3, 1)
+    cov = np.full((len(X), 3, 3), np.inf)
+    ok = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(np.linalg.det(A)) > 0)
+    cov[ok] = np.linalg.inv(A[ok]) * np.maximum(chi2[ok] / dof[ok], 1.0)[:, None, None]
+    return X, cov
+
+
+def _flat_residuals_jacobian(X: np.ndarray, Ms: np.ndarray, uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """residuals_jacobian of one point flattened for least_squares: r (2 V,) px, J (2 V, 3)."""
+    r, J = residuals_jacobian(Ms, uvs, X)
+    return r.reshape(-1), J.reshape(-1, 3)
 
 
 def refine_point(Ms: np.ndarray, uvs: np.ndarray, X0: np.ndarray, loss: str = "huber", f_scale_px: float = 1.0) -> np.ndarray:
-    """Minimise the reprojection error of one point over all views.
+    """Minimise the reprojection error of one point over all views (scipy's least_squares).
 
     Ms: (V, 3, 4); uvs: (V, 2) ideal pixels; X0: (3,) metres start -> (3,) metres.
-    A robust loss down-weights a view whose residual is far above f_scale_px.
+    A robust loss down-weights each pixel residual (u and v apart) far above f_scale_px.
+    Not refine_points with robust_k 1 at sigma f_scale_px: that Huber is on a view's residual
+    distance, and a kept outlier view moves the two apart (on the realistic four-camera scene,
+    centre only, a whole tag 5 px off: up to 2.4 mm); without one beyond f_scale_px they are
+    one least-squares point (tests/test_triangulation.py holds them equal there).
     """
     res = least_squares(
-        lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[0],
+        lambda X: _flat_residuals_jacobian(X, Ms, uvs)[0],
         X0,
-        jac=lambda X: _point_residuals_and_jacobian(X, Ms, uvs)[1],
+        jac=lambda X: _flat_residuals_jacobian(X, Ms, uvs)[1],
         loss=loss,
         f_scale=f_scale_px,
         method="trf",
@@ -261,7 +304,7 @@ def point_covariance(Ms: np.ndarray, uvs: np.ndarray, X: np.ndarray, sigma_floor
     (with the degrees of freedom left), never below sigma_floor_px, the detector's noise.
     view_sigma_px: (V,) extra noise per view (time alignment), weighting as in fit_tag_squares.
     """
-    r, J = _point_residuals_and_jacobian(X, Ms, uvs)
+    r, J = _flat_residuals_jacobian(X, Ms, uvs)
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2 @ np.ones(2))))
     if view_sigma_px is not None and np.any(view_sigma_px > 0):
         floor = max(sigma_floor_px, 1e-6)
@@ -312,14 +355,6 @@ def select_views_batch(Ms: np.ndarray, uvs: np.ndarray, gate_px: np.ndarray, min
         if not todo.any():
             break
     return inliers, X
-
-
-def select_views(Ms: np.ndarray, uvs: np.ndarray, gate_px, min_views: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """One point: Ms (V, 3, 4); uvs (V, 2); gate_px one for every view or (V,) ->
-    (inlier indices (k,), X (3,) metres), k == 0 if no subset passes. See select_views_batch."""
-    gate = np.broadcast_to(np.asarray(gate_px, dtype=np.float64), (len(Ms),))[None]
-    inl, X = select_views_batch(Ms[None], uvs[None], gate, min_views)
-    return np.flatnonzero(inl[0]), X[0]
 
 
 def max_ray_angles_deg(rays: np.ndarray, used: np.ndarray) -> np.ndarray:
