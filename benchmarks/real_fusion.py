@@ -213,12 +213,12 @@ def main() -> None:
     recs = recordings()
     cols = [(name, h) for name in recs for h in ("1st half", "2nd half", "whole")]
     parts = {name: halves(obs) for name, (_, obs, _) in recs.items()}
-    dlt = {(n, h): rms_mm(triangulate_observations(recs[n][0], parts[n][h], "dlt")[0], recs[n][2]) for n, h in cols}
+    dlt = {(n, h): rms_mm(triangulate_observations(recs[n][0].cameras, parts[n][h], "dlt")[0], recs[n][2]) for n, h in cols}
     rows = [["plain DLT", *(f"{dlt[c]:.3f}" for c in cols)]]
     for label, kw in options():
         vals = []
         for n, h in cols:
-            v = rms_mm(triangulate_observations(recs[n][0], parts[n][h], "nview", **kw)[0], recs[n][2])
+            v = rms_mm(triangulate_observations(recs[n][0].cameras, parts[n][h], "nview", **kw)[0], recs[n][2])
             vals.append(f"{v:.3f}" + (" (worse)" if round(v, 4) > round(dlt[n, h], 4) else ""))
         rows.append([label, *vals])
         print(label, vals, flush=True)
