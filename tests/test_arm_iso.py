@@ -20,8 +20,10 @@ from scipy.spatial.transform import Rotation
 from tests.arm_data import arm_sim
 from tracker.arm.model import load_arm_model
 from tracker.cli import main
-from tracker.io.poses import PosesFrame, PosesWriter
+from tracker.errors import DataError
+from tracker.io.poses import PosesFrame, PosesWriter, read_poses
 from tracker.io.scene import write_scene
+from tracker.offline.iso9283 import build_iso_report
 from tracker.sim.robot import RobotSpec, run_robot, tip_position
 from tracker.sim.scene import Trajectory
 from tracker.sim.urdf import sim_arm_spec, write_sim_urdf
@@ -100,7 +102,7 @@ def test_ap_and_rp_of_a_known_robot(arm, tmp_path):
                  "--encoders", str(tmp_path / "encoders.csv"), "--arm", str(d / "scene.json"),
                  "--out", str(out)]) == 0
     doc = json.loads((out / "iso9283.json").read_text())
-    assert [p["pose"] for p in doc["poses"]] == ["P1", "P2", "P3", "P4", "P5"]
+    assert [p["pose"] for p in doc["poses"]] == ["P1", "P2", "P3", "P4", "P5"] and doc["warnings"] == []
     print("AP (mm):", [round(p["AP_mm"], 4) for p in doc["poses"]], "RP (mm):", [round(p["RP_mm"], 4) for p in doc["poses"]])
     for p in doc["poses"]:
         assert p["cycles"] == 30
@@ -158,3 +160,34 @@ def test_bad_commanded_file_is_one_line(arm, tmp_path, capsys):
     assert main(["report", "--poses", str(tmp_path / "poses.jsonl"), "--commanded", str(tmp_path / "commanded.yaml"),
                  "--out", str(tmp_path / "r")]) == 2
     assert "given in joint angles; the arm's URDF is needed (--arm)" in capsys.readouterr().err
+
+
+def test_holds_given_in_frames_equal_holds_in_seconds(arm, tmp_path):
+    """`frames: [[f0, f1], ...]` holds are read against the poses' own frame numbers and
+    timestamps (README's form; it failed with 'the frame rate is unknown' before): the same
+    report as the holds in seconds, and a hold beyond the poses' frames is one line."""
+    d, model, q_c = arm
+    run = run_robot(model, q_c, 3, RobotSpec(bias_m=0.5e-3, repeatability_m=0.05e-3, seed=4))
+    _session(tmp_path, model, q_c, run, list(model.chain.joint_names))
+    cmd = yaml.safe_load((tmp_path / "commanded.yaml").read_text())
+    for p in cmd["poses"]:
+        p["frames"] = [[round(a * FPS), round(b * FPS)] for a, b in p.pop("holds")]
+    (tmp_path / "frames.yaml").write_text(yaml.safe_dump(cmd))
+    docs = {}
+    for name in ("commanded", "frames"):
+        out = tmp_path / f"report_{name}"
+        assert main(["report", "--poses", str(tmp_path / "poses.jsonl"), "--commanded", str(tmp_path / f"{name}.yaml"),
+                     "--arm", str(d / "scene.json"), "--out", str(out)]) == 0
+        doc = json.loads((out / "iso9283.json").read_text())
+        docs[name] = doc["poses"]
+        # three cycles: RP is flagged, in the JSON and the Markdown (ISO 9283 asks for 30)
+        assert doc["warnings"] == [f"pose P{k}: RP from 3 cycles (ISO 9283 asks for 30): its S_l, and so RP, is uncertain"
+                                   for k in range(1, 6)]
+        assert "**Warning**: pose P1: RP from 3 cycles" in (out / "iso9283.md").read_text()
+    assert [p["cycles"] for p in docs["frames"]] == [3] * 5
+    assert [p["AP_mm"] for p in docs["frames"]] == [p["AP_mm"] for p in docs["commanded"]]
+    assert [p["RP_mm"] for p in docs["frames"]] == [p["RP_mm"] for p in docs["commanded"]]
+    cmd["poses"][0]["frames"] = [[10000, 10010]]
+    (tmp_path / "late.yaml").write_text(yaml.safe_dump(cmd))
+    with pytest.raises(DataError, match=r"poses\[0\]\.frames: no hold within the poses' frames 0\.\."):
+        build_iso_report(list(read_poses(tmp_path / "poses.jsonl")), tmp_path / "late.yaml", tmp_path / "late")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +26,8 @@ import numpy as np
 
 from tracker.errors import DataError, length_scale, load_yaml_file
 from tracker.io.poses import PosesFrame
+
+log = logging.getLogger("armtrack.report")
 
 
 @dataclass(frozen=True)
@@ -41,9 +44,19 @@ class CommandedPose:
     orientation_xyzw: np.ndarray | None = None  # commanded orientation (Cartesian commands), optional
 
 
-def read_commanded(path: str | Path, fps: float | None = None) -> tuple[list[CommandedPose], float]:
+def frame_clock(poses: list[PosesFrame]) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, timestamps s) of the poses, by frame: the data set's frame number (source_frame)
+    where the poses carry one, else the frame-set counter; what `frames:` holds are read against."""
+    pairs = sorted({(f if (f := getattr(p, "source_frame", None)) is not None else p.frame, p.timestamp) for p in poses})
+    return np.array([f for f, _ in pairs], dtype=np.float64), np.array([t for _, t in pairs], dtype=np.float64)
+
+
+def read_commanded(path: str | Path, clock: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[list[CommandedPose], float]:
     """YAML: {units: m | mm, settle_s: 0, poses: [{name, position_m: [x, y, z] | joint_angles_rad: {joint: rad},
-    holds: [[t0, t1], ...] (s) | frames: [[f0, f1], ...], approach: [label, ...]}]} -> (poses, settle_s)."""
+    holds: [[t0, t1], ...] (s) | frames: [[f0, f1], ...], approach: [label, ...]}]} -> (poses, settle_s).
+    clock: frame_clock(poses), which turns frame holds into the poses' timestamps (a hold
+    outside the frames measured has no measurement)."""
     path = Path(path)
     d = load_yaml_file(path, "commanded poses file", DataError)
     if not isinstance(d, dict) or not isinstance(d.get("poses"), list) or not d["poses"]:
@@ -68,11 +81,15 @@ def read_commanded(path: str | Path, fps: float | None = None) -> tuple[list[Com
         if "holds" in p:
             holds = [(float(a), float(b)) for a, b in p["holds"]]
         elif "frames" in p:
-            if not fps:
-                raise DataError(f"{where}.frames: the frame rate is unknown; give holds in seconds")
-            holds = [(a / fps, b / fps) for a, b in p["frames"]]
+            if clock is None or not len(clock[0]):
+                raise DataError(f"{where}.frames: no poses to read frame numbers against; give holds in seconds")
+            frames, times = clock
+            holds = [(float(np.interp(a, frames, times)), float(np.interp(b, frames, times)))
+                     for a, b in p["frames"] if frames[0] <= b and a <= frames[-1]]
         else:
             raise DataError(f"{where}: holds: [[t0, t1], ...] (seconds, one per cycle) or frames: [[f0, f1], ...]")
+        if not holds and "frames" in p:
+            raise DataError(f"{where}.frames: no hold within the poses' frames {clock[0][0]:.0f}..{clock[0][-1]:.0f}")
         if not holds or any(b < a for a, b in holds):
             raise DataError(f"{where}.holds: expected intervals [t0, t1] with t0 <= t1")
         appr = p.get("approach") or [None] * len(holds)
@@ -250,11 +267,20 @@ def encoder_differences(poses: list[PosesFrame], encoders: dict[str, tuple[np.nd
 
 
 # ---------------------------------------------------------------------------- documents
+ISO_CYCLES = 30  # the cycles per pose ISO 9283 asks for; RP from fewer is an estimate with a wide spread
+
+
+def cycle_warnings(results: list[PoseResult]) -> list[str]:
+    """One line per pose whose RP rests on fewer cycles than ISO 9283 asks for."""
+    return [f"pose {r.name}: RP from {len(r.attained_m)} cycles (ISO 9283 asks for {ISO_CYCLES}): its S_l, and so RP, "
+            "is uncertain" for r in results if len(r.attained_m) < ISO_CYCLES]
+
+
 def iso_content(results: list[PoseResult], encoders: dict | None, source: str) -> dict:
     return {"standard": "ISO 9283 (AP, RP, vAP; orientation AP and RP where commanded)", "position_source": source,
             "poses": [{"pose": r.name, **r.stats, "hold_jitter_median_mm": float(np.nanmedian(r.hold_jitter_m) * 1e3),
                        "attained_m": r.attained_m.tolist(), "approach": r.approach} for r in results],
-            "encoders": encoders}
+            "encoders": encoders, "warnings": cycle_warnings(results)}
 
 
 def iso_markdown(content: dict) -> list[str]:
@@ -265,6 +291,7 @@ def iso_markdown(content: dict) -> list[str]:
            "noise floor for these figures.", "",
            "| pose | cycles | AP (mm) | AP x (mm) | AP y (mm) | AP z (mm) | RP (mm) | l mean (mm) | S_l (mm) | "
            "vAP (mm) | directions | hold jitter (mm) |", "|" + "---|" * 12]
+    out[2:2] = [f"**Warning**: {w}." for w in content.get("warnings", [])] + ([""] if content.get("warnings") else [])
     for p in content["poses"]:
         ax, ay, az = p["AP_xyz_mm"]
         v = "-" if p["vAP_mm"] is None else f"{p['vAP_mm']:.4f}"
@@ -334,8 +361,10 @@ def write_iso_report(out_dir: str | Path, results: list[PoseResult], encoders: d
 
 def build_iso_report(poses: list[PosesFrame], commanded_path: str | Path, out_dir: str | Path,
                      encoders_path: str | Path | None = None, source: str = "end_effector", model=None,
-                     fps: float | None = None) -> dict[str, Path]:
-    commanded, settle = read_commanded(commanded_path, fps)
+                     ) -> dict[str, Path]:
+    commanded, settle = read_commanded(commanded_path, frame_clock(poses))
     results = analyse_poses(poses, commanded, settle, source, model)
+    for w in cycle_warnings(results):
+        log.warning("%s", w)
     enc = encoder_differences(poses, read_encoders(encoders_path)) if encoders_path else None
     return write_iso_report(out_dir, results, enc, source)
