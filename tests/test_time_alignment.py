@@ -365,6 +365,34 @@ def test_a_camera_just_started_is_not_interpolated_over_a_gap():
             assert np.allclose(d.center_px, 10.0 + round(s.frame_set.timestamp * 30))
 
 
+def test_a_recorded_camera_skipping_frames_from_its_start_keeps_its_period():
+    """A replayed camera that, under load, delivers every second frame from its very first one:
+    its intervals are all two periods, but its frame numbers say one frame was skipped each
+    time, so the period stays 1/30 s and no instant between its frames is interpolated over
+    66 ms of motion. (Found by the replay test under load: three-view sets 7.7 and 12 mm off,
+    capture times 1-3 periods apart.) A camera without frame numbers cannot tell, as before."""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
+    for numbered in (True, False):
+        al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
+        sets = []
+        for k in range(60):
+            now = k / 30
+            al.add(CameraFrame("a", now, k, det("a", k), source_index=k), now=now, live={"a", "b"})
+            if k % 2 == 0:
+                al.add(CameraFrame("b", now, k, det("b", k), source_index=k if numbered else None), now=now,
+                       live={"a", "b"})
+            sets += al.ready({"a", "b"}, now=now)
+        odd_with_b = [round(s.frame_set.timestamp * 30) for s in sets
+                      if "b" in s.frame_set.detections and round(s.frame_set.timestamp * 30) % 2]
+        if numbered:
+            assert al.cameras["b"].period_s == pytest.approx(1 / 30) and odd_with_b == []
+        else:  # its period looks like 66 ms: its frames are bridged
+            assert al.cameras["b"].period_s == pytest.approx(2 / 30) and len(odd_with_b) > 20
+
+
 def test_slow_free_running_cameras_are_waited_for_one_period():
     """10 fps free-running cameras (period 0.1 s = sync.timeout_s): an instant waits for the
     other camera's next frame (up to 1.2 periods), instead of timing out just before it and

@@ -61,6 +61,7 @@ class _Camera:
         self.frames: deque = deque(maxlen=HISTORY)
         self.tags: deque[dict] = deque(maxlen=HISTORY)
         self.recent_times: deque[float] = deque(maxlen=JITTER_WINDOW)
+        self.recent_index: deque[int | None] = deque(maxlen=JITTER_WINDOW)  # the source's frame numbers
         self.jitter_s = 0.0
         self.period_s = 0.0
         self.late = 0  # its frames that arrived after every instant they could serve
@@ -76,6 +77,7 @@ class _Camera:
         self.frames.append(f)
         self.tags.append(tags_by_id(f.detections))
         self.recent_times.append(t)
+        self.recent_index.append(f.source_index)
         self.same_instant_s = min(max(f.clock_uncertainty_s, EXACT_S), MAX_SAME_INSTANT_S)
         self._n += 1
         # the clock's figures move slowly: refreshed every 30 frames (every frame at first)
@@ -86,7 +88,7 @@ class _Camera:
             # intervals would let max_gap_s (1.5 periods) bridge them, interpolating over
             # three frame periods of motion as if it were one
             if rt.size >= MIN_PERIOD_FRAMES:
-                p10 = float(np.percentile(np.diff(rt), 10))
+                p10 = float(np.percentile(self._frame_intervals(rt), 10))
                 # and a starvation that lasts (every interval of the window two periods long)
                 # must not become the period either: it may rise only PERIOD_RISE per refresh
                 # (a rate that really fell is taken within ~15 refreshes, 450 frames)
@@ -94,6 +96,20 @@ class _Camera:
             if rt.size >= 10:
                 self.jitter_s = timestamp_jitter_s(rt)
         return t
+
+    def _frame_intervals(self, rt: np.ndarray) -> np.ndarray:
+        """The intervals between the camera's frames, per frame: where the source numbers its
+        frames (a recording, the simulator), each interval divided by the frames it spans, so
+        that a source skipping frames under load from its start (every interval two periods)
+        still shows its period; else the intervals as they came."""
+        dt = np.diff(rt)
+        idx = list(self.recent_index)
+        if all(i is not None for i in idx):
+            dk = np.diff(np.array(idx, dtype=np.float64))
+            ok = dk >= 1  # a looped source starts its numbers again
+            if ok.any():
+                return dt[ok] / dk[ok]
+        return dt
 
     def timeline(self) -> CameraTimeline:
         return CameraTimeline(self.name, np.array(self.times), list(self.tags), jitter_s=self.jitter_s,
