@@ -26,7 +26,7 @@ from tracker.fuse.fusion import FusionSettings  # noqa: E402
 from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
 from tracker.geometry.camera import Camera  # noqa: E402
 from tracker.geometry.transforms import rotvec_to_matrix  # noqa: E402
-from tracker.io.config import SimCameraSpec, default_sim_settings  # noqa: E402
+from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.io.rig import CameraRig  # noqa: E402
 from tracker.offline.accuracy import error_stats_mm  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402

@@ -24,7 +24,7 @@ from _common import machine_info, md_table, write_section  # noqa: E402
 from tracker.arm.fit import ArmFitter  # noqa: E402
 from tracker.datatypes import FrameSet  # noqa: E402
 from tracker.fuse.pipeline import Tracker  # noqa: E402
-from tracker.io.config import SimArmSpec, default_sim_settings  # noqa: E402
+from tracker.sim.settings import SimArmSpec, default_sim_settings  # noqa: E402
 from tracker.io.scene import JointSpec  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402

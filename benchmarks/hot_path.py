@@ -40,7 +40,8 @@ DETECT_LATENCY_S = 0.005  # a frame's detections reach the loop this long after 
 # ---------------------------------------------------------------------------- data
 def sim_for(n_cams: int, n_joints: int, frames: int):
     """Free-running cameras (evenly spread phases, 0.5 ms timestamp noise), as in the demo."""
-    from tracker.io.config import JointSpec, SimArmSpec, default_sim_settings
+    from tracker.io.scene import JointSpec
+    from tracker.sim.settings import SimArmSpec, default_sim_settings
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from accuracy import cameras_at
@@ -139,7 +140,8 @@ class _Idle:
 def measure(path: Path, n_sets: int, profile: bool, rerun: bool = False) -> dict:
     from tracker.datatypes import TagDetection
     from tracker.fuse.pipeline import Tracker
-    from tracker.io.config import SimSettings, SyncConfig
+    from tracker.io.config import SyncConfig
+    from tracker.sim.settings import SimSettings
     from tracker.live.pipeline import LivePipeline
     from tracker.live.worker import CameraFrame
     from tracker.sim.scene import SimWorld

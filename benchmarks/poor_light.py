@@ -22,7 +22,8 @@ import time
 
 from _common import machine_info, write_section
 
-from tracker.io.config import DetectorConfig, FusionConfig, SimOcclusion, default_sim_settings, poor_light
+from tracker.io.config import DetectorConfig, FusionConfig
+from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
 from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
 
 BEFORE = (dict(decode_sharpening=0.25, adaptive_margin=False, research=False), dict(mono_prior=False))

@@ -36,7 +36,7 @@ from tracker.detect.detector import TagDetector  # noqa: E402
 from tracker.fuse.pipeline import detector_settings  # noqa: E402
 from tracker.geometry.transforms import rotation_angle_deg  # noqa: E402
 from tracker.io.config import DetectorConfig  # noqa: E402
-from tracker.io.config import SimCameraSpec, default_sim_settings  # noqa: E402
+from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.io.rig import read_rig  # noqa: E402
 from tracker.io.scene import read_scene  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402

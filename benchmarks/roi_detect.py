@@ -28,7 +28,7 @@ from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.detect.detector import DetectorSettings, TagDetector  # noqa: E402
 from tracker.detect.roi import RoiDetector  # noqa: E402
-from tracker.io.config import default_sim_settings, poor_light  # noqa: E402
+from tracker.sim.settings import default_sim_settings, poor_light  # noqa: E402
 from tracker.sim.evaluate import cameras_moved_to  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402

@@ -32,7 +32,7 @@ from tracker.align.offsets import estimate_time_offsets  # noqa: E402
 from tracker.align.rolling import rolling_shutter  # noqa: E402
 from tracker.align.timeline import EXACT_S, align_frame_set  # noqa: E402
 from tracker.fuse.pipeline import Tracker  # noqa: E402
-from tracker.io.config import default_sim_settings  # noqa: E402
+from tracker.sim.settings import default_sim_settings  # noqa: E402
 from tracker.io.poses import read_poses  # noqa: E402
 from tracker.io.rig import read_rig  # noqa: E402
 from tracker.io.scene import read_scene  # noqa: E402

@@ -26,7 +26,8 @@ from _common import machine_info, write_section  # noqa: E402
 from live_helpers import ServerThread, free_port  # noqa: E402
 
 from server.app import create_app  # noqa: E402
-from tracker.io.config import ArmtrackConfig, ServerConfig, default_sim_settings  # noqa: E402
+from tracker.io.config import ArmtrackConfig, ServerConfig  # noqa: E402
+from tracker.sim.settings import default_sim_settings  # noqa: E402
 from tracker.io.recorder import Recorder  # noqa: E402
 from tracker.live.service import build_pipeline  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402

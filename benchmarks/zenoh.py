@@ -209,7 +209,7 @@ def main() -> int:
     ap.add_argument("--latency-fps", type=float, default=10.0, help="camera rate of the latency comparison (six "
                     "cameras detect at once there: keep it below what the machine detects)")
     a = ap.parse_args()
-    from tracker.io.config import default_sim_settings
+    from tracker.sim.settings import default_sim_settings
     from tracker.sim.dataset import write_dataset
 
     load_before = open("/proc/loadavg").read().split()[:3]

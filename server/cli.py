@@ -68,7 +68,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    from tracker.io.config import ArmtrackConfig, default_sim_settings, load_config
+    from tracker.io.config import ArmtrackConfig, load_config
+    from tracker.sim.settings import default_sim_settings
 
     cfg_path = Path(a.config) if a.config else Path("configs/sim.yaml")
     cfg = load_config(cfg_path) if cfg_path.is_file() else ArmtrackConfig(sim=default_sim_settings())

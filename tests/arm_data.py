@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.io.config import SimArmSpec, SimOcclusion, SimSettings, default_sim_settings
+from tracker.sim.settings import SimArmSpec, SimOcclusion, SimSettings, default_sim_settings
 from tracker.io.scene import JointSpec
 
 JOINTS = [JointSpec(name=f"joint{k + 1}", tag_id=k + 1, size_m=0.06) for k in range(4)]

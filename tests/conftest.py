@@ -26,7 +26,7 @@ def shared_data() -> Path:
 def nominal_dataset(tmp_path_factory) -> Path:
     """60 frame sets of the default three-camera rig (holds and swings, no occlusion) and 20
     board views per camera in calib/."""
-    from tracker.io.config import default_sim_settings
+    from tracker.sim.settings import default_sim_settings
     from tracker.sim.dataset import write_dataset
 
     out = tmp_path_factory.mktemp("nominal")

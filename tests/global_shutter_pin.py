@@ -22,7 +22,8 @@ def offline_record(tmp: Path) -> list:
     from tracker.align.timeline import align_sequence
     from tracker.fuse.noise import NoiseModel
     from tracker.fuse.pipeline import fuse_frameset, fusion_settings
-    from tracker.io.config import FusionConfig, default_sim_settings
+    from tracker.io.config import FusionConfig
+    from tracker.sim.settings import default_sim_settings
     from tracker.io.rig import read_rig
     from tracker.io.scene import read_scene
     from tracker.offline.track import dataset_sources, dataset_timestamps, detect_timelines

@@ -8,7 +8,7 @@ import time
 
 import httpx
 
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 
 # the simulated rig of the in-process live-service tests (test_server, test_web_page,
 # test_security, test_robustness, test_handoff, test_view_hints), its frames rendered once

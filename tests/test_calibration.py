@@ -19,7 +19,7 @@ from calibration.stereo import calibrate_stereo
 from tracker.errors import DataError
 from tracker.geometry.camera import Camera, Intrinsics
 from tracker.geometry.transforms import rotation_angle_deg, rotvec_to_matrix
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.io.poses import read_poses
 from tracker.io.rig import read_rig
 from tracker.io.scene import BoardSpec, read_scene

@@ -3,7 +3,8 @@ from pathlib import Path
 import pytest
 
 from tracker.errors import ConfigError
-from tracker.io.config import default_sim_settings, load_config
+from tracker.io.config import load_config
+from tracker.sim.settings import default_sim_settings
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -29,7 +29,8 @@ from tracker.geometry.triangulation import (
     project_points,
     triangulate_lsq,
 )
-from tracker.io.config import DetectorConfig, FusionConfig, SimOcclusion, default_sim_settings, poor_light
+from tracker.io.config import DetectorConfig, FusionConfig
+from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
 from tracker.sim.cache import cache_root, cached_sim_frames
 from tracker.sim.realism import realistic_rig
 from tracker.sim.scene import SimWorld

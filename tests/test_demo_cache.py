@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import yaml
 
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.cache import cached_sim_frames, frames_key
 from tracker.sim.live import FramesFile, prerender
 from tracker.sim.scene import SimWorld

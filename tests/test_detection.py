@@ -13,7 +13,7 @@ from tracker.geometry.transforms import (
     tag_corners_local,
     transform_points,
 )
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.render import finish_image, render_ideal
 from tracker.sim.scene import SimWorld, tag_quad
 

@@ -26,7 +26,7 @@ import pytest
 import yaml
 from live_helpers import free_port, wait_until
 
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.dataset import write_dataset
 from tracker.sim.scene import SimWorld
 

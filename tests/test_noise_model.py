@@ -14,7 +14,7 @@ from tracker.fuse.noise import NoiseModel, RunningNoise
 from tracker.fuse.pipeline import fuse_frameset
 from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.io.rig import CameraRig
 from tracker.sim.evaluate import dlt_center_errors
 from tracker.sim.realism import knocked, reprojection_rms_px, spoilt_views, working_volume

@@ -205,7 +205,7 @@ def test_kernel_compiles_once():
     from tracker.fuse.nview_kernel import nview_set
 
     rng = np.random.default_rng(0)
-    from tracker.io.config import default_sim_settings
+    from tracker.sim.settings import default_sim_settings
     from tracker.sim.scene import true_rig
 
     cams = true_rig(default_sim_settings()).cameras

@@ -12,7 +12,7 @@ from tracker.detect.detector import DetectorSettings
 from tracker.detect.research import Researcher, diagnose
 from tracker.detect.roi import RoiDetector
 from tracker.fuse.track_prior import with_link_prior
-from tracker.io.config import default_sim_settings, poor_light
+from tracker.sim.settings import default_sim_settings, poor_light
 from tracker.sim.cache import cached_sim_frames
 from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
 from tracker.sim.scene import SimWorld

@@ -5,7 +5,7 @@ import numpy as np
 from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.detect.roi import RoiDetector
 from tracker.geometry.transforms import tag_corners_local, transform_points
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
 
@@ -100,7 +100,7 @@ def test_raised_thresholds_find_the_same_tags_with_the_same_corners():
     bit, as at the library's threshold everywhere."""
     from dataclasses import replace
 
-    from tracker.io.config import poor_light
+    from tracker.sim.settings import poor_light
 
     library = replace(DetectorSettings(), crop_contrast_fraction=0.0, search_min_white_black_dn=5)
     for sim in (default_sim_settings(frames=24, seed=1),

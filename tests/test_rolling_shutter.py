@@ -16,7 +16,7 @@ from global_shutter_pin import PIN, live_record, offline_record
 from tracker.align.rolling import align_camera_rolling
 from tracker.align.timeline import CameraTimeline
 from tracker.datatypes import TagDetection
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.io.poses import read_poses
 from tracker.io.rig import CalibrationFileError, read_rig, rig_from_dict, rig_to_dict, write_rig
 from tracker.offline.track import track_dataset

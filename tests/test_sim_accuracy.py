@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.io.poses import read_poses
 from tracker.offline.accuracy import error_stats_mm, position_errors, read_gt
 from tracker.offline.track import track_dataset

@@ -16,7 +16,8 @@ from tracker.align.timeline import (
 )
 from tracker.datatypes import TagDetection
 from tracker.errors import DataError
-from tracker.io.config import FusionConfig, SyncConfig, default_sim_settings
+from tracker.io.config import FusionConfig, SyncConfig
+from tracker.sim.settings import default_sim_settings
 from tracker.io.poses import read_poses
 from tracker.io.rig import read_rig, write_rig
 from tracker.io.timestamps import read_timestamps

@@ -21,7 +21,7 @@ from tracker.geometry.triangulation import (
     triangulate_dlt,
     triangulate_lsq,
 )
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.scene import true_rig
 
 RIG = true_rig(default_sim_settings())

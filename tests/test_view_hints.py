@@ -11,7 +11,8 @@ from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.detect.roi import RoiDetector
 from tracker.fuse.pipeline import Tracker
 from tracker.geometry.transforms import tag_corners_local, transform_points
-from tracker.io.config import ArmtrackConfig, default_sim_settings
+from tracker.io.config import ArmtrackConfig
+from tracker.sim.settings import default_sim_settings
 from tracker.live.hints import ViewHints
 from tracker.live.service import build_pipeline
 from tracker.sim.dataset import SimRenderer

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from calibration.dataset import calibrate_dataset, load_intrinsics_dir
-from tracker.io.config import SimCameraSpec, default_sim_settings
+from tracker.sim.settings import SimCameraSpec, default_sim_settings
 from tracker.io.rig import read_rig
 from tracker.io.scene import read_scene
 from tracker.geometry.transforms import rotation_angle_deg

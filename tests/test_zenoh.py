@@ -11,7 +11,8 @@ import pytest
 
 from tracker.datatypes import TagDetection
 from tracker.errors import ConfigError, DataError
-from tracker.io.config import ArmtrackConfig, ZenohConfig, default_sim_settings
+from tracker.io.config import ArmtrackConfig, ZenohConfig
+from tracker.sim.settings import default_sim_settings
 from tracker.net.clock import ClockFilter, ClockSample, best_estimate
 from tracker.net.encoding import decode_frame, encode_frame
 from tracker.net.session import open_session, zenoh_config, zenoh_settings

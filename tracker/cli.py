@@ -27,7 +27,8 @@ def _methods(s: str) -> list[str]:
 
 
 def cmd_sim(a: argparse.Namespace) -> int:
-    from tracker.io.config import default_sim_settings, load_config
+    from tracker.io.config import load_config
+    from tracker.sim.settings import default_sim_settings
     from tracker.sim.dataset import write_dataset
 
     if a.config:

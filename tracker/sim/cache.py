@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tracker.io.config import SimSettings
+from tracker.sim.settings import SimSettings
 from tracker.sim.live import FramesFile, prerender
 
 log = logging.getLogger("armtrack.sim.cache")

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from tracker.geometry.camera import Camera
 from tracker.geometry.transforms import make_transform, rotvec_to_matrix
-from tracker.io.config import SimSettings
+from tracker.sim.settings import SimSettings
 from tracker.io.rig import write_rig
 from tracker.io.scene import write_scene
 from tracker.io.timestamps import write_timestamps

@@ -14,7 +14,8 @@ from tracker.datatypes import FrameSet, TagDetection
 from tracker.detect.detector import DetectorSettings, TagDetector
 from tracker.fuse.pipeline import Tracker
 from tracker.fuse.points import dlt_points
-from tracker.io.config import DetectorConfig, FusionConfig, SimCameraSpec, SimRealism, SimSettings, default_sim_settings
+from tracker.io.config import DetectorConfig, FusionConfig
+from tracker.sim.settings import SimCameraSpec, SimRealism, SimSettings, default_sim_settings
 from tracker.io.rig import CameraRig
 from tracker.sim.cache import cache_root, cached_sim_frames
 from tracker.sim.realism import realistic_rig

@@ -21,7 +21,7 @@ import numpy as np
 from tracker.datatypes import FrameSet, TagDetection
 from tracker.geometry.camera import Camera, Intrinsics
 from tracker.geometry.transforms import rotvec_to_matrix
-from tracker.io.config import SimSettings
+from tracker.sim.settings import SimSettings
 from tracker.io.rig import CameraRig
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from tracker.detect.tags import black_cells, tag_bitmap
 from tracker.geometry.camera import Camera, Intrinsics, look_at
 from tracker.geometry.transforms import make_transform
-from tracker.io.config import SimCameraSpec, SimSettings
+from tracker.sim.settings import SimCameraSpec, SimSettings
 from tracker.io.rig import CameraRig
 from tracker.io.scene import SceneSpec
 from tracker.sim.render import TexturedQuad

@@ -18,7 +18,7 @@ import numpy as np
 import yourdfpy
 
 from tracker.geometry.transforms import make_transform
-from tracker.io.config import SimSettings
+from tracker.sim.settings import SimSettings
 from tracker.io.scene import ArmSpec, ArmTagMount
 from tracker.sim.scene import _rot_x, joint_limits, tag_pitch_offsets
 
