@@ -21,16 +21,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.datatypes import FrameSet  # noqa: E402
-from tracker.detect.detector import DetectorSettings, TagDetector  # noqa: E402
-from tracker.fuse.fusion import FusionSettings  # noqa: E402
-from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
+from tracker.detect.detector import TagDetector  # noqa: E402
+from tracker.detect.settings import DetectorSettings  # noqa: E402
+from tracker.fuse.settings import FusionSettings  # noqa: E402
+from tracker.fuse.stage import fuse_frameset  # noqa: E402
 from tracker.geometry.camera import Camera  # noqa: E402
 from tracker.geometry.transforms import rotvec_to_matrix  # noqa: E402
-from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.io.rig import CameraRig  # noqa: E402
 from tracker.offline.accuracy import error_stats_mm  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
+from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 
 TARGET = np.array([0.0, 0.25, 0.2])
 PAPER = "paper: three cameras > 96% under 3 mm within 2 m (max 4.9 mm); binocular 89% under 10 mm"

@@ -62,7 +62,7 @@ def main() -> None:
     t_plain = Tracker(world.rig, plain)
     t_arm = Tracker(world.rig, with_arm)
     t_arm.fuse(sets[0])  # the first fit starts from many guesses: timed apart
-    fitter = t_arm.arm_fitter
+    fitter = t_arm.arm.fitter
     fitter.q_prev = None
     t0 = time.perf_counter()
     fitter.fit(sets[0], [])

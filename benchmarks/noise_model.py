@@ -22,12 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
 from tracker.datatypes import FrameSet  # noqa: E402
-from tracker.fuse.fusion import FusionSettings  # noqa: E402
 from tracker.fuse.noise import NoiseModel, RunningNoise  # noqa: E402
-from tracker.fuse.pipeline import fuse_frameset  # noqa: E402
+from tracker.fuse.settings import FusionSettings  # noqa: E402
+from tracker.fuse.stage import fuse_frameset  # noqa: E402
 from tracker.offline.real_points import board_distance_errors, read_caliscope, triangulate_observations  # noqa: E402
-from tracker.sim.realism import knocked, spoilt_views  # noqa: E402
 from tracker.sim.evaluate import dlt_center_errors, four_camera_scene  # noqa: E402
+from tracker.sim.realism import knocked, spoilt_views  # noqa: E402
 
 SHARED = Path(os.environ.get("ARMTRACK_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
 GATES = {"nview (threshold gate, before)": FusionSettings(gate="threshold"), "nview (chi2 gate, now)": FusionSettings()}

@@ -22,9 +22,10 @@ import time
 
 from _common import machine_info, write_section
 
-from tracker.io.config import DetectorConfig, FusionConfig
-from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
+from tracker.detect.settings import DetectorSettings
+from tracker.fuse.settings import FusionSettings
 from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
+from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
 
 BEFORE = (dict(decode_sharpening=0.25, adaptive_margin=False, research=False), dict(mono_prior=False))
 AFTER = ({}, {})
@@ -50,7 +51,7 @@ def main() -> None:
     for name, sim, n, ref in scenes(args.frames):
         for label, (dopts, fopts) in (("before", BEFORE), ("after", AFTER)):
             t0 = time.perf_counter()
-            s = score_sim_tracking(sim, n, DetectorConfig(**dopts), FusionConfig(**fopts), reference=ref)
+            s = score_sim_tracking(sim, n, DetectorSettings(**dopts), FusionSettings(**fopts), reference=ref)
             r = s.row()
             r["wall_s"] = time.perf_counter() - t0
             print(name, label, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)

@@ -33,13 +33,12 @@ from calibration.dataset import load_intrinsics_dir  # noqa: E402
 from calibration.wave import group_moments, read_wave  # noqa: E402
 from calibration.wave_calibration import board_distance_rms, calibrate_wave_cameras  # noqa: E402
 from tracker.detect.detector import TagDetector  # noqa: E402
-from tracker.fuse.pipeline import detector_settings  # noqa: E402
+from tracker.detect.settings import DetectorSettings  # noqa: E402
 from tracker.geometry.transforms import rotation_angle_deg  # noqa: E402
-from tracker.io.config import DetectorConfig  # noqa: E402
-from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.io.rig import read_rig  # noqa: E402
 from tracker.io.scene import read_scene  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
+from tracker.sim.settings import SimCameraSpec, default_sim_settings  # noqa: E402
 from tracker.sim.wave import write_wave_dataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -94,7 +93,7 @@ def sim_rows(tmp: Path) -> list:
     world = SimWorld(base.model_copy(update={"cameras": [*cams, late], "fps": 10.0}))
     ds = write_wave_dataset(world, tmp / "wave_sim", 60, visible_frames={"cam3": 5}, progress=False)
     scene = read_scene(ds / "scene.json")
-    det = TagDetector(detector_settings(DetectorConfig()))
+    det = TagDetector(DetectorSettings())
     waves, _ = read_wave(ds, scene.cameras, Board(scene.board), scene.fps, progress=False,
                          tags=(det, {t.id for t in scene.world_tags}))
     given = load_intrinsics_dir(ds / "intrinsics", scene.cameras)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,14 +25,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_info, md_table, write_section  # noqa: E402
 
-from tracker.detect.detector import DetectorSettings, TagDetector  # noqa: E402
+from tracker.detect.detector import TagDetector  # noqa: E402
 from tracker.detect.roi import RoiDetector  # noqa: E402
-from tracker.sim.settings import default_sim_settings, poor_light  # noqa: E402
+from tracker.detect.settings import DetectorSettings  # noqa: E402
 from tracker.sim.evaluate import cameras_moved_to  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
+from tracker.sim.settings import default_sim_settings, poor_light  # noqa: E402
 
-LIBRARY = replace(DetectorSettings(), crop_contrast_fraction=0.0, search_min_white_black_dn=5)
+LIBRARY = DetectorSettings(crop_contrast_fraction=0.0, search_min_white_black_dn=5)
 RAISED = DetectorSettings()
 
 
@@ -81,7 +81,7 @@ def compare(a: dict, b: dict) -> tuple[int, int, float]:
 
 
 def full_search_ms(frames: dict[str, list[np.ndarray]], decimate: float, threshold: int, repeats: int) -> float:
-    det = TagDetector(replace(DetectorSettings(), quad_decimate=decimate))
+    det = TagDetector(DetectorSettings(quad_decimate=decimate))
     det.set_min_white_black_diff(threshold)
     first = [imgs[0] for imgs in frames.values()]
     times = []

@@ -190,7 +190,8 @@ def capacity_run(ds: Path, detections: dict, n_hosts: int, fps: float, seconds: 
 
 
 def precompute_detections(ds: Path) -> dict:
-    from tracker.detect.detector import DetectorSettings, TagDetector
+    from tracker.detect.detector import TagDetector
+    from tracker.detect.settings import DetectorSettings
     from tracker.live.sources import open_file_source
 
     det = TagDetector(DetectorSettings())
@@ -209,8 +210,8 @@ def main() -> int:
     ap.add_argument("--latency-fps", type=float, default=10.0, help="camera rate of the latency comparison (six "
                     "cameras detect at once there: keep it below what the machine detects)")
     a = ap.parse_args()
-    from tracker.sim.settings import default_sim_settings
     from tracker.sim.dataset import write_dataset
+    from tracker.sim.settings import default_sim_settings
 
     load_before = open("/proc/loadavg").read().split()[:3]
     with tempfile.TemporaryDirectory() as tmp_s:

@@ -101,8 +101,7 @@ def cmd_intrinsics(a: argparse.Namespace) -> int:
 def cmd_extrinsics(a: argparse.Namespace) -> int:
     from calibration.extrinsics import calibrate_extrinsics
     from tracker.detect.detector import TagDetector
-    from tracker.fuse.pipeline import detector_settings
-    from tracker.io.config import DetectorConfig
+    from tracker.detect.settings import DetectorSettings
     from tracker.io.rig import CameraRig, read_intrinsics, write_rig
     from tracker.io.scene import read_scene
     from tracker.live.sources import FolderSource
@@ -119,7 +118,7 @@ def cmd_extrinsics(a: argparse.Namespace) -> int:
     cams = []
     for cam, folder in frames.items():
         src = FolderSource(folder)
-        det = TagDetector(detector_settings(DetectorConfig()))
+        det = TagDetector(DetectorSettings())
         idx = src.indices[:: max(1, len(src.indices) // a.max_frames)][: a.max_frames]
         dets = []
         for i in idx:

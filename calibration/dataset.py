@@ -19,10 +19,9 @@ from calibration.wave_calibration import WaveCalibration, calibrate_wave
 from tracker.align.offsets import OffsetEstimate, estimate_time_offsets
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.errors import DataError
-from tracker.fuse.pipeline import detector_settings
 from tracker.geometry.camera import Intrinsics
-from tracker.io.config import DetectorConfig
 from tracker.io.rig import CameraRig, read_intrinsics, write_intrinsics, write_rig
 from tracker.io.scene import SceneSpec, read_scene
 from tracker.live.sources import IMAGE_SUFFIXES, FolderSource, VideoSource, read_gray
@@ -130,7 +129,7 @@ def detect_world_tags(source: FolderSource, camera: str, detector: TagDetector, 
 
 
 def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsics] | None = None,
-                      detector_cfg: DetectorConfig = DetectorConfig(), model: str = "pinhole",
+                      detector_cfg: DetectorSettings = DetectorSettings(), model: str = "pinhole",
                       max_frames: int = 60, progress: bool = True, refine: bool = False,
                       time_offsets: bool | None = None, offset_frames: int = 300,
                       refine_intrinsics: bool | None = None, rolling_shutter: bool = False
@@ -167,7 +166,7 @@ def calibrate_dataset(dataset: str | Path, intrinsics_given: dict[str, Intrinsic
     sources = dataset_sources(dataset, scene.cameras)
     world_ids = {t.id for t in scene.world_tags}
     joint_sizes = {j.tag_id: j.size_m for j in scene.joints}
-    ds = detector_settings(detector_cfg)
+    ds = detector_cfg
     cams = []
     seen_any: set[int] = set()
     all_dets: dict[str, dict[int, list[TagDetection]]] = {}
@@ -239,7 +238,7 @@ def dataset_intrinsics(dataset: Path, cameras: list[str], given: dict[str, Intri
 
 
 def calibrate_from_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
-                        detector_cfg: DetectorConfig, model: str, progress: bool, refine_intrinsics: bool | None
+                        detector_cfg: DetectorSettings, model: str, progress: bool, refine_intrinsics: bool | None
                         ) -> RigCalibration:
     """Intrinsics from --intrinsics-dir, else calib/, else the wave itself; extrinsics from
     the wave, the world tags seen in it fixing the world frame (calibration/wave_calibration.py)."""

@@ -20,17 +20,16 @@ from calibration.boards import Board, BoardView
 from calibration.bundle import BundleResult, FixedPoints, bundle_adjust, initial_board_poses
 from calibration.camera_graph import BoardPose, board_pose, link_counts, spanning_poses
 from calibration.extrinsics import frame_pose, world_corners
-from calibration.wave_offsets import estimate_wave_offsets, shift_times
 from calibration.intrinsics import IntrinsicsResult, calibrate_views, coverage_grid
 from calibration.wave import BoardNotFound, WaveCamera, WaveView, align_moments, group_moments, observations_by_moment, read_wave
+from calibration.wave_offsets import estimate_wave_offsets, shift_times
 from tracker.align.offsets import OffsetEstimate
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.errors import DataError
-from tracker.fuse.pipeline import detector_settings
 from tracker.geometry.camera import Intrinsics
 from tracker.geometry.transforms import invert_transform, make_transform
-from tracker.io.config import DetectorConfig
 from tracker.io.rig import CameraRig
 from tracker.io.scene import SceneSpec
 from tracker.offline.real_points import board_distance_errors, triangulate_observations
@@ -146,7 +145,7 @@ def _world_fixed_points(cams: dict[str, WaveCamera], intr: dict[str, Intrinsics]
 
 def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, Intrinsics],
                    model: str = "pinhole", refine_intrinsics: bool | None = None, progress: bool = True,
-                   detector_cfg: DetectorConfig = DetectorConfig(), align: str = "interpolate",
+                   detector_cfg: DetectorSettings = DetectorSettings(), align: str = "interpolate",
                    time_offsets: bool | None = None) -> WaveCalibration:
     """Calibrate every camera of scene.cameras that the wave links; the others are left out
     with their reason (DataError only when no two cameras can be calibrated). align: how the
@@ -159,7 +158,7 @@ def calibrate_wave(dataset: Path, scene: SceneSpec, intrinsics_given: dict[str, 
         raise DataError(f"{dataset / 'scene.json'}: a wave/ folder needs the 'board' block (which board was waved)")
     board = Board(scene.board)
     world_ids = {t.id for t in scene.world_tags}
-    det = TagDetector(detector_settings(detector_cfg)) if world_ids else None
+    det = TagDetector(detector_cfg) if world_ids else None
     cams, left_out = read_wave(dataset, scene.cameras, board, scene.fps, progress, (det, world_ids) if det else None)
     if not cams and left_out and all(isinstance(e, BoardNotFound) for e in left_out.values()):
         raise DataError(f"{dataset / 'wave'}: the board ({board.describe()}) was never found in any camera's frames "

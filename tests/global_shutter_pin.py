@@ -21,13 +21,13 @@ def _hex(a) -> list[str]:
 def offline_record(tmp: Path) -> list:
     from tracker.align.timeline import align_sequence
     from tracker.fuse.noise import NoiseModel
-    from tracker.fuse.pipeline import fuse_frameset, fusion_settings
-    from tracker.io.config import FusionConfig
-    from tracker.sim.settings import default_sim_settings
+    from tracker.fuse.settings import FusionSettings
+    from tracker.fuse.stage import fuse_frameset
     from tracker.io.rig import read_rig
     from tracker.io.scene import read_scene
     from tracker.offline.track import dataset_sources, dataset_timestamps, detect_timelines
     from tracker.sim.dataset import write_dataset
+    from tracker.sim.settings import default_sim_settings
 
     base = default_sim_settings()
     cams = [c.model_copy(update=dict(phase_s=i * PERIOD / 3, timestamp_jitter_s=0.0005,
@@ -40,7 +40,7 @@ def offline_record(tmp: Path) -> list:
     scene = read_scene(ds / "scene.json")
     sources = dataset_sources(ds, scene.cameras)
     timelines = detect_timelines(rig, scene, sources, dataset_timestamps(ds, sources), scene.fps, progress=False)
-    fusion = fusion_settings(FusionConfig())
+    fusion = FusionSettings()
     noise = NoiseModel.from_cameras(rig.cameras, fusion.pixel_sigma_px)
     out = []
     for mode in ("interpolate", "predict"):

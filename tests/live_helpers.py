@@ -142,8 +142,8 @@ class FaultySource:
 
 def sim_pipeline(sim, frames, fps: float = 30.0, wrap=None):
     """A LivePipeline over simulated cameras, each source optionally wrapped."""
-    from tracker.fuse.pipeline import Tracker, detector_settings
-    from tracker.io.config import DetectorConfig
+    from tracker.detect.settings import DetectorSettings
+    from tracker.fuse.pipeline import Tracker
     from tracker.live.pipeline import LivePipeline
     from tracker.sim.live import sim_sources
     from tracker.sim.scene import SimWorld
@@ -153,7 +153,7 @@ def sim_pipeline(sim, frames, fps: float = 30.0, wrap=None):
     if wrap:
         sources = [wrap(s) for s in sources]
     tracker = Tracker(world.rig, world.scene_spec())
-    return LivePipeline(tracker, sources, detector_settings(DetectorConfig())), world, sources
+    return LivePipeline(tracker, sources, DetectorSettings()), world, sources
 
 
 class BusyCores:

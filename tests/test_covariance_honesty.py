@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import FrameSet
-from tracker.fuse.fusion import FusionSettings
+from tracker.detect.settings import DetectorSettings
 from tracker.fuse.noise import NoiseModel, RunningNoise
-from tracker.fuse.pipeline import Tracker, fuse_frameset
+from tracker.fuse.pipeline import Tracker
+from tracker.fuse.settings import FusionSettings
+from tracker.fuse.stage import fuse_frameset
 from tracker.geometry.camera import Camera, Intrinsics, look_at
 from tracker.geometry.mono import mono_position
 from tracker.geometry.transforms import make_transform, rotvec_to_matrix, tag_corners_local, transform_points
@@ -29,11 +31,10 @@ from tracker.geometry.triangulation import (
     project_points,
     triangulate_lsq,
 )
-from tracker.io.config import DetectorConfig, FusionConfig
-from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
 from tracker.sim.cache import cache_root, cached_sim_frames
 from tracker.sim.realism import realistic_rig
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import SimOcclusion, default_sim_settings, poor_light
 
 Z_MEDIAN, Z_P96 = 1.538, 2.9  # of sqrt(chi2_3)
 N_SETS = 24
@@ -214,7 +215,7 @@ def test_mono_covariance_honest_on_the_occluded_wrist():
     n = 16
     world = SimWorld(sim)
     frames = cached_sim_frames(sim, n, cache_dir=cache_root() / "tests", progress=False)
-    tracker = Tracker(world.rig, sim.scene_spec(), DetectorConfig(), FusionConfig())
+    tracker = Tracker(world.rig, sim.scene_spec(), DetectorSettings(), FusionSettings())
     z = []
     try:
         for f in range(n):

@@ -7,15 +7,16 @@ import cv2
 import numpy as np
 import pytest
 
-from tracker.detect.detector import APRILTAG_TO_OPENCV_PX, DetectorSettings, TagDetector
+from tracker.detect.detector import APRILTAG_TO_OPENCV_PX, TagDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.geometry.transforms import (
     make_transform,
     tag_corners_local,
     transform_points,
 )
-from tracker.sim.settings import default_sim_settings
 from tracker.sim.render import finish_image, render_ideal
 from tracker.sim.scene import SimWorld, tag_quad
+from tracker.sim.settings import default_sim_settings
 
 
 def read_expected(path):

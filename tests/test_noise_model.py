@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import FrameSet
-from tracker.fuse.fusion import FusionSettings
 from tracker.fuse.noise import NoiseModel, RunningNoise
-from tracker.fuse.pipeline import fuse_frameset
+from tracker.fuse.settings import FusionSettings
+from tracker.fuse.stage import fuse_frameset
 from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
-from tracker.sim.settings import default_sim_settings
 from tracker.io.rig import CameraRig
 from tracker.sim.evaluate import dlt_center_errors
 from tracker.sim.realism import knocked, reprojection_rms_px, spoilt_views, working_volume
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import default_sim_settings
 
 N_SETS = 24
 
@@ -186,5 +186,5 @@ def test_rig_file_residual_scale_key(tmp_path):
     path.write_text(yaml.safe_dump(d))
     with pytest.raises(CalibrationFileError, match=r"cameras\.cam2: residual_scale_px: expected a positive number"):
         read_rig(path)
-    with pytest.raises(ValueError, match="fusion.gate: expected one of"):
+    with pytest.raises(ValueError, match="gate\n  Input should be 'chi2' or 'threshold'"):
         FusionSettings(gate="strict")

@@ -29,8 +29,9 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import FrameSet, TagDetection
-from tracker.fuse.fusion import FusionSettings, fuse_joints
+from tracker.fuse.fusion import fuse_joints
 from tracker.fuse.noise import NoiseModel, RunningNoise
+from tracker.fuse.settings import FusionSettings
 from tracker.fuse.track_prior import JointTracks
 from tracker.geometry.camera import Camera
 from tracker.io.rig import CameraRig
@@ -205,8 +206,8 @@ def test_kernel_compiles_once():
     from tracker.fuse.nview_kernel import nview_set
 
     rng = np.random.default_rng(0)
-    from tracker.sim.settings import default_sim_settings
     from tracker.sim.scene import true_rig
+    from tracker.sim.settings import default_sim_settings
 
     cams = true_rig(default_sim_settings()).cameras
     for n_cams in (2, 3):
@@ -253,11 +254,13 @@ def test_small_linalg_matches_numpy():
 
 
 def test_config_switch():
-    from tracker.fuse.pipeline import fusion_settings
-    from tracker.io.config import FusionConfig
+    """The config file's fusion.compiled is what fusion reads (one settings type)."""
+    from tracker.io.config import ArmtrackConfig
+    from tracker.sim.settings import default_sim_settings
 
-    assert fusion_settings(FusionConfig()).compiled
-    assert not fusion_settings(FusionConfig(compiled=False)).compiled
+    sim = default_sim_settings().model_dump()
+    assert ArmtrackConfig.model_validate({"sim": sim}).fusion.compiled
+    assert not ArmtrackConfig.model_validate({"sim": sim, "fusion": {"compiled": False}}).fusion.compiled
 
 
 def test_ahead_of_time_warm_up_fuses_its_synthetic_tag():

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import JointEstimate
-from tracker.detect.detector import DetectorSettings
 from tracker.detect.research import Researcher, diagnose
 from tracker.detect.roi import RoiDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.fuse.track_prior import with_link_prior
-from tracker.sim.settings import default_sim_settings, poor_light
 from tracker.sim.cache import cached_sim_frames
 from tracker.sim.evaluate import cameras_moved_to, score_sim_tracking
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import default_sim_settings, poor_light
 
 FRAMES = 20
 

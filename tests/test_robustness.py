@@ -255,7 +255,8 @@ def test_recording_survives_sigkill(tmp_path):
 
 # ---------------------------------------------------------------------------- geometry properties
 from tracker.datatypes import TagDetection  # noqa: E402
-from tracker.fuse.fusion import FusionSettings, fuse_joint  # noqa: E402
+from tracker.fuse.fusion import fuse_joint  # noqa: E402
+from tracker.fuse.settings import FusionSettings  # noqa: E402
 from tracker.geometry.camera import Camera, Intrinsics, look_at  # noqa: E402
 from tracker.geometry.transforms import (  # noqa: E402
     make_transform,
@@ -396,8 +397,8 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
     camera is "failed" with an error that says what to do; the other cameras measure on."""
     import threading
 
-    from tracker.fuse.pipeline import Tracker, detector_settings
-    from tracker.io.config import DetectorConfig
+    from tracker.detect.settings import DetectorSettings
+    from tracker.fuse.pipeline import Tracker
     from tracker.live.pipeline import LivePipeline
     from tracker.sim.live import SimCameras
     from tracker.sim.scene import SimWorld
@@ -405,7 +406,7 @@ def test_a_source_that_cannot_go_to_a_process_fails_that_camera_only(frames):
     world = SimWorld(SIM)
     sim = SimCameras(world, 30.0, frames=frames, progress=False, for_processes=True)
     sim.sources[2].handle = threading.Lock()  # not picklable
-    pipeline = LivePipeline(Tracker(world.rig, world.scene_spec()), sim.sources, detector_settings(DetectorConfig()),
+    pipeline = LivePipeline(Tracker(world.rig, world.scene_spec()), sim.sources, DetectorSettings(),
                             camera_workers="process", camera_nice=3)
     pipeline.sim = sim
     pipeline.start()

@@ -2,12 +2,13 @@
 
 import numpy as np
 
-from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.detector import TagDetector
 from tracker.detect.roi import RoiDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.geometry.transforms import tag_corners_local, transform_points
-from tracker.sim.settings import default_sim_settings
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import default_sim_settings
 
 
 def test_roi_search_matches_the_full_frame_search_and_recovers_lost_tags():
@@ -98,11 +99,10 @@ def test_raised_thresholds_find_the_same_tags_with_the_same_corners():
     nominal scene and in a dark one (25% light,
     noise 6 grey levels, motion blur: contrast ~50), the same tags, the same corners to the
     bit, as at the library's threshold everywhere."""
-    from dataclasses import replace
 
     from tracker.sim.settings import poor_light
 
-    library = replace(DetectorSettings(), crop_contrast_fraction=0.0, search_min_white_black_dn=5)
+    library = DetectorSettings(crop_contrast_fraction=0.0, search_min_white_black_dn=5)
     for sim in (default_sim_settings(frames=24, seed=1),
                 poor_light(default_sim_settings(frames=24, seed=1, move_frames=8, hold_frames=3)).model_copy(
                     update={"light_level": 0.25})):
@@ -135,9 +135,8 @@ def test_a_tag_darker_than_its_measured_contrast_is_found_by_the_retry():
 
 
 def replace_settings(**kw) -> DetectorSettings:
-    from dataclasses import replace
 
-    return replace(DetectorSettings(), **kw)
+    return DetectorSettings(**kw)
 
 
 def test_the_quad_threshold_parameters_are_where_the_detector_reads_them():

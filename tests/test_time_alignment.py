@@ -16,14 +16,15 @@ from tracker.align.timeline import (
 )
 from tracker.datatypes import TagDetection
 from tracker.errors import DataError
-from tracker.io.config import FusionConfig, SyncConfig
-from tracker.sim.settings import default_sim_settings
+from tracker.fuse.settings import FusionSettings
+from tracker.io.config import SyncConfig
 from tracker.io.poses import read_poses
 from tracker.io.rig import read_rig, write_rig
 from tracker.io.timestamps import read_timestamps
 from tracker.offline.track import track_dataset
 from tracker.sim.dataset import write_dataset
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import default_sim_settings
 
 PERIOD = 1 / 30
 OFFSET_S = 0.007  # cam1's capture times are this late, unknown to the tracker
@@ -198,7 +199,7 @@ def test_covariance_grows_with_the_time_gap_honestly(tmp_path):
     ds = write_dataset(sim, tmp_path / "fast", with_calib=False, progress=False)
     world = SimWorld(sim)
     # the renderer's corner noise is ~0.1 px: the floor the covariance assumes at least
-    fusion = FusionConfig(pixel_sigma_px=0.1)
+    fusion = FusionSettings(pixel_sigma_px=0.1)
 
     def moving_nees(path):
         out = []

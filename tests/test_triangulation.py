@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import TagDetection
-from tracker.fuse.fusion import FusionSettings, fuse_joint
+from tracker.fuse.fusion import fuse_joint
+from tracker.fuse.settings import FusionSettings
 from tracker.geometry.transforms import (
     make_transform,
     matrix_to_quat_xyzw,
@@ -21,8 +22,8 @@ from tracker.geometry.triangulation import (
     triangulate_dlt,
     triangulate_lsq,
 )
-from tracker.sim.settings import default_sim_settings
 from tracker.sim.scene import true_rig
+from tracker.sim.settings import default_sim_settings
 
 RIG = true_rig(default_sim_settings())
 SIZE = 0.06
@@ -203,8 +204,8 @@ def test_square_fit_reaches_the_scipy_minimum(loss):
     cost (noisy corners, one view with a 3 px offset so that the Huber loss is active)."""
     from scipy.optimize import least_squares
 
-    from tracker.geometry.transforms import matrix_to_rotvec
     from tracker.geometry.square_fit import _square_residuals, fit_tag_square
+    from tracker.geometry.transforms import matrix_to_rotvec
 
     rng = np.random.default_rng(5)
     local = tag_corners_local(SIZE)

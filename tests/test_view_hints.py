@@ -7,16 +7,17 @@ import pytest
 from live_helpers import LIVE_SIM, wait_until
 
 from tracker.datatypes import FrameSet
-from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.detector import TagDetector
 from tracker.detect.roi import RoiDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.fuse.pipeline import Tracker
 from tracker.geometry.transforms import tag_corners_local, transform_points
 from tracker.io.config import ArmtrackConfig
-from tracker.sim.settings import default_sim_settings
 from tracker.live.hints import ViewHints
 from tracker.live.service import build_pipeline
 from tracker.sim.dataset import SimRenderer
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import default_sim_settings
 
 HIDDEN = range(6, 16)  # frames in which cam0 does not see joint 2's tag
 

@@ -12,10 +12,10 @@ import pytest
 from tracker.datatypes import TagDetection
 from tracker.errors import ConfigError, DataError
 from tracker.io.config import ArmtrackConfig, ZenohConfig
-from tracker.sim.settings import default_sim_settings
 from tracker.net.clock import ClockFilter, ClockSample, best_estimate
 from tracker.net.encoding import decode_frame, encode_frame
 from tracker.net.session import open_session, zenoh_config, zenoh_settings
+from tracker.sim.settings import default_sim_settings
 from tests.live_helpers import free_port, wait_until
 
 
@@ -211,7 +211,7 @@ def test_hints_reach_a_host_cameras_roi_detector():
     """The fusion node's cross-camera hints for a remote camera (tracker/live/hints.py) go
     to its host over Zenoh (camera/<name>/hints) and into that camera's ROI detector, the
     numbers as sent; a malformed message is refused without harm (real session pair)."""
-    from tracker.detect.detector import DetectorSettings
+    from tracker.detect.settings import DetectorSettings
     from tracker.live.handoff import DropOldestQueue
     from tracker.live.worker import CameraWorker, make_live_detector
     from tracker.net.encoding import decode_hints, encode_hints

@@ -14,7 +14,7 @@ import pytest
 
 from tests.live_helpers import free_port, wait_until
 from tests.zenoh_helpers import CAMS, Collector, start_host, stop, write_configs
-from tracker.fuse.pipeline import fuse_frameset
+from tracker.fuse.stage import fuse_frameset
 from tracker.io.config import load_config
 from tracker.io.poses import to_json_bytes
 from tracker.live.service import build_pipeline

@@ -17,7 +17,7 @@ DEFAULT_SIM_CONFIG = "configs/sim.yaml"
 
 
 def _methods(s: str) -> list[str]:
-    from tracker.fuse.fusion import METHODS
+    from tracker.fuse.settings import METHODS
 
     ms = [m.strip() for m in s.split(",") if m.strip()]
     bad = [m for m in ms if m not in METHODS]
@@ -28,8 +28,8 @@ def _methods(s: str) -> list[str]:
 
 def cmd_sim(a: argparse.Namespace) -> int:
     from tracker.io.config import load_config
-    from tracker.sim.settings import default_sim_settings
     from tracker.sim.dataset import write_dataset
+    from tracker.sim.settings import default_sim_settings
 
     if a.config:
         cfg = load_config(a.config)

@@ -11,49 +11,19 @@ from __future__ import annotations
 
 import ctypes
 import logging
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import pupil_apriltags
 
 from tracker.datatypes import TagDetection
+from tracker.detect.settings import DetectorSettings
 
 log = logging.getLogger("armtrack.detector")
 
 APRILTAG_TO_OPENCV_PX = -0.5
 NOMINAL_CONTRAST_DN = 200.0  # white - black of a well-lit print (the simulator's 25 / 225)
 MIN_MARGIN_FRACTION = 0.3  # the adaptive threshold never goes below this fraction of the configured one
-
-
-@dataclass(frozen=True)
-class DetectorSettings:
-    family: str = "tag36h11"
-    nthreads: int = 1
-    quad_decimate: float = 2.0
-    quad_sigma: float = 0.0
-    refine_edges: bool = True
-    # 1.0, not the library's 0.25: it only sharpens the bit samples that decoding reads (corners
-    # are unchanged) and lifts the margins of dim, blurred tags from ~25 to > 100 (poor-light
-    # scene, benchmarks/results.md poor_light)
-    decode_sharpening: float = 1.0
-    max_hamming: int = 0
-    min_decision_margin: float = 20.0
-    subpixel_refine: bool = False  # cv2.cornerSubPix on the corners (see benchmarks/results.md)
-    subpixel_window_px: int = 3
-    # the margin threshold scales with the tag's own contrast (white - black grey levels, of
-    # NOMINAL_CONTRAST_DN at full light): a dim tag's margins are proportionally lower
-    adaptive_margin: bool = True
-    # re-search a wanted tag missing near where it was predicted (tracker/detect/research.py)
-    research: bool = True
-    # ROI crops (tracker/detect/roi.py) of tags whose contrast is known: AprilTag's
-    # min_white_black_diff (library 5 grey levels) set to this fraction of the tag's contrast
-    # (0: the library's value). See TagDetector.set_min_white_black_diff.
-    crop_contrast_fraction: float = 0.5
-    # the ROI tracker's full-frame searches (tags of unknown contrast): min_white_black_diff in
-    # grey levels, half the contrast under which a tag is "too dark" (research.MIN_CONTRAST_DN);
-    # 140 -> 10 ms a full-resolution search of a simulated frame (flat background, noise 2 DN)
-    search_min_white_black_dn: int = 15
 
 
 class _QuadThreshParams(ctypes.Structure):

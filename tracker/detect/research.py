@@ -15,13 +15,14 @@ blur (Gaussian sigma, px, from its sharpest edge), and for a missing one the lik
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, DetectorSettings, TagDetector, tag_contrast_dn
+from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, TagDetector, tag_contrast_dn
+from tracker.detect.settings import DetectorSettings
 
 RESCUE_SHARPENING = 2.0
 RESCUE_MARGIN = 5.0
@@ -33,9 +34,9 @@ SQRT_2PI = float(np.sqrt(2 * np.pi))
 
 
 def rescue_settings(s: DetectorSettings) -> DetectorSettings:
-    return replace(s, quad_decimate=1.0, decode_sharpening=max(s.decode_sharpening, RESCUE_SHARPENING),
-                   min_decision_margin=min(s.min_decision_margin, RESCUE_MARGIN), adaptive_margin=False,
-                   quad_sigma=max(s.quad_sigma, RESCUE_QUAD_SIGMA))
+    return s.model_copy(update=dict(quad_decimate=1.0, decode_sharpening=max(s.decode_sharpening, RESCUE_SHARPENING),
+                                    min_decision_margin=min(s.min_decision_margin, RESCUE_MARGIN),
+                                    adaptive_margin=False, quad_sigma=max(s.quad_sigma, RESCUE_QUAD_SIGMA)))
 
 
 def blur_sigma_px(gray: np.ndarray, box: tuple[int, int, int, int], contrast_dn: float) -> float:
@@ -124,7 +125,7 @@ class Researcher:
         # each finds some the others miss): smoothed quads, plain, and the crop upsampled x2
         rs = rescue_settings(settings)
         smoothed = TagDetector(rs)
-        plain = TagDetector(replace(rs, quad_sigma=0.0))  # one detector for both plain passes (~0.1 s to make)
+        plain = TagDetector(rs.model_copy(update={"quad_sigma": 0.0}))  # one detector for both plain passes (~0.1 s to make)
         self._detectors = (smoothed, plain)
         self.passes = [(smoothed, 1), (plain, 1), (plain, 2)]
         self.detector = smoothed

@@ -22,14 +22,14 @@ from __future__ import annotations
 import os
 import threading
 import time
-from dataclasses import replace
 
 import cv2
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, DetectorSettings, TagDetector
+from tracker.detect.detector import LIBRARY_MIN_WHITE_BLACK_DIFF, TagDetector
 from tracker.detect.research import Researcher, TagDiagnostic, diagnose, tag_size_px
+from tracker.detect.settings import DetectorSettings
 
 TRACK_MAX_AGE = 3  # frames a lost tag's predicted position is searched again (its own track)
 DIAG_EVERY = 30  # frames between the diagnostics of tags that are found (cheap, but not on every frame)
@@ -109,8 +109,8 @@ class RoiDetector:
                  retry_interval_s: float = 1.0, grow: float = 0.6, min_pad_px: int = 16, phase: int = 0,
                  discover_async: bool = True, retry_max_s: float = 4.0):
         self.full = TagDetector(settings)
-        self.fine = TagDetector(replace(settings, quad_decimate=1.0)) if settings.quad_decimate > 1 else self.full
-        self.crop = TagDetector(replace(settings, quad_decimate=1.0))
+        self.fine = TagDetector(settings.model_copy(update={"quad_decimate": 1.0})) if settings.quad_decimate > 1 else self.full
+        self.crop = TagDetector(settings.model_copy(update={"quad_decimate": 1.0}))
         for searcher in {id(self.full): self.full, id(self.fine): self.fine}.values():
             searcher.set_min_white_black_diff(settings.search_min_white_black_dn)
         self.wanted = set(wanted)

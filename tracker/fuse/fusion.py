@@ -25,7 +25,8 @@ from tracker.geometry.square_fit import fit_tag_squares, kabsch
 from tracker.fuse.noise import NoiseModel, tag_side_px
 from tracker.fuse.nview_compiled import fuse_nview_compiled
 from tracker.fuse.views import JointViews, undistorted_joint_views, unit_rays
-from tracker.fuse.stat_gate import DEFAULT_TAIL, prior_arrays, select_views_chi2
+from tracker.fuse.settings import METHODS, FusionSettings
+from tracker.fuse.stat_gate import prior_arrays, select_views_chi2
 from tracker.geometry.triangulation import (
     depths,
     max_ray_angle_deg,
@@ -41,53 +42,6 @@ from tracker.geometry.triangulation import (
     triangulate_points_dlt,
     two_view_residuals,
 )
-
-METHODS = ("nview", "pairwise_centroid")
-GATES = ("chi2", "threshold")
-
-
-@dataclass(frozen=True)
-class FusionSettings:
-    """gate_px: a view whose reprojection residual exceeds this is an outlier (pixels).
-    min_ray_angle_deg: camera pairs whose rays meet at less than this are degenerate.
-    max_position_sigma_m: an estimate whose largest standard deviation exceeds this is not
-    reported (metres). use_corners: nview fits the tag square to its corners."""
-
-    gate_px: float = 3.0
-    min_ray_angle_deg: float = 2.0
-    max_position_sigma_m: float = 0.05
-    use_corners: bool = True
-    robust_f_scale_px: float = 1.0  # the Huber threshold of gate "threshold" (px)
-    # gate "chi2": views judged by each camera's noise (tracker/fuse/noise.py, stat_gate.py),
-    # dropped only when the others agree significantly better without them (at this rate),
-    # Huber at robust_k sigma of each view; "threshold": every view within gate_px, as before
-    gate: str = "chi2"
-    false_rejection_rate: float = 1e-3
-    gate_tail: float = DEFAULT_TAIL  # the chi2 test is on residuals / (gate_tail x sigma): stat_gate.py
-    # Huber at robust_k sigma of each corner, chosen on the realistic simulator (2.5 cost the
-    # 4-camera accuracy, 5 the rejection of a corner 5 px off)
-    robust_k: float = 4.5
-    allow_mono: bool = True
-    # the pixel noise the covariances assume at least (the residuals raise it when they show
-    # more); AprilTag corners on sharp images are ~0.1 px, 0.3 px keeps 2-view covariances honest
-    pixel_sigma_px: float = 0.3
-    # nview with gate chi2 and the corners through the compiled per-set kernel
-    # (tracker/fuse/nview_kernel.py); False: the numpy path, its reference
-    compiled: bool = True
-    # the Tracker passes each joint's track prediction to the gate, which then prefers, among
-    # passing subsets of one size, the one nearest it (stat_gate.py). Off: on the realistic
-    # simulator (3 cameras, a whole tag 5 px off) it turned p96 15.5 -> 0.86 mm with
-    # gate_tail 1 but made the default tail 2 worse (median 0.89 -> 3.1 mm): there the 5 px
-    # view passes with all three, and the prediction (8-24 mm off) is no guide
-    track_tiebreak: bool = False
-
-    def __post_init__(self) -> None:
-        if self.gate not in GATES:
-            raise ValueError(f"fusion.gate: expected one of {GATES}, got {self.gate!r}")
-        if not 0 < self.false_rejection_rate < 1:
-            raise ValueError(f"fusion.false_rejection_rate: expected a probability in (0, 1), got "
-                             f"{self.false_rejection_rate}")
-
 
 def _orientation_from_corners(v: JointViews, local: np.ndarray) -> np.ndarray | None:
     X = triangulate_points_dlt(v.Ms, v.corners_uv)

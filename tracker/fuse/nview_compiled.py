@@ -8,18 +8,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tracker.datatypes import JointEstimate
 from tracker.fuse.noise import REF_SIDE_PX, NoiseModel
 from tracker.fuse.nview_kernel import CENTRE_ONLY, FITTED, MONO_ALL, MONO_USED, nview_set
+from tracker.fuse.settings import FusionSettings
 from tracker.fuse.stat_gate import chi2_limits
 from tracker.fuse.views import JointViews
-
-if TYPE_CHECKING:
-    from tracker.fuse.fusion import FusionSettings
 
 MAX_VIEWS = 16  # stat_gate.select_views_chi2's limit
 MAX_ITER = 20  # square_fit.fit_tag_squares' default

@@ -26,17 +26,10 @@ from itertools import combinations
 import numpy as np
 from scipy.stats import chi2
 
+from tracker.fuse.settings import DEFAULT_TAIL  # the chi2 test's tail: why 2, there
 from tracker.geometry.triangulation import dehomogenise, select_views_batch
 
 DEFAULT_ALPHA = 1e-3  # the stated false-rejection rate: one good point in a thousand loses a view
-# Real rigs' residuals are heavy-tailed (calibration error that varies over the image, motion
-# between free-running exposures): on caliscope-4cam chi2/dof has p90 6.9 where a Gaussian of
-# the learnt scale gives 2.1, and a test on that scale (tail 1) dropped 15% of the views and
-# took the board-distance error from 0.86 (DLT) to 1.40 mm RMS. The test's null is therefore a
-# Gaussian of DEFAULT_TAIL times each view's scale. Measured (tests/test_noise_model.py,
-# test_real_rigs.py): tail 2 keeps caliscope at 0.82 mm and rejects a whole tag 5 px off with
-# four cameras; tail 3 (0.74 mm there) lets that outlier in.
-DEFAULT_TAIL = 2.0
 
 
 @lru_cache(maxsize=16)

@@ -15,7 +15,8 @@ import time
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.fuse.fusion import FusionSettings, fuse_joints
+from tracker.fuse.fusion import fuse_joints
+from tracker.fuse.settings import FusionSettings
 from tracker.geometry.camera import Camera, Intrinsics, look_at
 from tracker.geometry.transforms import make_transform, tag_corners_local, transform_points
 

@@ -16,8 +16,10 @@ from pydantic import (
     model_validator,
 )
 
+from tracker.detect.settings import DetectorSettings
 from tracker.errors import ConfigError, format_validation_error, load_yaml_file
-from tracker.io.scene import SceneSpec, TagFamily, read_scene
+from tracker.fuse.settings import FusionSettings
+from tracker.io.scene import SceneSpec, read_scene
 from tracker.sim.settings import SimSettings
 
 
@@ -26,58 +28,6 @@ class _Strict(BaseModel):
 
 
 # ---------------------------------------------------------------------------- tracking
-class DetectorConfig(_Strict):
-    family: TagFamily = "tag36h11"
-    nthreads: int = Field(default=1, ge=1)
-    quad_decimate: float = Field(default=2.0, ge=1.0)
-    quad_sigma: float = Field(default=0.0, ge=0.0)
-    refine_edges: bool = True
-    decode_sharpening: float = Field(default=1.0, ge=0.0)
-    max_hamming: int = Field(default=0, ge=0, le=3)
-    min_decision_margin: float = Field(default=20.0, ge=0.0)
-    subpixel_refine: bool = False
-    subpixel_window_px: int = Field(default=3, ge=2)
-    adaptive_margin: bool = Field(default=True, description="the margin threshold scales with each tag's contrast")
-    research: bool = Field(default=True, description="a wanted tag missing where it was predicted is searched for "
-                           "again there with settings for weak tags (full resolution, sharpening 2, low margin)")
-    crop_contrast_fraction: float = Field(
-        default=0.5, ge=0.0, lt=1.0, description="ROI crops of tags whose contrast is known skip the pixels whose "
-        "neighbourhood spreads less than this fraction of it (AprilTag's min_white_black_diff; 1.6x cheaper "
-        "detection per frame, the same corners); a tag missed so is searched again at the library's value; 0: always the library's")
-    search_min_white_black_dn: int = Field(
-        default=15, ge=0, le=255, description="the ROI tracker's full-frame searches skip pixels whose neighbourhood "
-        "spreads fewer grey levels than this (AprilTag's min_white_black_diff, library 5): half the contrast of a tag "
-        "too dark to read (30); 10x cheaper searches on a flat background")
-
-
-class FusionConfig(_Strict):
-    method: Literal["nview", "pairwise_centroid"] = "nview"
-    gate_px: float = Field(default=3.0, gt=0)
-    min_ray_angle_deg: float = Field(default=2.0, ge=0)
-    max_position_sigma_m: float = Field(default=0.05, gt=0)
-    use_corners: bool = True
-    allow_mono: bool = True
-    pixel_sigma_px: float = Field(default=0.3, gt=0, description="gate threshold: pixel noise the covariances assume "
-                                  "at least; gate chi2: a camera's residual scale when the rig file gives none")
-    gate: Literal["chi2", "threshold"] = Field(
-        default="chi2", description="chi2: each view judged against its camera's residual scale (rig file "
-        "residual_scale_px, then learnt while measuring) and dropped only when the others agree significantly better "
-        "without it; threshold: every view within gate_px (the older rule)")
-    false_rejection_rate: float = Field(default=1e-3, gt=0, lt=1, description="chi2 gate: the probability that a "
-                                        "good point loses a view")
-    mono_prior: bool = Field(default=True, description="a one-view (mono) estimate also uses the joint's recent "
-                             "multi-view track (position, velocity) for the depth one view measures poorly")
-    calibration_check_px: float = Field(default=0.15, gt=0, description="camera pairs whose tag centres, triangulated "
-                                        "from the pair alone, reproject worse than this (median px) and than 4x the "
-                                        "best pair disagree; a camera in no agreeing pair is calibration suspect")
-    compiled: bool = Field(default=True, description="nview with gate chi2 and the corners runs as one compiled call "
-                           "per frame set (numba, tracker/fuse/nview_kernel.py); false: the numpy path, the same maths "
-                           "(its reference, kept for comparison)")
-    track_tiebreak: bool = Field(default=False, description="nview's chi2 gate: among passing view subsets of one "
-                                 "size, the one whose point is nearest the joint's track prediction (experimental: "
-                                 "helps only where the gate already rejects the full set; see FusionSettings)")
-
-
 class CameraSourceConfig(_Strict):
     source: str = Field(description="image folder, video file, device index ('0'), URL (rtsp://, http://), 'sim', "
                         "or zenoh://<rig>/<camera>: a camera of an `armtrack camera` host, over Zenoh")
@@ -192,8 +142,8 @@ class ArmtrackConfig(_Strict):
     scene_file: str | None = None
     cameras: dict[str, CameraSourceConfig] = Field(default_factory=dict)
     fps: float | None = Field(default=None, gt=0, description="frame rate of file sources (timestamps = frame / fps)")
-    detector: DetectorConfig = Field(default_factory=DetectorConfig)
-    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    detector: DetectorSettings = Field(default_factory=DetectorSettings)
+    fusion: FusionSettings = Field(default_factory=FusionSettings)
     sync: SyncConfig = Field(default_factory=SyncConfig)
     live: LiveConfig = Field(default_factory=LiveConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
@@ -244,6 +194,6 @@ def load_config(path: str | Path) -> ArmtrackConfig:
 
 
 __all__ = [
-    "ArmtrackConfig", "CameraSourceConfig", "DetectorConfig", "FusionConfig", "LiveConfig", "ServerConfig",
+    "ArmtrackConfig", "CameraSourceConfig", "LiveConfig", "ServerConfig",
     "SyncConfig", "ZenohConfig", "ZenohTlsConfig", "load_config",
 ]

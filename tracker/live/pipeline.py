@@ -26,7 +26,7 @@ import numpy as np
 from tracker.align.aligner import AlignedSet, TimeAligner
 from tracker.align.rolling import rolling_shutter
 from tracker.datatypes import FrameSet
-from tracker.detect.detector import DetectorSettings
+from tracker.detect.settings import DetectorSettings
 from tracker.errors import ConfigError
 from tracker.fuse.pipeline import Tracker
 from tracker.io.config import SyncConfig

@@ -22,7 +22,7 @@ import signal
 import threading
 import time
 
-from tracker.detect.detector import DetectorSettings
+from tracker.detect.settings import DetectorSettings
 from tracker.live.handoff import DropOldestQueue, PipeWriter
 from tracker.live.worker import MP_CONTEXT, CameraFrame, CameraStatus, CameraWorker, LiveSource, make_live_detector
 

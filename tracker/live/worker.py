@@ -21,8 +21,9 @@ from typing import Protocol
 import numpy as np
 
 from tracker.datatypes import TagDetection
-from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.detector import TagDetector
 from tracker.detect.roi import RoiDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.live.handoff import DropOldestQueue
 
 log = logging.getLogger("armtrack.live")

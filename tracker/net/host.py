@@ -16,7 +16,7 @@ import logging
 import socket
 import threading
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 
 import numpy as np
 
@@ -156,10 +156,9 @@ class CameraHost:
 
     def __init__(self, cfg: ArmtrackConfig, cameras: list[str] | None = None, epoch: float | None = None,
                  roi_tracking: bool = True):
-        from tracker.fuse.pipeline import detector_settings
+        from tracker.io.rig import read_rig
         from tracker.live.process import CameraProcess
         from tracker.live.service import local_source
-        from tracker.io.rig import read_rig
 
         names = cameras or list(cfg.cameras)
         unknown = [n for n in names if n not in cfg.cameras]
@@ -172,9 +171,9 @@ class CameraHost:
             raise ConfigError("config: 'cameras' names no camera for this host")
         rig = read_rig(cfg.resolve(cfg.rig)) if cfg.rig else None
         scene = cfg.scene_spec()
-        settings = detector_settings(cfg.detector)
+        settings = cfg.detector
         if settings.family != scene.tag_family:  # the scene's tag family wins, as in the Tracker
-            settings = replace(settings, family=scene.tag_family)
+            settings = settings.model_copy(update={"family": scene.tag_family})
         wanted = {j.tag_id for j in scene.joints} if roi_tracking else set()
         epoch = time.monotonic() if epoch is None else epoch
         self.hostname = socket.gethostname()

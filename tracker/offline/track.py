@@ -22,9 +22,12 @@ from tracker.align.timeline import (
     tags_by_id,
 )
 from tracker.datatypes import FrameSet
+from tracker.detect.settings import DetectorSettings
 from tracker.errors import DataError
-from tracker.fuse.pipeline import Tracker, fuse_frameset
-from tracker.io.config import ArmtrackConfig, DetectorConfig, FusionConfig, SyncConfig
+from tracker.fuse.pipeline import Tracker
+from tracker.fuse.settings import FusionSettings
+from tracker.fuse.stage import fuse_frameset
+from tracker.io.config import ArmtrackConfig, SyncConfig
 from tracker.io.poses import PosesFrame, PosesWriter, poses_frame
 from tracker.io.rig import CameraRig, read_rig
 from tracker.io.scene import SceneSpec, read_scene
@@ -135,8 +138,8 @@ def needs_time_alignment(rig: CameraRig, timestamps: dict[str, dict[int, float]]
 
 
 def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource], fps: float,
-                 out: str | Path, methods: list[str], detector: DetectorConfig = DetectorConfig(),
-                 fusion: FusionConfig = FusionConfig(), gt_path: Path | None = None,
+                 out: str | Path, methods: list[str], detector: DetectorSettings = DetectorSettings(),
+                 fusion: FusionSettings = FusionSettings(), gt_path: Path | None = None,
                  progress: bool = True, max_frames: int | None = None, rerun=None,
                  subsets: list[list[str]] | None = None, timestamps: dict[str, dict[int, float]] | None = None,
                  sync: SyncConfig = SyncConfig()) -> TrackSummary:
@@ -243,7 +246,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
 
 
 def detect_timelines(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSource | VideoSource],
-                     timestamps: dict[str, dict[int, float]], fps: float, detector: DetectorConfig = DetectorConfig(),
+                     timestamps: dict[str, dict[int, float]], fps: float, detector: DetectorSettings = DetectorSettings(),
                      max_frames: int | None = None, progress: bool = True) -> dict[str, CameraTimeline]:
     """Every camera's joint-tag detections in its first max_frames frames, as timelines on
     the common clock (for temporal calibration: consecutive frames, all of them)."""
@@ -309,7 +312,7 @@ def dataset_timestamps(dataset: Path, sources: dict[str, FolderSource | VideoSou
 
 
 def track_dataset(dataset: str | Path, rig_path: str | Path, out: str | Path, methods: list[str],
-                  detector: DetectorConfig = DetectorConfig(), fusion: FusionConfig = FusionConfig(),
+                  detector: DetectorSettings = DetectorSettings(), fusion: FusionSettings = FusionSettings(),
                   progress: bool = True, rerun_save: str | Path | None = None,
                   subsets: list[list[str]] | None = None, sync: SyncConfig = SyncConfig(),
                   rig: CameraRig | None = None, arm=None) -> tuple[TrackSummary, SceneSpec]:
@@ -361,7 +364,7 @@ def track_config(cfg: ArmtrackConfig, out: str | Path, methods: list[str], progr
     return summary, scene
 
 
-def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fusion: FusionConfig = FusionConfig(),
+def replay_recording(folder: str | Path, out: str | Path, methods: list[str], fusion: FusionSettings = FusionSettings(),
                      rig_path: str | Path | None = None, progress: bool = True) -> tuple[TrackSummary, SceneSpec]:
     """Fuse a recording's detections again (e.g. with another method or rig)."""
     from tracker.io.recorder import read_detections

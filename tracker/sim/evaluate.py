@@ -11,15 +11,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tracker.datatypes import FrameSet, TagDetection
-from tracker.detect.detector import DetectorSettings, TagDetector
+from tracker.detect.detector import TagDetector
+from tracker.detect.settings import DetectorSettings
 from tracker.fuse.pipeline import Tracker
 from tracker.fuse.points import dlt_points
-from tracker.io.config import DetectorConfig, FusionConfig
-from tracker.sim.settings import SimCameraSpec, SimRealism, SimSettings, default_sim_settings
+from tracker.fuse.settings import FusionSettings
 from tracker.io.rig import CameraRig
 from tracker.sim.cache import cache_root, cached_sim_frames
 from tracker.sim.realism import realistic_rig
 from tracker.sim.scene import SimWorld
+from tracker.sim.settings import SimCameraSpec, SimRealism, SimSettings, default_sim_settings
 
 LOOK_AT_M = np.array([0.0, 0.25, 0.2])  # the default simulated cameras' look-at point
 WRONG_PX = 5.0  # a detection whose centre is further than this from the tag's true image is wrong
@@ -96,8 +97,8 @@ def _correct_views(world: SimWorld, f: int, dets: dict[str, list[TagDetection]],
     return good, bad
 
 
-def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorConfig = DetectorConfig(),
-                       fusion: FusionConfig = FusionConfig(), progress: bool = False,
+def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorSettings = DetectorSettings(),
+                       fusion: FusionSettings = FusionSettings(), progress: bool = False,
                        reference: bool = False) -> SimScore:
     """Track the first n_frames frame sets of `sim` (triggered cameras, the true rig) and
     score every joint tag of every frame against the truth. reference: also search every
@@ -150,7 +151,7 @@ def score_sim_tracking(sim: SimSettings, n_frames: int, detector: DetectorConfig
                         mono_nees.append(nees[-1])
     finally:
         times = tracker.times
-        research = [d.status() for d in tracker.detectors.values() if hasattr(d, "status")]
+        research = [d.status() for d in tracker.detection.detectors.values() if hasattr(d, "status")]
         tracker.close()
         if ref_det is not None:
             ref_det.close()
