@@ -14,9 +14,9 @@ import numpy as np
 
 from tracker.datatypes import TagDetection
 from tracker.detect.detector import TagDetector
+from tracker.detect.predicted import predicted_pixels
 from tracker.detect.roi import RoiDetector
 from tracker.detect.settings import DetectorSettings
-from tracker.fuse.track_prior import predicted_pixels
 from tracker.geometry.camera import Camera
 
 log = logging.getLogger("armtrack.pipeline")

@@ -7,8 +7,6 @@
   information fusion. The single view fixes the tag's direction from its camera well and
   its depth (from the tag's apparent size) poorly; the track fixes the depth. The result
   keeps method ``mono`` (one camera's detection was used) and says ``mono_prior: track``.
-- ``predicted_pixels``: where the predicted joints fall in each camera, so a camera that
-  missed a tag can look for it again there (tracker/detect/research.py).
 """
 
 from __future__ import annotations
@@ -19,7 +17,6 @@ from dataclasses import replace
 import numpy as np
 
 from tracker.datatypes import JointEstimate
-from tracker.geometry.camera import Camera
 
 MAX_TRACK_AGE_S = 0.25  # a prediction from multi-view estimates older than this is not made
 ACCEL_M_S2 = 20.0  # acceleration the prediction allows (measured: the fast simulated arm's wrist reaches ~12 m/s^2)
@@ -86,24 +83,6 @@ def with_track_prior(e: JointEstimate, prior: tuple[np.ndarray, np.ndarray] | No
     C = 0.5 * (C + C.T)
     x = C @ (Im @ xm + Ip @ xp)
     return replace(e, position_w=x, covariance_m2=C, mono_prior="track")
-
-
-def predicted_pixels(cameras: dict[str, Camera], positions_w: dict[int, np.ndarray], size_m: dict[int, float]
-                     ) -> dict[str, dict[int, tuple[np.ndarray, float]]]:
-    """camera -> tag id -> (predicted centre (2,) distorted px, expected edge px) for the tags
-    whose predicted position (3,) m falls inside that camera's image."""
-    out: dict[str, dict[int, tuple[np.ndarray, float]]] = {}
-    for name, cam in cameras.items():
-        w, h = cam.image_size
-        for tid, X in positions_w.items():
-            Z = float((cam.R @ X + cam.t)[2])
-            if Z <= 0.05:
-                continue
-            uv = cam.project(X[None])[0]
-            if not np.all(np.isfinite(uv)) or not (0 <= uv[0] < w and 0 <= uv[1] < h):
-                continue
-            out.setdefault(name, {})[tid] = (uv, float(cam.K[0, 0]) * size_m[tid] / Z)
-    return out
 
 
 def with_link_prior(e: JointEstimate, camera_center_w: np.ndarray,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tracker.fuse.track_prior import predicted_pixels
+from tracker.detect.predicted import predicted_pixels
 from tracker.geometry.camera import Camera
 
 Hints = dict[str, dict[int, tuple[np.ndarray, float]]]  # camera -> tag id -> (centre px, edge px)
