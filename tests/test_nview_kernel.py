@@ -23,7 +23,6 @@ only (kabsch's SVD stopping earlier, then a recompile), hence the 1e-7 bound on 
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -150,8 +149,8 @@ def test_kernel_equals_numpy_with_the_track_tiebreak(realistic):
     world, rig, sets = realistic
     figures = _new_figures()
     for tail in (2.0, 1.0):
-        ns = replace(NUMPY, track_tiebreak=True, gate_tail=tail)
-        cs = replace(COMPILED, track_tiebreak=True, gate_tail=tail)
+        ns = NUMPY.model_copy(update=dict(track_tiebreak=True, gate_tail=tail))
+        cs = COMPILED.model_copy(update=dict(track_tiebreak=True, gate_tail=tail))
         for n in (3, 4):
             _compare(world, rig, sets, rig.names[:n], figures, ns, cs)
             _compare(world, rig, spoilt_views(sets, "5px_tag", rig.names[:n], seed=n), rig.names[:n], figures, ns, cs)
@@ -166,8 +165,8 @@ def test_kernel_equals_numpy_on_ideal_renders_and_parallel_rays(ideal):
         _compare(world, rig, sets, rig.names[:n], figures)
     _check(figures, "ideal")
     strict = _new_figures()  # estimates not confident enough: None from both
-    _compare(world, rig, sets, rig.names[:3], strict, replace(NUMPY, max_position_sigma_m=3.5e-4),
-             replace(COMPILED, max_position_sigma_m=3.5e-4))
+    _compare(world, rig, sets, rig.names[:3], strict, NUMPY.model_copy(update=dict(max_position_sigma_m=3.5e-4)),
+             COMPILED.model_copy(update=dict(max_position_sigma_m=3.5e-4)))
     _check(strict, "max_position_sigma_m 0.35 mm")
     assert strict["methods"][None] > 0 and strict["methods"]["nview"] > 0
     # near-parallel rays: a twin of cam1 0.5 mm beside it, given cam1's detections
@@ -196,7 +195,7 @@ def test_corners_not_triangulated_fall_back_to_the_centre(realistic, monkeypatch
     monkeypatch.setattr(nview_compiled, "nview_set", no_corners)
     world, rig, sets = realistic
     figures = _new_figures()
-    _compare(world, rig, sets[:6], rig.names, figures, replace(NUMPY, use_corners=False))
+    _compare(world, rig, sets[:6], rig.names, figures, NUMPY.model_copy(update=dict(use_corners=False)))
     _check(figures, "centre only")
     assert figures["methods"]["nview"] > 10
 
