@@ -24,7 +24,7 @@ from _common import machine_info, md_table, write_section  # noqa: E402
 from tracker.arm.fit import ArmFitter  # noqa: E402
 from tracker.datatypes import FrameSet  # noqa: E402
 from tracker.fuse.pipeline import Tracker  # noqa: E402
-from tracker.io.config import SimArmSpec, default_sim_settings  # noqa: E402
+from tracker.sim.settings import SimArmSpec, default_sim_settings  # noqa: E402
 from tracker.io.scene import JointSpec  # noqa: E402
 from tracker.sim.dataset import SimRenderer  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
@@ -62,7 +62,7 @@ def main() -> None:
     t_plain = Tracker(world.rig, plain)
     t_arm = Tracker(world.rig, with_arm)
     t_arm.fuse(sets[0])  # the first fit starts from many guesses: timed apart
-    fitter = t_arm.arm_fitter
+    fitter = t_arm.arm.fitter
     fitter.q_prev = None
     t0 = time.perf_counter()
     fitter.fit(sets[0], [])

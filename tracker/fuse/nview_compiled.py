@@ -7,7 +7,6 @@ path (FusionSettings.compiled False) as the reference the kernel is tested again
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,12 +14,10 @@ from tracker.datatypes import JointEstimate
 from tracker.fuse.estimates import Gated, mono_estimate, nview_estimate
 from tracker.fuse.noise import REF_SIDE_PX, NoiseModel
 from tracker.fuse.nview_kernel import CENTRE_ONLY, FITTED, MONO_ALL, MONO_USED, nview_set
+from tracker.fuse.settings import FusionSettings
 from tracker.fuse.stat_gate import chi2_limits
 from tracker.fuse.views import JointViews
 from tracker.geometry.camera import Camera
-
-if TYPE_CHECKING:  # fusion.py imports this module: the settings' type only
-    from tracker.fuse.fusion import FusionSettings
 
 MAX_VIEWS = 16  # stat_gate.select_views_chi2's limit
 MAX_ITER = 20  # square_fit.fit_tag_squares' default
