@@ -146,7 +146,7 @@ def test_estimated_clocks_of_triggered_cameras_do_not_wait_a_frame():
     the instant is the camera's view at it: the instant is fused as soon as every camera's
     frame of it has arrived (no wait for the next frame), with the image motion over the
     difference in its alignment sigma; with exact clocks such frames would wait."""
-    from tracker.align.aligner import TimeAligner
+    from tracker.align.aligner import MIN_PERIOD_FRAMES, TimeAligner
     from tracker.live.worker import CameraFrame
 
     speed = 900.0  # px/s, along x
@@ -174,8 +174,10 @@ def test_estimated_clocks_of_triggered_cameras_do_not_wait_a_frame():
         for c in ("b", "c"):
             d = fs.detections[c][0]
             assert d.frame == k  # the frame of that trigger, as taken
-            if k > 0:  # (the tag's speed is known from its second frame on)
+            if k >= MIN_PERIOD_FRAMES - 1:  # the tag's speed is known once the camera's period is
                 assert d.alignment_sigma_px == pytest.approx(speed * abs(clock_error_s[c]), rel=1e-3)
+            else:  # before, no neighbouring frame is used (aligner.py MIN_PERIOD_FRAMES): 0.036 px unsaid
+                assert d.alignment_sigma_px == 0.0
     exact = run(uncertainty_s=0.0)
     assert [len(s) for s in exact[:4]] == [0, 1, 1, 1]  # each instant waits for b's next frame
 
