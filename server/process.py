@@ -253,14 +253,14 @@ def _server_main(settings, info: dict, data_conn, ctrl_conn) -> None:
     import uvicorn
 
     from server.app import create_app
-    from server.run import _Server
+    from server.uvicorn_server import Server
 
     logging.basicConfig(level=info["log_level"], format="%(levelname)s %(name)s: %(message)s")
     remote = RemotePipeline(info, data_conn)
     app = create_app(settings, remote, rerun=info["rerun"])
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)
-    server = _Server(config)
+    server = Server(config)
 
     def stop() -> None:
         server.should_exit = True

@@ -50,41 +50,6 @@ def _status_thread(pipeline, stop: threading.Event, interval_s: float = 1.0) -> 
     return t
 
 
-def _make_server_class():
-    import contextlib
-    import signal
-
-    import uvicorn
-
-    class Server(uvicorn.Server):
-        """uvicorn re-raises SIGINT/SIGTERM after its shutdown, so the process would end by
-        the signal; we want the sinks closed and exit code 0: our handlers ask it to exit."""
-
-        @contextlib.contextmanager
-        def capture_signals(self):
-            if threading.current_thread() is not threading.main_thread():
-                yield
-                return
-            old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-            def stop(signum, frame):
-                self.should_exit = True
-
-            for s in old:
-                signal.signal(s, stop)
-            try:
-                yield
-            finally:
-                for s, h in old.items():
-                    signal.signal(s, h)
-
-    return Server
-
-
-def _Server(config):
-    return _make_server_class()(config)
-
-
 @contextlib.contextmanager
 def _signals_interrupt():
     """SIGTERM raises KeyboardInterrupt, as SIGINT does, until the server takes the signals
@@ -182,11 +147,12 @@ def _serve_in_process(settings, pipeline, stop: threading.Event, banner, duratio
     import uvicorn
 
     from server.app import create_app
+    from server.uvicorn_server import Server
 
     app = create_app(settings, pipeline, rerun=rerun_info)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)
-    server = _Server(config)
+    server = Server(config)
     if banner:
         banner(settings)
     _status_thread(pipeline, stop)
