@@ -191,9 +191,8 @@ def create_app(settings: ServerConfig, pipeline: LivePipeline, rerun: RerunInfo 
     def on_frame_set(fs, poses: PosesFrame, images) -> None:
         text = to_json_line(poses)
         history.add(poses, text)
-        arm = getattr(poses, "arm", None)
-        if arm is not None:
-            newest_arm["value"] = {"frame": poses.frame, "timestamp": poses.timestamp, **arm}
+        if poses.arm is not None:
+            newest_arm["value"] = {"frame": poses.frame, "timestamp": poses.timestamp, **poses.arm.model_dump()}
         metrics.observe(fs, poses)
         hub.publish(poses, text)
 

@@ -60,12 +60,13 @@ class Metrics:
     def observe(self, fs, poses) -> None:
         if self._pipeline.stats.last_latency_s is not None:
             self.latency.observe(self._pipeline.stats.last_latency_s)
-        arm = getattr(poses, "arm", None)
+        arm = poses.arm
         if arm is not None:
-            for j, v in arm["joint_angles_rad"].items():
+            for j, v in arm.joint_angles_rad.items():
                 self.joint_angle.labels(j).set(v)
-                self.joint_angle_std.labels(j).set(arm["joint_std_rad"][j])
-            self.arm_rms.set(arm["rms_px"])
+                std = arm.joint_std_rad[j]
+                self.joint_angle_std.labels(j).set(float("nan") if std is None else std)
+            self.arm_rms.set(arm.rms_px)
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST

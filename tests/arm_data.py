@@ -65,9 +65,8 @@ def angle_errors_deg(ds: Path, poses) -> np.ndarray:
     gt = read_gt_joints(ds / "gt_joints.csv")
     rows = []
     for p in poses:
-        a = getattr(p, "arm", None)
-        if a is not None:
-            rows.append([np.degrees(a["joint_angles_rad"][j] - gt[p.frame][j]) for j in sorted(gt[p.frame])])
+        if p.arm is not None:
+            rows.append([np.degrees(p.arm.joint_angles_rad[j] - gt[p.frame][j]) for j in sorted(gt[p.frame])])
     return np.array(rows)
 
 
@@ -81,9 +80,8 @@ def end_effector_errors_mm(ds: Path, poses) -> np.ndarray:
     m = load_arm_model(read_scene(ds / "scene.json"))
     out = []
     for p in poses:
-        a = getattr(p, "arm", None)
-        if a is None:
+        if p.arm is None:
             continue
         T, _, _ = forward_kinematics(m.chain, np.array([gt[p.frame][j] for j in m.chain.joint_names]), m.T_world_base)
-        out.append(np.linalg.norm(np.array(a["end_effector"]["position_m"]) - m.tip_pose(T)[:3, 3]) * 1e3)
+        out.append(np.linalg.norm(np.array(p.arm.end_effector.position_m) - m.tip_pose(T)[:3, 3]) * 1e3)
     return np.array(out)

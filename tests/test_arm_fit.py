@@ -36,7 +36,7 @@ def occluded(tmp_path_factory):
 
 def test_joint_angles_and_end_effector_against_truth(nominal):
     ds, poses = nominal
-    assert all(getattr(p, "arm", None) is not None for p in poses) and len(poses) == 40
+    assert all(p.arm is not None for p in poses) and len(poses) == 40
     err = np.abs(angle_errors_deg(ds, poses))
     assert np.median(err) < 0.1 and np.percentile(err, 96) < 0.3, (np.median(err), np.percentile(err, 96))
     ee = end_effector_errors_mm(ds, poses)
@@ -44,12 +44,12 @@ def test_joint_angles_and_end_effector_against_truth(nominal):
           f"end effector p96 {np.percentile(ee, 96):.4f} mm")
     assert np.percentile(ee, 96) < 1.0, np.percentile(ee, 96)
     a = poses[10].arm
-    assert set(a["joint_angles_rad"]) == {"base_yaw", "pitch1", "pitch2", "pitch3"}
-    assert a["tags_seen"] == ["joint1", "joint2", "joint3", "joint4"] and 0 < a["rms_px"] < 0.5
-    assert a["end_effector"]["link"] == "tool" and len(a["end_effector"]["orientation_xyzw"]) == 4
+    assert set(a.joint_angles_rad) == {"base_yaw", "pitch1", "pitch2", "pitch3"}
+    assert a.tags_seen == ["joint1", "joint2", "joint3", "joint4"] and 0 < a.rms_px < 0.5
+    assert a.end_effector.link == "tool" and len(a.end_effector.orientation_xyzw) == 4
     # the standard deviations are honest: the errors are within 3 of them (they may be generous:
     # they assume fusion's 0.3 px corner noise floor)
-    std = np.degrees(np.array([[p.arm["joint_std_rad"][j] for j in sorted(p.arm["joint_std_rad"])] for p in poses]))
+    std = np.degrees(np.array([[p.arm.joint_std_rad[j] for j in sorted(p.arm.joint_std_rad)] for p in poses]))
     assert np.mean(err <= 3 * std) > 0.97
     assert np.all(std < 0.5)
 
@@ -66,7 +66,7 @@ def test_hidden_tag_comes_from_the_chain(nominal, occluded):
         e = np.linalg.norm(np.array(j.position_m) - gt[(p.frame, HIDDEN)])
         errs.append(e)
         sig.append(np.sqrt(np.linalg.eigvalsh(np.array(j.covariance_m2)).max()))
-        assert HIDDEN not in p.arm["tags_seen"]
+        assert HIDDEN not in p.arm.tags_seen
     errs = np.array(errs) * 1e3
     print(f"hidden {HIDDEN}: kinematic position error median {np.median(errs):.3f} mm, max {errs.max():.3f} mm")
     assert errs.max() < 2.0, errs.max()
@@ -75,7 +75,7 @@ def test_hidden_tag_comes_from_the_chain(nominal, occluded):
     hidden_default = [p for p in default if HIDE_S[0] + 0.05 < p.timestamp < HIDE_S[1] - 0.05]
     assert len(hidden_default) == len(hidden)
     for p in hidden_default:
-        assert HIDDEN not in [j.name for j in p.joints] and HIDDEN in p.arm["tags"], p.frame
+        assert HIDDEN not in [j.name for j in p.joints] and HIDDEN in p.arm.tags, p.frame
     # outside the window it is measured again
     assert all(next(j for j in p.joints if j.name == HIDDEN).method == "nview" for p in poses if p.timestamp > HIDE_S[1] + 0.1)
     # the other joints: their angles and the other tags no worse than with the tag visible

@@ -66,13 +66,14 @@ def _session(d, model, q_c, run, names, commanded_in_joints=(0, 2)):
         q_prev, x_prev = q, x
     with PosesWriter(d / "poses.jsonl") as w:
         for f, (q, x) in enumerate(frames):
-            p = PosesFrame(frame=f, timestamp=f / FPS, joints=[])
             quat = Rotation.from_matrix(tip_pose(model, q)[:3, :3]).as_quat()
-            p.arm = {"joint_angles_rad": {n: float(v) for n, v in zip(names, q)},
-                     "joint_std_rad": {n: 1e-4 for n in names}, "rms_px": 0.1,
-                     "end_effector": {"link": "tool", "position_m": [float(v) for v in x],
-                                      "orientation_xyzw": [round(float(v), 9) for v in quat]}}
-            w.write(p)
+            arm = {"joint_angles_rad": {n: float(v) for n, v in zip(names, q)},
+                   "joint_std_rad": {n: 1e-4 for n in names}, "rms_px": 0.1, "corners": 0, "tags_seen": [],
+                   "end_effector": {"link": "tool", "position_m": [float(v) for v in x],
+                                    "orientation_xyzw": [round(float(v), 9) for v in quat],
+                                    "covariance_m2": np.zeros((3, 3)).tolist(), "orientation_std_rad": [0.0] * 3},
+                   "tags": {}}
+            w.write(PosesFrame(frame=f, timestamp=f / FPS, joints=[], arm=arm))
     cmd = {"units": "mm", "poses": []}
     for p in range(len(q_c)):
         entry = {"name": f"P{p + 1}", "holds": holds[p]}

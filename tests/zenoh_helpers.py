@@ -57,7 +57,7 @@ class Collector:
 
     def __call__(self, fs, poses, images) -> None:
         self.sets.append((fs, poses))
-        src = getattr(poses, "source_frame", None)
+        src = poses.source_frame
         if src is None or fs.missing or set(fs.detections) != set(CAMS):
             return
         if any(abs(t - fs.timestamp) > 1e-6 for t in fs.capture_times.values()):

@@ -14,6 +14,7 @@ import numpy as np
 import rerun as rr
 from rerun.urdf import UrdfTree
 
+from tracker.io.poses import ArmPose
 from tracker.io.scene import ArmSpec
 
 PREFIX = "world/arm_model"
@@ -31,9 +32,9 @@ class ArmRerun:
         self.joints = {j.name: j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous", "prismatic")}
         self.names: list[str] | None = None
 
-    def log(self, rec: rr.RecordingStream, arm_block: dict) -> None:
+    def log(self, rec: rr.RecordingStream, arm: ArmPose) -> None:
         """One frame set's `arm` block (the caller has set the time)."""
-        angles = arm_block["joint_angles_rad"]
+        angles = arm.joint_angles_rad
         if self.names is None:
             self.names = [n for n in angles if n in self.joints]
             rec.log("plots/arm/joint_angles_rad", rr.SeriesLines(names=[f"{n} (rad)" for n in self.names]), static=True)

@@ -196,9 +196,7 @@ class Tracker:
             arm, filled = None, []
             if self.arm_fitter is not None and m == self.methods[0]:
                 arm, filled = self.arm_fitter.fit(fs, est)
-            out[m] = poses_frame(fs.frame, fs.timestamp, est + filled, fs.missing)
-            if arm is not None:
-                out[m].arm = arm  # extra key: joint angles, end effector (tracker/arm/fit.py: arm_block)
+            out[m] = poses_frame(fs.frame, fs.timestamp, est + filled, fs.missing, arm)
             if m == self.methods[0]:
                 self.calibration_check.add(fs.timestamp, est)
                 self.noise.add_estimates(est)

@@ -30,12 +30,48 @@ class JointPose(BaseModel):
                                    "track fixed the depth that one view measures poorly")
 
 
+# An arm fit's standard deviations and covariances are inf or NaN where the fit does not fix
+# them (a singular information matrix); JSON writes those as null.
+MaybeFloat = float | None
+Vec3 = tuple[float, float, float]
+
+
+class EndEffectorPose(BaseModel):
+    link: str = Field(description="the URDF's tip link")
+    position_m: Vec3 = Field(description="in the world frame, metres")
+    orientation_xyzw: tuple[float, float, float, float] = Field(description="in the world frame, unit quaternion")
+    covariance_m2: list[list[MaybeFloat]] = Field(description="3x3 position covariance, m^2")
+    orientation_std_rad: list[MaybeFloat] = Field(description="standard deviations of the rotation about x, y, z")
+
+
+class ArmTagPosition(BaseModel):
+    position_m: Vec3 = Field(description="the tag centre from the chain at the fitted angles, world frame, metres")
+    std_m: list[MaybeFloat] = Field(description="its standard deviations along x, y, z, metres")
+
+
+class ArmPose(BaseModel):
+    """The extra key `arm`: the arm's fit to one frame set (tracker/arm/fit.py: arm_block)."""
+    joint_angles_rad: dict[str, float] = Field(description="joint -> angle, rad (m for a prismatic joint)")
+    joint_std_rad: dict[str, MaybeFloat] = Field(description="joint -> standard deviation of its angle")
+    rms_px: float = Field(description="RMS reprojection error of the tag corners, pixels")
+    corners: int = Field(description="tag corners the fit used")
+    tags_seen: list[str] = Field(description="joint tags detected in this frame set")
+    end_effector: EndEffectorPose
+    tags: dict[str, ArmTagPosition] = Field(description="every joint tag, from the chain")
+
+
 class PosesFrame(BaseModel):
     model_config = ConfigDict(extra="allow")
     frame: int = Field(ge=0, description="frame-set counter from 0")
     timestamp: float = Field(description="capture time, seconds")
     joints: list[JointPose]
     missing_cameras: list[str] | None = Field(default=None, description="cameras absent from this frame set")
+    # extra keys (allowed by the conventions), absent from the JSON when None
+    arm: ArmPose | None = Field(default=None, description="the arm's fit (a scene with an `arm` block)")
+    capture_times: dict[str, float] | None = Field(
+        default=None, description="live: camera -> capture time of its frame nearest the instant, seconds")
+    source_frame: int | None = Field(default=None, description="the recorded or simulated frame this set was "
+                                     "taken at (where it differs from `frame`, or the cameras run free)")
 
 
 def _joint_dict(e: JointEstimate) -> dict:
@@ -60,12 +96,15 @@ def joint_pose(e: JointEstimate) -> JointPose:
     return JointPose.model_validate(_joint_dict(e))
 
 
-def poses_frame(frame: int, timestamp: float, estimates: list[JointEstimate], missing: tuple[str, ...] = ()) -> PosesFrame:
+def poses_frame(frame: int, timestamp: float, estimates: list[JointEstimate], missing: tuple[str, ...] = (),
+                arm: dict | None = None) -> PosesFrame:
     """The poses object of one frame set: built as plain values and validated once (the
-    per-joint models cost ~4x more, and this runs for every frame set)."""
+    per-joint models cost ~4x more, and this runs for every frame set). arm: arm_block's."""
     d = {"frame": frame, "timestamp": round(float(timestamp), 6), "joints": [_joint_dict(e) for e in estimates]}
     if missing:
         d["missing_cameras"] = list(missing)
+    if arm is not None:
+        d["arm"] = arm
     return PosesFrame.model_validate(d)
 
 

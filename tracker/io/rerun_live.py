@@ -55,7 +55,7 @@ def _rerun_process_main(rig: CameraRig, scene: SceneSpec, mode: str, target: str
         if images_frame != fs.frame:
             images = {}
         truth = None
-        src = getattr(poses, "source_frame", None)
+        src = poses.source_frame
         if world is not None and src is not None:
             centres = world.true_centers(src)
             truth = {j.name: centres[j.tag_id] for j in scene.joints if j.tag_id in centres}

@@ -216,7 +216,7 @@ class RerunLogger:
                 rec.log(f"world/truth/{name}", rr.Points3D.from_fields(positions=[p]))
         if fs is not None and self.logged % self.camera_every == 0:
             self._log_cameras(fs, positions, images or {})
-        if self.arm is not None and getattr(poses, "arm", None) is not None:
+        if self.arm is not None and poses.arm is not None:
             self.arm.log(rec, poses.arm)
         self.logged += 1
         if self.logged % self.plot_batch == 0:

@@ -233,11 +233,9 @@ class LivePipeline:
         # frame sets count from 0: this one's number is the count of those fused before it
         fs = g.frame_set
         fs = FrameSet(self.stats.frame_sets, fs.timestamp, fs.detections, fs.missing, fs.capture_times)
-        poses = self.tracker.fuse(fs)[self.method]
-        if fs.capture_times:
-            poses.capture_times = {c: round(t, 6) for c, t in fs.capture_times.items()}
-        if g.source_frame is not None:
-            poses.source_frame = g.source_frame  # extra key: which recorded/simulated frame this was
+        poses = self.tracker.fuse(fs)[self.method].model_copy(update={
+            "capture_times": {c: round(t, 6) for c, t in fs.capture_times.items()} or None,
+            "source_frame": g.source_frame})
         now = time.monotonic()
         st = self.stats
         ready = max((f.ready_time for f in frames.values() if f.ready_time is not None), default=now)

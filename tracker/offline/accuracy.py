@@ -39,8 +39,7 @@ def position_errors(poses: Iterable[PosesFrame], gt: dict[tuple[int, str], np.nd
     """Euclidean errors in metres of every reported joint with truth, grouped by joint name."""
     errs: dict[str, list[float]] = {}
     for p in poses:
-        frame = getattr(p, "source_frame", None)
-        frame = p.frame if frame is None else frame  # gt.csv counts the data set's frames
+        frame = p.frame if p.source_frame is None else p.source_frame  # gt.csv counts the data set's frames
         for j in p.joints:
             t = gt.get((frame, j.name))
             if t is not None:

@@ -94,11 +94,10 @@ def end_effector_series(poses: list[PosesFrame], source: str = "end_effector"
     t, x, o = [], [], []
     for p in poses:
         if source == "end_effector":
-            a = getattr(p, "arm", None)
-            if a is not None:
+            if p.arm is not None:
                 t.append(p.timestamp)
-                x.append(a["end_effector"]["position_m"])
-                o.append(a["end_effector"]["orientation_xyzw"])
+                x.append(p.arm.end_effector.position_m)
+                o.append(p.arm.end_effector.orientation_xyzw)
         else:
             j = next((j for j in p.joints if j.name == source), None)
             if j is not None:
@@ -237,10 +236,9 @@ def encoder_differences(poses: list[PosesFrame], encoders: dict[str, tuple[np.nd
     interpolated at each frame set's timestamp (inside the readings' span only)."""
     diffs: dict[str, list] = {}
     for p in poses:
-        a = getattr(p, "arm", None)
-        if a is None:
+        if p.arm is None:
             continue
-        for j, q in a["joint_angles_rad"].items():
+        for j, q in p.arm.joint_angles_rad.items():
             if j in encoders:
                 t, v = encoders[j]
                 if t[0] <= p.timestamp <= t[-1]:

@@ -38,8 +38,7 @@ class TruthPose:
 
 
 def _frame_of(p: PosesFrame) -> int:
-    f = getattr(p, "source_frame", None)
-    return p.frame if f is None else f
+    return p.frame if p.source_frame is None else p.source_frame
 
 
 def read_truth_points(path: str | Path, known_joints: set[str] | None = None) -> list[TruthPose]:

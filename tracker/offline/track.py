@@ -181,7 +181,7 @@ def run_tracking(rig: CameraRig, scene: SceneSpec, sources: dict[str, FolderSour
             rerun.log_frame_set(fs, poses[methods[0]], None, truth)
         for m, p in poses.items():
             if src is not None and (timed or src != fs.frame):
-                p.source_frame = src  # extra key: the data set's own frame number
+                p = poses[m] = p.model_copy(update={"source_frame": src})
             writers[m].write(p)
             results[m].append(p)
             summary.count(m, p)
