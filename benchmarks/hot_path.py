@@ -118,14 +118,13 @@ def server_sink(pipeline, rerun: bool = False):
 
 
 def snapshot_cost_us(pipeline, n: int = 200) -> float:
-    """The server's status snapshot (5 Hz, a thread of the tracking process): CPU per call."""
-    import orjson
-
-    from server.process import pipeline_snapshot
+    """The server's status update (5 Hz, a thread of the tracking process: the pipeline's
+    ServiceStatus, encoded): CPU per call."""
+    from server.process import status_message
 
     t0 = time.thread_time()
     for _ in range(n):
-        orjson.dumps(pipeline_snapshot(pipeline))
+        status_message(pipeline.status())
     return (time.thread_time() - t0) / n * 1e6
 
 

@@ -2,14 +2,14 @@
 the WebSocket fan-out never take the tracking loop's interpreter lock.
 
     tracking process                                   server process
-    LivePipeline --sink--> PipeWriter ==one-way pipe==> reader thread --> the app's sink
-    status thread (5 Hz) -> snapshot --^                 RemotePipeline (what the endpoints read)
+    LivePipeline --sink--> PipeWriter ==one-way pipe==> reader thread --> the app's pose sinks
+    status thread (5 Hz) -> status() --^                 RemoteService (the newest ServiceStatus)
 
 Per frame set the tracking process encodes the poses once (orjson) and writes them down the
 pipe, never waiting: if the server process falls behind by the whole pipe buffer, a message
-is dropped and counted. The camera states, loop figures and the calibration check reach
-the server as a snapshot five times a second; the endpoints read the newest one (`/v1/cameras`
-is at most ~0.2 s behind the tracking process, ages are computed when asked).
+is dropped and counted. The pipeline's ServiceStatus (tracker/live/status.py) reaches the
+server five times a second; the endpoints read the newest one (`/v1/cameras` is at most
+~0.2 s behind the tracking process, ages are computed when asked).
 """
 
 from __future__ import annotations
@@ -19,42 +19,38 @@ import math
 import struct
 import threading
 import time
-from types import SimpleNamespace
+from dataclasses import replace
 
 import orjson
+from pydantic import TypeAdapter
 
 from tracker.io.poses import PosesFrame, to_json_bytes
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
 from tracker.live.handoff import PipeWriter
-from tracker.live.worker import MP_CONTEXT, CameraStatus
+from tracker.live.status import PoseSink, ServiceStatus
+from tracker.live.worker import MP_CONTEXT
 
 log = logging.getLogger("armtrack.server")
 
 SNAPSHOT_INTERVAL_S = 0.2
-_POSES, _SNAPSHOT = b"P", b"S"
+_POSES, _STATUS = b"P", b"S"
 _LATENCY = struct.Struct("<d")
 
 
 # ---------------------------------------------------------------------------- tracking side
-def pipeline_snapshot(pipeline) -> dict:
-    """What the endpoints read of the pipeline, for orjson: plain values and dataclasses."""
-    check = pipeline.tracker.calibration_check
-    s = pipeline.stats
-    bad, whole_rig = check.suspects()
-    return {
-        # the dataclasses themselves: orjson writes them (and their nested dicts) in C, where
-        # asdict's deep copy cost ~2 ms of the tracking process's interpreter lock 5 times a second
-        "cameras": list(pipeline.camera_status().values()),
-        "frame_sets": s.frame_sets, "fps": s.fps(), "latency_ms": s.latency_ms(),
-        "detect_latency_ms": s.detect_latency_ms(), "window_s": s.window_s, "sets_with_missing": s.sets_with_missing,
-        "fuse_ms": s.fuse_ms, "last_set_time": s.set_times[-1] if s.set_times else None,
-        "dropped_frames": pipeline.dropped_frames, "running": pipeline.running,
-        "pair_agreement": check.camera_medians(), "suspects": [bad, whole_rig], "warnings": check.warnings(),
-        "residual_scales": check.residual_scales(),
-    }
+def poses_message(poses: PosesFrame, latency_s: float | None) -> bytes:
+    return _POSES + _LATENCY.pack(math.nan if latency_s is None else latency_s) + to_json_bytes(poses)
+
+
+def status_message(status: ServiceStatus) -> bytes:
+    # orjson writes the dataclasses (and their nested dicts) in C, where asdict's deep copy
+    # cost ~2 ms of the tracking process's interpreter lock 5 times a second
+    return _STATUS + orjson.dumps(status)
 
 
 class ServerProcess:
-    """Starts the server process (uvicorn serving create_app over a RemotePipeline) and feeds
+    """Starts the server process (uvicorn serving create_app over a RemoteService) and feeds
     it the pipeline's frame sets and status. start() returns once the server is listening
     (or raises with the reason it could not); wait() until it has stopped."""
 
@@ -63,8 +59,7 @@ class ServerProcess:
         self.port = settings.port
         data_r, data_w = MP_CONTEXT.Pipe(duplex=False)
         self._ctrl, ctrl_child = MP_CONTEXT.Pipe()
-        info = {"scene": pipeline.tracker.scene, "rig": pipeline.tracker.rig, "cameras": list(pipeline.workers),
-                "log_level": log_level, "rerun": rerun}
+        info = {"scene": pipeline.scene, "rig": pipeline.rig, "log_level": log_level, "rerun": rerun}
         self.proc = MP_CONTEXT.Process(target=_server_main, name="armtrack-server", daemon=True,
                                        args=(settings, info, data_r, ctrl_child))
         self._data_r, self._ctrl_child = data_r, ctrl_child
@@ -94,20 +89,19 @@ class ServerProcess:
         if kind != "ready":
             self.proc.join(5)
             raise RuntimeError(f"server: {why}")
-        self.pipeline.add_sink(self.send_poses)
+        self.pipeline.add_pose_sink(self.send_poses)
         self._status = threading.Thread(target=self._send_status, name="server-status", daemon=True)
         self._status.start()
 
-    def send_poses(self, fs, poses: PosesFrame, images) -> None:
-        latency = self.pipeline.stats.last_latency_s
-        self.writer.send(_POSES + _LATENCY.pack(math.nan if latency is None else latency) + to_json_bytes(poses))
+    def send_poses(self, poses: PosesFrame, latency_s: float | None) -> None:
+        self.writer.send(poses_message(poses, latency_s))
 
     def _send_status(self) -> None:
         while not self._stop.is_set() and not self.writer.closed:
             try:
-                self.writer.send(_SNAPSHOT + orjson.dumps(pipeline_snapshot(self.pipeline)))
+                self.writer.send(status_message(self.pipeline.status()))
             except Exception:  # noqa: BLE001 - a status that cannot be read must not end the updates
-                log.exception("server status snapshot failed")
+                log.exception("server status update failed")
             self._stop.wait(SNAPSHOT_INTERVAL_S)
 
     @property
@@ -137,73 +131,26 @@ class ServerProcess:
 
 
 # ---------------------------------------------------------------------------- server side
-class _RemoteStats:
-    def __init__(self, remote: RemotePipeline):
-        self._r = remote
-        self.last_latency_s: float | None = None
-
-    def _get(self, key, default=None):
-        return self._r.snapshot.get(key, default)
-
-    frame_sets = property(lambda self: self._get("frame_sets", 0))
-    window_s = property(lambda self: self._get("window_s", 10.0))
-    sets_with_missing = property(lambda self: self._get("sets_with_missing", 0))
-    fuse_ms = property(lambda self: self._get("fuse_ms", 0.0))
-
-    @property
-    def set_times(self) -> list[float]:
-        t = self._get("last_set_time")
-        return [] if t is None else [t]
-
-    def fps(self) -> float:
-        return self._get("fps", 0.0)
-
-    def latency_ms(self) -> dict[str, float]:
-        return self._get("latency_ms", {})
-
-    def detect_latency_ms(self) -> dict[str, float]:
-        return self._get("detect_latency_ms", {})
+_STATUS_JSON = TypeAdapter(ServiceStatus)
 
 
-class _RemoteCheck:
-    def __init__(self, remote: RemotePipeline):
-        self._r = remote
+class RemoteService:
+    """The TrackingService of the server process: the scene and rig it was given, the newest
+    ServiceStatus the tracking process sent (not running once it is stale_after_s old, or the
+    tracking process has gone), and every frame set handed to the pose sinks as it arrives."""
 
-    def camera_medians(self) -> dict[str, float]:
-        return self._r.snapshot.get("pair_agreement", {})
-
-    def suspects(self) -> tuple[list[str], bool]:
-        bad, whole_rig = self._r.snapshot.get("suspects", [[], False])
-        return list(bad), bool(whole_rig)
-
-    def warnings(self) -> list[str]:
-        return self._r.snapshot.get("warnings", [])
-
-    def residual_scales(self) -> dict[str, float]:
-        return self._r.snapshot.get("residual_scales", {})
-
-
-class RemotePipeline:
-    """The pipeline as the server process sees it: what create_app reads (camera states,
-    loop figures, the calibration check, the scene and rig), from the newest snapshot, and
-    every frame set handed to the app's sinks as it arrives."""
-
-    remote = True
-
-    def __init__(self, info: dict, data_conn, stale_after_s: float = 2.0):
-        self.tracker = SimpleNamespace(scene=info["scene"], rig=info["rig"], calibration_check=_RemoteCheck(self))
-        self.workers = {n: None for n in info["cameras"]}
-        self.snapshot: dict = {}
-        self.stats = _RemoteStats(self)
+    def __init__(self, scene: SceneSpec, rig: CameraRig, data_conn, stale_after_s: float = 2.0):
+        self.scene, self.rig = scene, rig
+        self._latest = ServiceStatus()
+        self._latest_at = -math.inf
         self._conn = data_conn
-        self._sinks: list = []
-        self._snapshot_at = -math.inf
+        self._sinks: list[PoseSink] = []
         self._stale_after_s = stale_after_s
         self._thread = threading.Thread(target=self._read, name="server-reader", daemon=True)
         self.connected = True
         self.on_disconnect = None  # called once when the tracking process has gone
 
-    def add_sink(self, sink) -> None:
+    def add_pose_sink(self, sink: PoseSink) -> None:
         self._sinks.append(sink)
 
     def start(self) -> None:
@@ -213,17 +160,10 @@ class RemotePipeline:
     def stop(self) -> None:
         """The tracking process owns the pipeline: nothing to stop here."""
 
-    @property
-    def running(self) -> bool:
-        fresh = time.monotonic() - self._snapshot_at < self._stale_after_s
-        return self.connected and fresh and bool(self.snapshot.get("running"))
-
-    @property
-    def dropped_frames(self) -> int:
-        return self.snapshot.get("dropped_frames", 0)
-
-    def camera_status(self) -> dict[str, CameraStatus]:
-        return {c["name"]: CameraStatus(**c) for c in self.snapshot.get("cameras", [])}
+    def status(self) -> ServiceStatus:
+        s = self._latest
+        fresh = time.monotonic() - self._latest_at < self._stale_after_s
+        return s if not s.running or (self.connected and fresh) else replace(s, running=False)
 
     def _read(self) -> None:
         while True:
@@ -235,13 +175,12 @@ class RemotePipeline:
             try:
                 if kind == _POSES:
                     latency = _LATENCY.unpack_from(msg, 1)[0]
-                    self.stats.last_latency_s = None if math.isnan(latency) else latency
                     poses = PosesFrame.model_validate_json(msg[1 + _LATENCY.size:])
                     for sink in self._sinks:
-                        sink(None, poses, {})
-                elif kind == _SNAPSHOT:
-                    self.snapshot = orjson.loads(msg[1:])
-                    self._snapshot_at = time.monotonic()
+                        sink(poses, None if math.isnan(latency) else latency)
+                elif kind == _STATUS:
+                    self._latest = _STATUS_JSON.validate_json(msg[1:])
+                    self._latest_at = time.monotonic()
             except Exception:  # noqa: BLE001 - one bad message must not end the server's feed
                 log.exception("server: message from the tracking process not understood")
         self.connected = False
@@ -256,7 +195,7 @@ def _server_main(settings, info: dict, data_conn, ctrl_conn) -> None:
     from server.uvicorn_server import Server
 
     logging.basicConfig(level=info["log_level"], format="%(levelname)s %(name)s: %(message)s")
-    remote = RemotePipeline(info, data_conn)
+    remote = RemoteService(info["scene"], info["rig"], data_conn)
     app = create_app(settings, remote, rerun=info["rerun"])
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", access_log=False,
                             timeout_graceful_shutdown=3)

@@ -19,18 +19,17 @@ log = logging.getLogger("armtrack.server")
 
 
 def status_line(pipeline) -> str:
-    s = pipeline.stats
-    lat = s.latency_ms()
-    cams = pipeline.camera_status()
-    running = sum(c.state == "running" for c in cams.values())
+    s = pipeline.status()
+    lat = s.latency_ms
+    running = sum(c.state == "running" for c in s.cameras)
     latest = pipeline.latest.get(0, timeout=0)[0]
     n_joints = len(latest[1].joints) if latest else 0
-    total = len(pipeline.tracker.scene.joints)
-    bad, whole_rig = pipeline.tracker.calibration_check.suspects()
+    total = len(pipeline.scene.joints)
+    bad, whole_rig = s.suspect_cameras, s.whole_rig_suspect
     calib = " | calibration suspect: " + ("the whole rig" if whole_rig else ", ".join(bad)) if bad or whole_rig else ""
-    return (f"{s.frame_sets} frame sets | {s.fps():5.1f} sets/s | latency p50 {lat.get('p50_ms', 0):5.1f} ms "
-            f"p99 {lat.get('p99_ms', 0):5.1f} ms | joints {n_joints}/{total} | cameras {running}/{len(cams)} running"
-            f"{calib}")
+    return (f"{s.frame_sets} frame sets | {s.fps:5.1f} sets/s | latency p50 {lat.get('p50_ms', 0):5.1f} ms "
+            f"p99 {lat.get('p99_ms', 0):5.1f} ms | joints {n_joints}/{total} | cameras {running}/{len(s.cameras)} "
+            f"running{calib}")
 
 
 def _status_thread(pipeline, stop: threading.Event, interval_s: float = 1.0) -> threading.Thread:
@@ -108,7 +107,7 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                                       sim_settings=world.sim if world is not None else None, camera_every=4,
                                       images=rerun_images)
                 rr_logger.attach(pipeline)
-            from server.app import RerunInfo
+            from server.schemas import RerunInfo
 
             rerun_info = RerunInfo(**rr_logger.endpoints) if rr_logger is not None else RerunInfo(mode="off")
 
@@ -191,7 +190,6 @@ def _track_until_stopped(settings, pipeline, srv, stop: threading.Event, done: t
             srv.wait_ready()
         except RuntimeError as exc:
             raise ConfigError(str(exc)) from None
-        log.info("tracking started: %d cameras", len(pipeline.workers))
         if banner:
             banner(settings)
         _status_thread(pipeline, stop)
@@ -204,4 +202,3 @@ def _track_until_stopped(settings, pipeline, srv, stop: threading.Event, done: t
     finally:
         srv.stop()
         pipeline.stop()
-        log.info("tracking stopped")

@@ -14,7 +14,6 @@ import pytest
 import schemathesis
 from hypothesis import settings
 from live_helpers import LIVE_SIM, ServerThread, free_port, serve_cache_args, sim_pipeline, wait_until
-from schemathesis.checks import not_a_server_error
 
 from server.app import create_app
 from tracker.io.config import ArmtrackConfig, ServerConfig
@@ -112,16 +111,24 @@ def test_token_is_never_logged(tmp_path):
 
 
 def test_api_fuzzed_against_its_own_schema(api):
-    """Every operation of /openapi.json, with generated (valid and invalid) inputs: no 5xx."""
+    """Every operation of /openapi.json, with generated (valid and invalid) inputs, under every
+    check schemathesis has (status codes, content types, headers and bodies as documented,
+    invalid input rejected, valid input accepted, no 5xx): nothing undocumented."""
     from hypothesis import HealthCheck, given
+    from hypothesis import strategies as st
+    from schemathesis.checks import CHECKS, load_all_checks
+    from schemathesis.generation import GenerationMode
 
+    load_all_checks()
+    checks = CHECKS.get_all()
+    assert len(checks) >= 14  # schemathesis 4.32: not_a_server_error ... object_level_authorization
     schema = schemathesis.openapi.from_url(api.base + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
     assert len(ops) == 9  # info, joints, joint, history, arm, cameras, health, stats, metrics (not the page)
     for op in ops:
-        @given(case=op.as_strategy())
-        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        @given(case=st.one_of(op.as_strategy(GenerationMode.POSITIVE), op.as_strategy(GenerationMode.NEGATIVE)))
+        @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         def check(case):
-            case.call_and_validate(checks=[not_a_server_error])
+            case.call_and_validate(checks=checks)
 
         check()

@@ -18,7 +18,7 @@ import time
 from bisect import bisect_left
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from operator import itemgetter
 
 import numpy as np
@@ -31,9 +31,12 @@ from tracker.errors import ConfigError
 from tracker.fuse.pipeline import Tracker
 from tracker.io.config import SyncConfig
 from tracker.io.poses import PosesFrame
+from tracker.io.rig import CameraRig
+from tracker.io.scene import SceneSpec
 from tracker.live.handoff import DropOldestQueue, LatestValue
 from tracker.live.hints import ViewHints
 from tracker.live.process import CameraProcess
+from tracker.live.status import PoseSink, ServiceStatus
 from tracker.live.worker import CameraStatus, CameraWorker, LiveSource, make_live_detector
 
 log = logging.getLogger("armtrack.live")
@@ -103,7 +106,8 @@ Sink = Callable[[FrameSet, PosesFrame, dict], None]  # (frame set, poses, images
 
 
 class LivePipeline:
-    """Cameras -> time aligner -> fusion -> sinks, until stop()."""
+    """Cameras -> time aligner -> fusion -> sinks, until stop(). A TrackingService
+    (tracker/live/status.py): what the server reads of it is status()."""
 
     def __init__(self, tracker: Tracker, sources: list[LiveSource], detector: DetectorSettings,
                  sync: SyncConfig = SyncConfig(), keep_images: bool = False,
@@ -153,7 +157,31 @@ class LivePipeline:
     def add_sink(self, sink: Sink) -> None:
         self.sinks.append(sink)
 
+    def add_pose_sink(self, sink: PoseSink) -> None:
+        self.sinks.append(lambda fs, poses, images: sink(poses, self.stats.last_latency_s))
+
+    @property
+    def scene(self) -> SceneSpec:
+        return self.tracker.scene
+
+    @property
+    def rig(self) -> CameraRig:
+        return self.tracker.rig
+
+    def status(self) -> ServiceStatus:
+        check, s = self.tracker.calibration_check, self.stats
+        bad, whole_rig = check.suspects()
+        return ServiceStatus(
+            running=self.running, cameras=tuple(replace(c) for c in self.camera_status().values()),
+            dropped_frames=self.dropped_frames, frame_sets=s.frame_sets, fps=s.fps(), latency_ms=s.latency_ms(),
+            detect_latency_ms=s.detect_latency_ms(), latency_window_s=s.window_s,
+            last_set_time=s.set_times[-1] if s.set_times else None, sets_with_missing_cameras=s.sets_with_missing,
+            fuse_ms=s.fuse_ms, pair_agreement_px=check.camera_medians(), suspect_cameras=tuple(bad),
+            whole_rig_suspect=whole_rig, warnings=tuple(check.warnings()), residual_scales_px=check.residual_scales())
+
     def start(self) -> None:
+        if self._thread.ident is not None:  # started already (by whoever built it, or a server's lifespan)
+            return
         # What is alive now (modules, the rig, configs, pre-rendered frames) lives as long as
         # the service: freeze it out of the cyclic collector's scans, which otherwise walk
         # ~150k objects (~100 ms on a small machine) in the middle of the tracking loop.
@@ -162,6 +190,7 @@ class LivePipeline:
         for w in self.workers.values():
             w.start()
         self._thread.start()
+        log.info("tracking started: %d cameras", len(self.workers))
 
     def stop(self, timeout: float = 5.0) -> None:
         self._stop_evt.set()
@@ -178,6 +207,7 @@ class LivePipeline:
                 close()
             except Exception:  # noqa: BLE001 - one failing close must not leave the others open
                 log.exception("closing %r failed", close)
+        log.info("tracking stopped")
 
     @property
     def running(self) -> bool:

@@ -1,0 +1,1 @@
+"""The API's routers, assembled by server/app.py: create_app."""
