@@ -103,7 +103,7 @@ def server_sink(pipeline, rerun: bool = False):
 
     srv = ServerProcess(ServerConfig(), pipeline)  # its process is not started: a drain reads its pipe
     MP_CONTEXT.Process(target=_drain, args=(srv._data_r,), daemon=True).start()
-    sinks = [srv.send_poses]
+    sinks = [lambda fs, poses, images: srv.send_poses(poses, pipeline.stats.last_latency_s)]
     if rerun:
         r, w = MP_CONTEXT.Pipe(duplex=False)
         MP_CONTEXT.Process(target=_drain, args=(r,), daemon=True).start()
