@@ -107,9 +107,8 @@ class Tracker:
             if m == self.methods[0]:
                 self.joints.learn(fs.timestamp, est)
                 arm = self.arm.fit(fs, est) if self.arm is not None else None
-            out[m] = poses_frame(fs.frame, fs.timestamp, est + list(arm.filled if arm else ()), fs.missing)
-            if arm is not None and arm.block is not None:
-                out[m].arm = arm.block  # extra key: joint angles, end effector (tracker/arm/fit.py: arm_block)
+            out[m] = poses_frame(fs.frame, fs.timestamp, est + list(arm.filled if arm else ()), fs.missing,
+                                 arm.block if arm is not None else None)
         self.times.fuse_s += time.perf_counter() - t0
         self.times.frames += 1
         return out
