@@ -47,7 +47,7 @@ class CommandedPose:
 def frame_clock(poses: list[PosesFrame]) -> tuple[np.ndarray, np.ndarray]:
     """(frames, timestamps s) of the poses, by frame: the data set's frame number (source_frame)
     where the poses carry one, else the frame-set counter; what `frames:` holds are read against."""
-    pairs = sorted({(f if (f := getattr(p, "source_frame", None)) is not None else p.frame, p.timestamp) for p in poses})
+    pairs = sorted({(p.source_frame if p.source_frame is not None else p.frame, p.timestamp) for p in poses})
     return np.array([f for f, _ in pairs], dtype=np.float64), np.array([t for _, t in pairs], dtype=np.float64)
 
 
