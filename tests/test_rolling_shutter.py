@@ -207,9 +207,19 @@ def test_an_uncertain_line_delay_grows_the_covariance_honestly(rolling_dataset, 
 
 
 # ---------------------------------------------------------------------------- live
+@pytest.fixture(scope="module")
+def live_rolling():
+    """(sim, its frames): 40 frame sets of the rolling-shutter cameras, rendered once for both
+    sync modes."""
+    from tracker.sim.live import prerender
+
+    sim = rolling_sim(frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
+    return sim, prerender(SimWorld(sim), progress=False)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["interpolate", "predict"])
-def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mode):
+def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mode, live_rolling):
     """The simulated rolling-shutter cameras served at 30 fps (camera processes, the demo's
     free-running phases): frame sets with all three cameras, and each camera's points
     brought to the instant from their own rows' times."""
@@ -217,12 +227,10 @@ def test_live_rolling_shutter_cameras_make_trinocular_sets_and_are_corrected(mod
 
     from tracker.io.config import ArmtrackConfig, SyncConfig
     from tracker.live.service import build_pipeline
-    from tracker.sim.live import prerender
 
-    sim = rolling_sim(frames=40, n_hold_poses=2, hold_frames=5, move_frames=15)
-    world = SimWorld(sim)
+    sim, frames = live_rolling
     pipeline, world = build_pipeline(ArmtrackConfig(sim=sim, sync=SyncConfig(mode=mode)), progress=False,
-                                     sim_images=prerender(world, progress=False))
+                                     sim_images=frames)
     assert pipeline.aligner.cameras["cam2"].rolling["line_delay_s"] == LINE_DELAYS_S["cam2"]
     got = full_sets(pipeline, 90, 3)
     t0, period_s = pipeline.sim.trigger.t0, sim.frames / sim.fps
