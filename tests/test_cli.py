@@ -137,13 +137,29 @@ def _sim_block():
     return load_config(Path(__file__).resolve().parents[1] / "configs" / "sim.yaml").sim.model_dump()
 
 
+# of BAD_INPUTS, those run as a real subprocess of the installed command (a core command and a
+# plugin's); the others through the CLI's main() in this process, as the table below (an
+# interpreter start each, ~2 s of CPU, was most of this test's time)
+AS_SUBPROCESS = {"serve reference_camera", "detector family"}
+
+
 @pytest.mark.parametrize("name,args,says", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
-def test_bad_input_is_one_line_naming_the_field_exit_2(name, args, says, simulated, tmp_path):
+def test_bad_input_is_one_line_naming_the_field_exit_2(name, args, says, simulated, tmp_path, capsys):
     """Before: a typo in sync.reference_camera was a 25-line traceback and exit 1 (serve) or
     ignored (track); a bad tag family a traceback; --frames 0 an empty data set."""
-    r = run(*args(tmp_path, simulated))
-    lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    if name in AS_SUBPROCESS:
+        r = run(*args(tmp_path, simulated))
+        rc, err = r.returncode, r.stderr
+    else:
+        from tracker.cli import main
+
+        try:
+            rc = main([str(a) for a in args(tmp_path, simulated)])
+        except SystemExit as exc:  # argparse's own errors exit
+            rc = exc.code
+        err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, err
     assert lines[0].startswith(f"armtrack {args(tmp_path, simulated)[0]}: error: ")
     for s in says:
         assert s in lines[0], lines[0]
