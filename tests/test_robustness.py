@@ -58,11 +58,11 @@ def test_camera_fault_is_survived_reported_and_recovered(frames, mode, state):
         bad.mode = mode
         wait_until(lambda: pipeline.camera_status()["cam2"].state == state and
                    (mode != "out_of_order" or "not after" in (pipeline.camera_status()["cam2"].last_error or "")), 30)
-        t0 = time.monotonic()
         got = collect(pipeline, 40)
         # the first few may still have waited for cam2; then no set waits for it (sync.timeout_s
-        # 0.1 s each would cap the rate at 10 sets/s)
-        rate = 39 / (time.monotonic() - t0)
+        # 0.1 s each would cap the rate at 10 sets/s, the cameras' frames between them dropped).
+        # Sets per second of capture time (was of the wall clock, which a busy machine slows)
+        rate = 39 / (got[-1].timestamp - got[0].timestamp)
         assert rate > 12, f"{rate:.1f} frame sets/s with cam2 {mode}"
         recent = got[-20:]
         errors_m = []
