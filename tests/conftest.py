@@ -8,6 +8,29 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+SHIFT_DIR = Path(__file__).resolve().parent / "shift_fused"  # tests only: see its sitecustomize.py
+
+
+def pytest_configure(config):
+    """Two switches for measuring the suite, off unless set: ARMTRACK_TEST_CPU (CPU seconds per
+    test, tests/cpu_times.py) and ARMTRACK_TEST_SHIFT_MM (every fused position shifted, here
+    and in every Python process the tests start: shows which accuracy tests catch it; never a
+    normal run)."""
+    if os.environ.get("ARMTRACK_TEST_CPU"):
+        import cpu_times
+
+        config.pluginmanager.register(cpu_times, "armtrack_cpu_times")
+    if os.environ.get("ARMTRACK_TEST_SHIFT_MM"):
+        import importlib.util
+
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(SHIFT_DIR), os.environ.get("PYTHONPATH")) if p)
+        spec = importlib.util.spec_from_file_location("shift_fused", SHIFT_DIR / "sitecustomize.py")
+        spec.loader.exec_module(importlib.util.module_from_spec(spec))
+
+
+def pytest_report_header(config):
+    if os.environ.get("ARMTRACK_TEST_SHIFT_MM"):
+        return f"ARMTRACK_TEST_SHIFT_MM={os.environ['ARMTRACK_TEST_SHIFT_MM']}: fused positions shifted (tests only)"
 
 
 def shared_data_dir() -> Path:

@@ -382,7 +382,11 @@ def test_recorded_folders_replayed_through_camera_processes(nominal_dataset, tmp
                     # another would be off by the arm's motion between frames, centimetres)
                     sigma = np.sqrt(np.linalg.eigvalsh(np.array(j.covariance_m2)).max())
                     assert e <= 4 * sigma + 0.001, (poses.source_frame, j.name, j.method, e, sigma)
-        assert len(errors) >= 50 and np.median(errors) < 0.001, (len(errors), np.median(errors))
+        print(f"replayed: median {1e3 * np.median(errors):.3f} mm over {len(errors)}, multi-view max "
+              f"{1e3 * max(multi):.3f} mm over {len(multi)}; worst {worst}")
+        # measured at load ~20 (other suites on the machine besides the two busy loops): median
+        # 0.109 mm, multi-view max 1.43 mm (a view two frames off its instant); the median was < 1 mm
+        assert len(errors) >= 50 and np.median(errors) < 0.00025, (len(errors), np.median(errors))
         assert len(multi) >= 0.8 * len(errors) and max(multi) < 0.003, (len(multi), len(errors), worst)
         assert all(w.pid is not None and w.pid != os.getpid() for w in pipeline.workers.values())
     finally:

@@ -92,5 +92,7 @@ def test_occlusion_scene_reports_the_right_methods(tmp_path):
             assert "joint1" not in by
             assert by["joint2"].method == m and sorted(by["joint2"].views) == ["cam0", "cam2"]
             assert by["joint3"].method == "mono" and by["joint3"].views == ["cam0"]
-            assert np.linalg.norm(np.array(by["joint2"].position_m) - gt[(p.frame, "joint2")]) < 0.003
-            assert np.linalg.norm(np.array(by["joint3"].position_m) - gt[(p.frame, "joint3")]) < 0.03
+            # measured max 0.131 mm (nview) / 0.174 mm (pairwise_centroid), mono 4.03 mm (median 3.04,
+            # its sigma up to 24 mm along the ray); were 3 mm and 30 mm
+            assert np.linalg.norm(np.array(by["joint2"].position_m) - gt[(p.frame, "joint2")]) < 0.00035
+            assert np.linalg.norm(np.array(by["joint3"].position_m) - gt[(p.frame, "joint3")]) < 0.008
