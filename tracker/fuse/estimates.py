@@ -7,11 +7,11 @@ that the two build their estimates the one way.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tracker.datatypes import JointEstimate
+from tracker.fuse.settings import FusionSettings
 from tracker.fuse.views import JointViews
 from tracker.geometry.camera import Camera
 from tracker.geometry.mono import mono_position
@@ -25,8 +25,6 @@ from tracker.geometry.triangulation import (
     triangulate_points_dlt,
 )
 
-if TYPE_CHECKING:  # fusion.py imports this module: the settings' type only
-    from tracker.fuse.fusion import FusionSettings
 
 
 @dataclass(frozen=True)
