@@ -31,16 +31,12 @@ from accuracy import cameras_at  # noqa: E402
 from live_helpers import ServerThread, free_port  # noqa: E402
 
 from server.app import create_app  # noqa: E402
-from tracker.io.config import (  # noqa: E402
-    ArmtrackConfig,
-    JointSpec,
-    ServerConfig,
-    SimArmSpec,
-    default_sim_settings,
-)
+from tracker.io.config import ArmtrackConfig, ServerConfig  # noqa: E402
+from tracker.io.scene import JointSpec  # noqa: E402
 from tracker.live.service import build_pipeline  # noqa: E402
 from tracker.sim.live import prerender  # noqa: E402
 from tracker.sim.scene import SimWorld  # noqa: E402
+from tracker.sim.settings import SimArmSpec, default_sim_settings  # noqa: E402
 
 
 def ws_client(port: int, stop, out) -> None:

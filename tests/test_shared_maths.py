@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 
 from tracker.datatypes import TagDetection
-from tracker.fuse.fusion import FusionSettings, _nview_gate
+from tracker.fuse.fusion import _nview_gate
 from tracker.fuse.noise import NoiseModel, pooled_scale
+from tracker.fuse.settings import FusionSettings
 from tracker.fuse.nview_kernel import _median_used
 from tracker.fuse.points import nview_points
 from tracker.fuse.stat_gate import prior_arrays
 from tracker.fuse.views import undistorted_joint_views
 from tracker.geometry.transforms import make_transform, rotvec_to_matrix, tag_corners_local, transform_points
 from tracker.geometry.triangulation import refine_point, refine_points, residuals_jacobian
-from tracker.io.config import default_sim_settings
+from tracker.sim.settings import default_sim_settings
 from tracker.sim.scene import true_rig
 
 RIG = true_rig(default_sim_settings())
