@@ -300,23 +300,36 @@ def test_live_free_running_cameras_make_trinocular_sets(mode, live_frames):
     assert all("cam0" in fs.capture_times for fs, _ in got)
 
 
+def _det(cam: str, k: int) -> list[TagDetection]:
+    """Frame k's one tag, its points at 10 + k px (so that where a view came from shows)."""
+    return [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]
+
+
+def _two_cameras(n: int, b_delivers, numbered_b: bool = False):
+    """A live aligner over camera a (every frame, numbered) and b (the frames k where
+    b_delivers(k), numbered or not), both 30 fps triggered, each instant waiting for b:
+    (aligner, emitted sets)."""
+    from tracker.align.aligner import TimeAligner
+    from tracker.live.worker import CameraFrame
+
+    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
+    sets = []
+    for k in range(n):
+        now = k / 30
+        al.add(CameraFrame("a", now, k, _det("a", k), source_index=k), now=now, live={"a", "b"})
+        if b_delivers(k):
+            al.add(CameraFrame("b", now, k, _det("b", k), source_index=k if numbered_b else None), now=now,
+                   live={"a", "b"})
+        sets += al.ready({"a", "b"}, now=now)
+    return al, sets
+
+
 def test_a_starved_camera_is_not_interpolated_over_its_dropped_frames():
     """A camera that, under load, delivers only every third frame for a while: its median
     frame interval is three periods, but the gap bridged stays 1.5 of its true period, so
     it leaves the instants between its frames instead of being interpolated over 100 ms of
     motion (live: tracker/align/aligner.py)."""
-    from tracker.align.aligner import TimeAligner
-    from tracker.live.worker import CameraFrame
-
-    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
-    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)  # each instant waits for b's next frame
-    sets = []
-    for k in range(150):
-        now = k / 30
-        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
-        if k < 15 or k % 3 == 0:  # b: every frame, then starved
-            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
-        sets += al.ready({"a", "b"}, now=now)
+    _, sets = _two_cameras(150, lambda k: k < 15 or k % 3 == 0)  # b: every frame, then starved
     late = [s.frame_set for s in sets if s.frame_set.timestamp > 90 / 30]  # after b's interval is re-estimated
     assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 3 == 0) for fs in late)
 
@@ -326,18 +339,7 @@ def test_a_camera_starved_for_long_keeps_its_period():
     periods, so the 10th percentile is too), the camera is still not interpolated over its
     dropped frames: the period estimate rises 5% per refresh at most. (Found under two busy
     loops: a replayed camera bridged 66 ms at 30 fps, 5.3 mm off.)"""
-    from tracker.align.aligner import TimeAligner
-    from tracker.live.worker import CameraFrame
-
-    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
-    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
-    sets = []
-    for k in range(430):
-        now = k / 30
-        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
-        if k < 30 or k % 2 == 0:
-            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
-        sets += al.ready({"a", "b"}, now=now)
+    al, sets = _two_cameras(430, lambda k: k < 30 or k % 2 == 0)
     late = [s.frame_set for s in sets if s.frame_set.timestamp > 300 / 30]  # b's window all starved since k ~270
     assert late and all(("b" in fs.detections) == (round(fs.timestamp * 30) % 2 == 0) for fs in late)
     assert al.cameras["b"].period_s < 1.5 / 30
@@ -348,18 +350,7 @@ def test_a_camera_just_started_is_not_interpolated_over_a_gap():
     (a slow first render under load) bridge nothing, and the instants between them are fused
     without it; at its own frames it joins. (CI, a busy machine: an unknown period bridged
     any gap, and a live set fused a camera interpolated over 160 ms, 1.5 mm off.)"""
-    from tracker.align.aligner import TimeAligner
-    from tracker.live.worker import CameraFrame
-
-    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
-    al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
-    sets = []
-    for k in range(12):
-        now = k / 30
-        al.add(CameraFrame("a", now, k, det("a", k)), now=now, live={"a", "b"})
-        if k in (0, 5) or k >= 8:  # b: a frame, four lost, then every frame from k = 8
-            al.add(CameraFrame("b", now, k, det("b", k)), now=now, live={"a", "b"})
-        sets += al.ready({"a", "b"}, now=now)
+    _, sets = _two_cameras(12, lambda k: k in (0, 5) or k >= 8)  # b: a frame, four lost, then every frame
     with_b = [round(s.frame_set.timestamp * 30) for s in sets if "b" in s.frame_set.detections]
     assert with_b == [0, 5, 8, 9, 10, 11], with_b
     for s in sets:
@@ -373,20 +364,8 @@ def test_a_recorded_camera_skipping_frames_from_its_start_keeps_its_period():
     time, so the period stays 1/30 s and no instant between its frames is interpolated over
     66 ms of motion. (Found by the replay test under load: three-view sets 7.7 and 12 mm off,
     capture times 1-3 periods apart.) A camera without frame numbers cannot tell, as before."""
-    from tracker.align.aligner import TimeAligner
-    from tracker.live.worker import CameraFrame
-
-    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
     for numbered in (True, False):
-        al = TimeAligner(["a", "b"], [1], timeout_s=10.0)
-        sets = []
-        for k in range(60):
-            now = k / 30
-            al.add(CameraFrame("a", now, k, det("a", k), source_index=k), now=now, live={"a", "b"})
-            if k % 2 == 0:
-                al.add(CameraFrame("b", now, k, det("b", k), source_index=k if numbered else None), now=now,
-                       live={"a", "b"})
-            sets += al.ready({"a", "b"}, now=now)
+        al, sets = _two_cameras(60, lambda k: k % 2 == 0, numbered_b=numbered)
         odd_with_b = [round(s.frame_set.timestamp * 30) for s in sets
                       if "b" in s.frame_set.detections and round(s.frame_set.timestamp * 30) % 2]
         if numbered:
@@ -402,15 +381,14 @@ def test_slow_free_running_cameras_are_waited_for_one_period():
     from tracker.align.aligner import TimeAligner
     from tracker.live.worker import CameraFrame
 
-    det = lambda cam, k: [TagDetection(cam, k, 1, np.full((4, 2), 10.0 + k), np.full(2, 10.0 + k))]  # noqa: E731
     al = TimeAligner(["a", "b"], [1], timeout_s=0.1)
     sets = []
     for k in range(40):  # arrivals in order: a's frame k 5 ms after its capture, then b's frame k - 1
         t = k / 10
-        al.add(CameraFrame("a", t, k, det("a", k)), now=t + 0.005, live={"a", "b"})
+        al.add(CameraFrame("a", t, k, _det("a", k)), now=t + 0.005, live={"a", "b"})
         sets += al.ready({"a", "b"}, now=t + 0.005)
         if k:  # b exposes 90 ms after a, its detections 25 ms later: 115 ms after the instant it serves
-            al.add(CameraFrame("b", t - 0.01, k - 1, det("b", k - 1)), now=t + 0.015, live={"a", "b"})
+            al.add(CameraFrame("b", t - 0.01, k - 1, _det("b", k - 1)), now=t + 0.015, live={"a", "b"})
             sets += al.ready({"a", "b"}, now=t + 0.015)
     late = [s.frame_set for s in sets if s.frame_set.timestamp > 1.5]
     assert late and all("b" in fs.detections for fs in late)
