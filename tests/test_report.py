@@ -87,6 +87,14 @@ def test_report_with_fixed_truth_points_in_millimetres(tracked, nominal_dataset,
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     s = rep["runs"][0]["stats_mm"]["all"]
     assert 0 < s["n"] < 180 and s["median_mm"] < 1.0  # only frames inside the holds have truth
+    assert f"Truth: {path} (fixed points held over frames)." in (tmp_path / "rep" / "report.md").read_text()
+    # both: the statistics are gt.csv's (every frame), the heading says which file does what
+    r = run("report", "--poses", tracked / "p.jsonl", "--gt", nominal_dataset / "gt.csv", "--truth-points", path,
+            "--out", tmp_path / "both")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "both" / "report.json").read_text())["runs"][0]["stats_mm"]["all"]["n"] == 180
+    md = (tmp_path / "both" / "report.md").read_text()
+    assert f"Truth: {nominal_dataset / 'gt.csv'} (per frame: the error statistics); {path} (fixed points: " in md
 
 
 def test_report_bad_input(tracked, nominal_dataset, tmp_path):

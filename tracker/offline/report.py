@@ -309,12 +309,23 @@ def build_report(poses_files: dict[str, Path], out_dir: str | Path, gt_path: Pat
         from tracker.io.rig import read_rig
 
         rig = read_rig(rig_path)
-    meta = {"truth": str(truth_points_path or gt_path), "throughput": {}}
+    meta = {"truth": truth_description(gt_path, truth_points_path), "throughput": {}}
     for label, p in poses_files.items():
         s = Path(str(p) + ".summary.json")
         if s.is_file():
             meta["throughput"][label] = json.loads(s.read_text())
     return {**write_report(out_dir, runs, gt, rig, meta), **iso}
+
+
+def truth_description(gt_path: Path | None, truth_points_path: Path | None) -> str:
+    """What the report's errors are measured against: the per-frame truth wherever it has the
+    frame, the fixed points (holds) for the per-pose table and the frames it lacks."""
+    if gt_path is not None and truth_points_path is not None:
+        return (f"{gt_path} (per frame: the error statistics); {truth_points_path} (fixed points: the per-pose "
+                f"table, and frames {Path(gt_path).name} does not have)")
+    if gt_path is not None:
+        return f"{gt_path} (per frame; its static segments as the per-pose table)"
+    return f"{truth_points_path} (fixed points held over frames)"
 
 
 def _scene_for_arm(arm):
