@@ -25,15 +25,29 @@ def _is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
+def _bindable(host: str, port: int) -> int | None:
+    """The port bound (port 0: one the system chose) as uvicorn binds it, or None when taken."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: a port in TIME_WAIT is free
+        try:
+            s.bind((host, port))
+            return s.getsockname()[1]
+        except OSError:
+            return None
+
+
 def _free_port(host: str, preferred: int) -> int:
-    for port in (preferred, 0):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind((host, port))
-                return s.getsockname()[1]
-            except OSError:
-                continue
-    raise ConfigError(f"no free port on {host}")
+    port = _bindable(host, preferred) or _bindable(host, 0)
+    if port is None:
+        raise ConfigError(f"no free port on {host}")
+    return port
+
+
+def _check_port(a, host: str, port: int) -> None:
+    """A port the user asked for (--port, or server.port of the config) that is taken: one line."""
+    if _bindable(host, port) is None:
+        where = f"--port {port}" if a.port is not None else f"{a.config}: server.port {port}"
+        raise ConfigError(f"{where}: already in use on {host} (another armtrack serving?); give another port")
 
 
 def _settings_from(a, cfg):
@@ -57,6 +71,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     cfg = load_config(a.config)
     settings = _settings_from(a, cfg)
+    _check_port(a, settings.host, settings.port)
 
     def banner(s):
         print(f"ArmTrack serving on http://{s.host}:{s.port}  (live page /, REST /v1/joints, WebSocket /v1/stream, "
@@ -76,7 +91,10 @@ def cmd_demo(a: argparse.Namespace) -> int:
     if cfg.sim is None:
         raise ConfigError(f"{cfg_path}: the demo needs a 'sim' block")
     settings = _settings_from(a, cfg)
-    settings = settings.model_copy(update={"port": _free_port(settings.host, settings.port)})
+    if a.port is not None:  # asked for: that port or a clear error
+        _check_port(a, settings.host, settings.port)
+    else:  # the default one taken (another demo): any free one, printed in the banner
+        settings = settings.model_copy(update={"port": _free_port(settings.host, settings.port)})
     rrd = Path(a.rerun[1] or "out/demo.rrd") if a.rerun[0] == "save" else None
     if rrd is not None:
         rrd.parent.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -239,6 +240,12 @@ def _table_inputs(t: Path, ds: Path) -> dict:
                              ["scene.json: expected the header frame,timestamp_s"]),
         "serve config not found": lambda: (["serve", "--config", t / "none.yaml"], ["none.yaml: config file not found"]),
         "serve server.port": lambda: (["serve", "--config", cfg("c", server={"port": 70000})], ["c.yaml: server.port:"]),
+        # an explicit port that is taken: one line (the demo served on a random port instead, issue 27)
+        "serve --port in use": lambda: (["serve", "--config", cfg("c"), "--port", (p := _busy_port())],
+                                [f"--port {p}: already in use on 127.0.0.1"]),
+        "demo --port in use": lambda: (["demo", "--port", (p := _busy_port())], [f"--port {p}: already in use on 127.0.0.1"]),
+        "serve server.port in use": lambda: (["serve", "--config", cfg("c", server={"port": (p := _busy_port())})],
+                                     [f"c.yaml: server.port {p}: already in use"]),
         "serve live.camera_nice": lambda: (["serve", "--config", cfg("c", live={"camera_nice": 30})], ["c.yaml: live.camera_nice:"]),
         "calibrate --squares": lambda: (["calibrate", "intrinsics", "--images", t, "--squares", "2x2", "--square-m", 0.03,
                                  "--out", t / "i.yaml"], ["--squares: a board needs at least 3x3"]),
@@ -256,6 +263,17 @@ def _table_inputs(t: Path, ds: Path) -> dict:
         "camera config not found": lambda: (["camera", "--config", t / "none.yaml"], ["none.yaml: config file not found"]),
         "sim config without sim": lambda: (["sim", "--config", cfg("c"), "--out", t / "s"], ["c.yaml: no 'sim' block"]),
     }
+
+
+_HELD: list[socket.socket] = []  # ports held busy for the table's "port in use" rows
+
+
+def _busy_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    _HELD.append(s)
+    return s.getsockname()[1]
 
 
 TABLE = list(_table_inputs(Path("t"), Path("ds")))
