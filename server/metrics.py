@@ -51,8 +51,12 @@ class Metrics:
                                  "prismatic joint)", ["joint"], registry=self.registry)
         self.joint_angle_std = Gauge("armtrack_joint_angle_std_rad", "standard deviation of that angle",
                                      ["joint"], registry=self.registry)
-        self.arm_rms = Gauge("armtrack_arm_fit_rms_px", "RMS reprojection error of the newest arm fit, px",
-                             registry=self.registry)
+        # only with an arm: an unlabelled gauge is exported from the start, and 0.0 read as a perfect fit
+        self.arm_rms = None
+        if service.scene.arm is not None:
+            self.arm_rms = Gauge("armtrack_arm_fit_rms_px", "RMS reprojection error of the newest arm fit, px (NaN "
+                                 "before the first fit)", registry=self.registry)
+            self.arm_rms.set(float("nan"))
 
     def observe(self, poses: PosesFrame, latency_s: float | None) -> None:
         if latency_s is not None:
@@ -63,7 +67,8 @@ class Metrics:
                 self.joint_angle.labels(j).set(v)
                 std = arm.joint_std_rad[j]
                 self.joint_angle_std.labels(j).set(float("nan") if std is None else std)
-            self.arm_rms.set(arm.rms_px)
+            if self.arm_rms is not None:
+                self.arm_rms.set(arm.rms_px)
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST

@@ -94,6 +94,7 @@ def test_rest_matches_truth(live):
     m = httpx.get(live.base + "/metrics").text
     assert "armtrack_frame_sets_total" in m and 'armtrack_camera_up{camera="cam1"} 1.0' in m
     assert "armtrack_latency_seconds_bucket" in m
+    assert "armtrack_arm_fit_rms_px" not in m  # no arm: no fit figure (it read 0.0, a perfect fit)
 
 
 @both_servers
