@@ -92,15 +92,18 @@ def test_remote_cameras_fuse_the_same_numbers_as_local_ones(zenoh_rig):
     # the poses on armtrack/cell/poses are the WebSocket's bytes (to_json_bytes) of the same frame sets
     session = pipe.workers["cam1"].session
     on_zenoh: dict[int, bytes] = {}
+    encodings: set[str] = set()
     sub = session.declare_subscriber("armtrack/cell/poses",
-                                     lambda smp: on_zenoh.setdefault(json.loads(smp.payload.to_bytes())["frame"],
-                                                                     smp.payload.to_bytes()))
+                                     lambda smp: (encodings.add(str(smp.encoding)),
+                                                  on_zenoh.setdefault(json.loads(smp.payload.to_bytes())["frame"],
+                                                                      smp.payload.to_bytes())))
     wait_until(lambda: len(on_zenoh) >= 5, 30)
     sub.undeclare()
     # the Zenoh sink runs before the test's: wait for the newest sets to reach it too
     wait_until(lambda: set(on_zenoh) <= {p.frame for _, p in list(col.sets)}, 10)
     by_frame = {p.frame: to_json_bytes(p) for _, p in list(col.sets)}
     assert all(by_frame[f] == b for f, b in on_zenoh.items())
+    assert encodings == {"application/json"}  # was zenoh/bytes (issue 27 item 13)
     # the info query answers the host's intrinsics; previews are downscaled and rate-limited
     info = [json.loads(r.ok.payload.to_bytes()) for r in session.get("armtrack/cell/camera/cam1/info", timeout=10)]
     assert info and np.allclose(info[0]["camera_matrix"], tracker.rig["cam1"].intrinsics.K)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import logging
 
+import zenoh
+
 from tracker.io.config import ZenohConfig
 from tracker.io.poses import to_json_bytes
 from tracker.net.keys import poses_key
@@ -19,7 +21,8 @@ class ZenohNode:
     def __init__(self, cfg: ZenohConfig):
         self.cfg = cfg
         self.session = open_session(cfg, "fusion")
-        self._poses = self.session.declare_publisher(poses_key(cfg.rig)) if cfg.publish_poses else None
+        self._poses = (self.session.declare_publisher(poses_key(cfg.rig), encoding=zenoh.Encoding.APPLICATION_JSON)
+                       if cfg.publish_poses else None)
         self.published = 0
 
     def remote_source(self, name: str, rig_name: str, host_camera: str) -> RemoteCameraSource:

@@ -19,6 +19,7 @@ import time
 from dataclasses import asdict
 
 import numpy as np
+import zenoh
 
 from tracker.errors import ConfigError, DataError
 from tracker.io.config import ArmtrackConfig, zenoh_source
@@ -80,7 +81,7 @@ class HostedCamera:
         self.out = _Publish(session.declare_publisher(self.key("detections")),
                             keep_preview=self.preview_min_interval_s is not None)
         self.worker = worker_factory(self.out)
-        self._state_pub = session.declare_publisher(self.key("state"))
+        self._state_pub = session.declare_publisher(self.key("state"), encoding=zenoh.Encoding.APPLICATION_JSON)
         self.hints_received = 0
         self._declared = [session.declare_queryable(self.key("clock"), self._on_clock),
                           session.declare_queryable(self.key("info"), self._on_info),
