@@ -3,6 +3,7 @@ what happened, recovers, never crashes; bad files and clients get clear answers.
 
 import asyncio
 import json
+import logging
 import os
 import signal
 import socket
@@ -463,3 +464,30 @@ def test_recorded_cameras_share_an_epoch_and_videos_loop(tmp_path):
     assert abs(kb - round(kb)) < 1e-6  # on the shared frame grid
     assert round(kb) >= int((t_open - epoch) * 50) >= 11  # the frame current when it opened, not frame 0
     assert tb - 1e-9 <= ta <= t_after + 1e-9  # a skipped to the current frame too (not its next one)
+
+
+def test_a_corrupt_frame_of_a_live_folder_is_skipped_and_said_once(tmp_path, caplog, capfd):
+    """A folder played as a live camera with one corrupt file: the frame is skipped on every
+    pass (as a camera drops a frame), never a camera fault; one warning names the file, and
+    OpenCV's own '[ERROR:0@...] ... IHDR' line is not printed. (Before: three lines on every
+    loop, for ever, and the camera flipped to 'retrying'.)"""
+    import cv2
+
+    from tracker.live.service import FileLiveSource
+
+    folder = tmp_path / "cam0"
+    folder.mkdir()
+    for k in range(5):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), np.full((24, 32), 40 * k, np.uint8))
+    (folder / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"not an image" * 10)
+    src = FileLiveSource("cam0", folder, fps=500.0)
+    src.open()
+    with caplog.at_level(logging.WARNING):
+        got = [src.read() for _ in range(12)]  # three passes of the four good frames
+    frames = [int(img[0, 0]) // 40 for img, _ in got]  # each image says which file it is
+    assert frames == [0, 1, 3, 4] * 3
+    times = [t for _, t in got]
+    assert all(b > a for a, b in zip(times, times[1:]))
+    assert [r.getMessage() for r in caplog.records if "000002.png" in r.getMessage()] == [
+        f"{folder / '000002.png'}: unreadable image, skipped"]
+    assert "[ERROR" not in capfd.readouterr().err

@@ -60,6 +60,7 @@ class FileLiveSource:
         self.last_index: int | None = None
         self._offsets: np.ndarray | None = None  # (n,) s of each frame after the first
         self._span = 0.0  # one pass, s
+        self._unreadable: set[int] = set()  # frames skipped on every pass
 
     def open(self) -> None:
         self.src = open_file_source(self.path)
@@ -81,27 +82,34 @@ class FileLiveSource:
         return self.epoch + (k // n) * self._span + float(self._offsets[k % n])
 
     def read(self) -> tuple[np.ndarray, float]:
+        """The next frame at its time; an unreadable one is skipped (said once, by read_gray, and
+        left out of every later pass) as a live camera drops a frame, not a fault of the camera."""
         idx = self.src.indices
-        k = self.k + 1
-        now = time.monotonic()
-        while self._time(k + 1) <= now:  # behind: skip to the current frame
-            k += 1
-        if k >= len(idx) and not self.loop:
-            raise DataError(f"{self.path}: stream ended")
-        t = self._time(k)
-        d = t - time.monotonic()
-        if d > 0:
-            time.sleep(d)
-        self.k = k
-        i = idx[k % len(idx)]
-        if isinstance(self.src, VideoSource) and i < self.src.position:  # looped: rewind the video
-            self.src.close()
-            self.src = open_file_source(self.path)
-        img = self.src.read(i)
-        if img is None:
-            raise DataError(f"{self.path}: frame {i} unreadable")
-        self.last_index = i
-        return img, t
+        while True:
+            k = self.k + 1
+            now = time.monotonic()
+            while self._time(k + 1) <= now:  # behind: skip to the current frame
+                k += 1
+            if k >= len(idx) and not self.loop:
+                raise DataError(f"{self.path}: stream ended")
+            t = self._time(k)
+            d = t - time.monotonic()
+            if d > 0:
+                time.sleep(d)
+            self.k = k
+            i = idx[k % len(idx)]
+            if i in self._unreadable:
+                continue
+            if isinstance(self.src, VideoSource) and i < self.src.position:  # looped: rewind the video
+                self.src.close()
+                self.src = open_file_source(self.path)
+            img = self.src.read(i)
+            if img is not None:
+                self.last_index = i
+                return img, t
+            self._unreadable.add(i)
+            if len(self._unreadable) == len(idx):
+                raise DataError(f"{self.path}: no frame is readable")
 
     def close(self) -> None:
         self.src = None

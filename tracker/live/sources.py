@@ -24,7 +24,14 @@ VIDEO_SUFFIXES = {".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm"}
 
 
 def read_gray(path: Path) -> np.ndarray | None:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    """The image as grey levels, or None (with one warning naming it) when unreadable; OpenCV's
+    own line about a corrupt file ("[ERROR:0@5.0] ... IHDR chunk") is kept quiet."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if img is None or img.size == 0:
         log.warning("%s: unreadable image, skipped", path)
         return None
