@@ -69,7 +69,8 @@ class Health(BaseModel):
     cameras_total: int
     frame_sets: int
     last_frame_set_age_s: float | None
-    warnings: list[str] = Field(default_factory=list, description="calibration findings, one line each")
+    warnings: list[str] = Field(default_factory=list, description="each camera not running (its state and last "
+                                "error), then the calibration's findings, one line each")
 
 
 class Stats(BaseModel):

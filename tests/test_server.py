@@ -327,6 +327,10 @@ def test_health_is_503_while_not_measuring(live_sim_frames, mode):
         r = httpx.get(srv.base + "/v1/health", timeout=2)
         return r.status_code, r.json()["status"]
 
+    def warned():  # the cameras the health body names as not running
+        return {w.split(":")[0].removeprefix("camera ") for w in httpx.get(srv.base + "/v1/health", timeout=2).json()[
+            "warnings"] if w.startswith("camera ")}
+
     if mode == "process":
         srv.proc.start()
         pipeline.start()
@@ -335,12 +339,15 @@ def test_health_is_503_while_not_measuring(live_sim_frames, mode):
     try:
         # the process server says "down" until the tracking process's first status reaches it
         assert wait_until(lambda: health() == (503, "starting"), 60)
+        wait_until(lambda: warned() == set(cams), 30)  # and says why: no camera running, each named
         for c in cams:
             pipeline.sim.trigger.replug(c)
         wait_until(lambda: health() == (200, "ok"), 60)
+        assert warned() == set()
         for c in cams:
             pipeline.sim.trigger.unplug(c)
         wait_until(lambda: health() == (503, "down"), 30)
+        wait_until(lambda: warned() == set(cams), 30)
         assert "503" in json.dumps(httpx.get(srv.base + "/openapi.json").json()["paths"]["/v1/health"]["get"]["responses"])
     finally:
         for c in cams:

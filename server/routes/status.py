@@ -57,8 +57,12 @@ def health(s: ServiceStatus, now: float) -> Health:
         state = "degraded"
     else:
         state = "ok"
+    # why, in words: each camera not running (0 of 3 running read "degraded" with no warning),
+    # then the calibration's findings
+    cameras = [f"camera {c.name}: {c.state}" + (f" ({c.last_error})" if c.last_error else "")
+               for c in s.cameras if c.state != "running"]
     return Health(status=state, cameras_running=running, cameras_total=len(s.cameras), frame_sets=s.frame_sets,
-                  last_frame_set_age_s=None if age is None else round(age, 4), warnings=list(s.warnings))
+                  last_frame_set_age_s=None if age is None else round(age, 4), warnings=cameras + list(s.warnings))
 
 
 @router.get("/v1/health", response_model=Health,
