@@ -117,13 +117,20 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
-    from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
     from websockets.sync.client import connect
 
     headers = {"Authorization": f"Bearer {a.token}"} if a.token else None
     url = a.url
     try:
         ws = connect(url, additional_headers=headers, open_timeout=5)
+    except InvalidStatus as exc:  # refused: the server's reason, from its body
+        r = exc.response
+        try:
+            why = json.loads(r.body)["detail"]
+        except (ValueError, KeyError, TypeError):
+            why = (r.body or b"").decode(errors="replace").strip() or r.reason_phrase
+        raise ConfigError(f"{url}: refused, HTTP {r.status_code}: {why}") from None
     except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
         raise ConfigError(f"cannot connect to {url}: {exc}") from None
     tty = sys.stdout.isatty()

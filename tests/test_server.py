@@ -185,7 +185,7 @@ def test_killed_camera_process_is_restarted_while_the_others_measure(live):
     assert after["failures"] >= 1  # counters carry on across the restart
 
 
-def test_token_is_required_when_set(live_sim_frames):
+def test_token_is_required_when_set(live_sim_frames, capsys):
     cfg = ArmtrackConfig(sim=SIM)
     pipeline, _ = build_pipeline(cfg, fps=30.0, sim_images=live_sim_frames, progress=False)
     app = create_app(ServerConfig(token="s3cret-token"), pipeline)
@@ -195,12 +195,30 @@ def test_token_is_required_when_set(live_sim_frames):
         ok = wait_until(lambda: httpx.get(srv.base + "/v1/joints", headers={"Authorization": "Bearer s3cret-token"}), 10)
         assert ok.status_code == 200
         assert httpx.get(srv.base + "/v1/health").status_code == 401  # every endpoint
-        with pytest.raises(Exception):
-            with connect(f"ws://127.0.0.1:{srv.port}/v1/stream") as ws:
-                ws.recv(timeout=3)
-        with connect(f"ws://127.0.0.1:{srv.port}/v1/stream",
-                     additional_headers={"Authorization": "Bearer s3cret-token"}) as ws:
+        from websockets.exceptions import InvalidStatus
+
+        def refusal(query: str, headers=None) -> tuple[int, str]:
+            with pytest.raises(InvalidStatus) as e:
+                with connect(f"ws://127.0.0.1:{srv.port}/v1/stream{query}", additional_headers=headers) as ws:
+                    ws.recv(timeout=3)
+            return e.value.response.status_code, json.loads(e.value.response.body)["detail"]
+
+        # a refused handshake says why (it was a bare 403 for all of them: a typo looked like a wrong token)
+        auth = {"Authorization": "Bearer s3cret-token"}
+        assert refusal("") == (401, "missing or wrong bearer token")
+        assert refusal("?joints=joint1,nosuch", auth) == (400, "joints: no joint nosuch in the scene; it has joint1, "
+                                                                 "joint2, joint3")
+        assert refusal("?max_rate_hz=0", auth) == (400, "max_rate_hz: expected 0 < rate <= 1000, got 0")
+        assert refusal("?max_rate_hz=abc", auth)[1] == "max_rate_hz: expected a number of frame sets per second, got 'abc'"
+        with connect(f"ws://127.0.0.1:{srv.port}/v1/stream?max_rate_hz=15", additional_headers=auth) as ws:
             assert "joints" in json.loads(ws.recv(timeout=5))
+        # and `armtrack watch` prints it: one line, exit 2
+        from tracker.cli import main
+
+        assert main(["watch", f"ws://127.0.0.1:{srv.port}/v1/stream?joints=nosuch", "--token", "s3cret-token"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].endswith("refused, HTTP 400: joints: no joint nosuch in the scene; it has "
+                                                 "joint1, joint2, joint3"), err
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
