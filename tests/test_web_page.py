@@ -163,6 +163,8 @@ def test_page_shows_the_live_joints_cameras_and_stats(live_sim_frames, browser):
             assert sorted(points) == ["joint1", "joint2", "joint3"]
             assert "/docs" in shown["links"] and "/metrics" in shown["links"] and not shown["rerun_link_shown"]
             assert page.console_errors() == []
+            footer = page.eval("document.querySelector('footer').textContent")
+            assert "world frame" in footer and "Error" not in footer, footer  # it read "Error:" always
             shot = page.screenshot(ARTIFACTS / "web_page.png")
             print(f"screenshot: {shot}")
             import cv2

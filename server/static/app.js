@@ -57,7 +57,7 @@ function setConn(text, cls) {
   el.className = "pill " + cls;
 }
 
-function showError(e) { $("error").textContent = e ? String(e.message || e) : ""; }
+function showError(e) { $("error").textContent = e ? "Error: " + String(e.message || e) : ""; }
 
 // ------------------------------------------------------------------ start-up and token
 async function boot() {
