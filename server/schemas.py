@@ -105,6 +105,8 @@ class Info(BaseModel):
     history_s: float = Field(description="seconds of per-joint history kept")
     token_required: bool
     rerun: RerunInfo
+    utc_offset_s: float = Field(description="add to a live pose's timestamp (this host's monotonic clock, s) for "
+                                "its UTC time in Unix seconds; read now, so it follows the wall clock's corrections")
 
 
 class ArmReading(ArmPose):

@@ -95,6 +95,11 @@ def test_rest_matches_truth(live):
     assert "armtrack_frame_sets_total" in m and 'armtrack_camera_up{camera="cam1"} 1.0' in m
     assert "armtrack_latency_seconds_bucket" in m
     assert "armtrack_arm_fit_rms_px" not in m  # no arm: no fit figure (it read 0.0, a perfect fit)
+    # a pose's UTC time: its timestamp plus /v1/info's offset lies between the capture and now
+    before = time.time()
+    p = httpx.get(live.base + "/v1/joints").json()
+    utc = p["timestamp"] + httpx.get(live.base + "/v1/info").json()["utc_offset_s"]
+    assert utc <= time.time() and utc > before - 5.0, (utc, before)  # 5 s: a set's age on a busy machine at most
 
 
 @both_servers

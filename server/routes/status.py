@@ -24,7 +24,8 @@ Ctx = Annotated[AppContext, Depends(context)]
 def get_info(ctx: Ctx, request: Request) -> Info:
     """What this service tracks, and where its Rerun stream and viewer are."""
     return Info(version=request.app.version, cameras=list(ctx.service.rig.names), joints=ctx.joint_names,
-                history_s=ctx.settings.history_s, token_required=ctx.settings.token is not None, rerun=ctx.rerun)
+                history_s=ctx.settings.history_s, token_required=ctx.settings.token is not None, rerun=ctx.rerun,
+                utc_offset_s=time.time() - time.monotonic())
 
 
 @router.get("/v1/cameras", response_model=list[CameraInfo])
