@@ -79,7 +79,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     return run_service(cfg, settings, record=a.record, record_frames=a.record_frames, rerun_mode=a.rerun[0],
                        rerun_target=a.rerun[1], duration_s=a.duration, banner=banner, rerun_images=a.rerun_images,
-                       sim_cache=not a.no_cache, cache_dir=a.cache_dir, frame_sets=a.frame_sets)
+                       sim_cache=not a.no_cache, cache_dir=a.cache_dir, frame_sets=a.frame_sets,
+                       rerun_max_bytes=_max_bytes(a))
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -113,7 +114,15 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_service(cfg, settings, record=a.record, rerun_mode=a.rerun[0],
                        rerun_target=str(rrd) if rrd is not None else a.rerun[1], duration_s=a.duration, banner=banner,
                        rerun_images=a.rerun_images, sim_cache=not a.no_cache, cache_dir=a.cache_dir,
-                       frame_sets=a.frame_sets)
+                       frame_sets=a.frame_sets, rerun_max_bytes=_max_bytes(a))
+
+
+def _max_bytes(a) -> int | None:
+    if a.rerun_max_mb is None or a.rerun[0] != "save":
+        return None
+    if not a.rerun_max_mb > 0:
+        raise ConfigError(f"--rerun-max-mb: expected a positive size in MB, got {a.rerun_max_mb}")
+    return int(a.rerun_max_mb * 1e6)
 
 
 def cmd_watch(a: argparse.Namespace) -> int:
@@ -179,6 +188,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="off | spawn | connect URL | save FILE.rrd | web [GRPC_PORT:WEB_PORT] (default 9876:9090)")
         p.add_argument("--rerun-images", action="store_true",
                        help="also log the camera images to Rerun (downscaled JPEG; off by default for speed)")
+        p.add_argument("--rerun-max-mb", type=float, default=200.0 if default_rerun[0] == "save" else None,
+                       metavar="MB", help="--rerun save: once the file is this large, rename it FILE.1.rrd and "
+                       "start FILE again (disk use under ~2x; default " +
+                       ("200 MB for the demo" if default_rerun[0] == "save" else "none: it grows") + ")")
         p.add_argument("--cache-dir", help="where simulated cameras' rendered frames are kept between runs (default "
                                             "$ARMTRACK_CACHE_DIR, else $XDG_CACHE_HOME/armtrack or ~/.cache/armtrack)")
         p.add_argument("--no-cache", action="store_true", help="render simulated cameras' frames afresh, keep nothing")

@@ -72,7 +72,7 @@ def _signals_interrupt():
 def run_service(cfg, settings, *, record: str | None = None, record_frames: bool = False, rerun_mode: str = "off",
                 rerun_target: str | None = None, duration_s: float | None = None, progress: bool = True,
                 banner=None, rerun_images: bool = False, sim_cache: bool = True, cache_dir: str | None = None,
-                frame_sets: int | None = None) -> int:
+                frame_sets: int | None = None, rerun_max_bytes: int | None = None) -> int:
     """Cameras -> tracking -> server (+ recorder, + Rerun) until SIGINT/SIGTERM, duration_s
     or frame_sets fused. Simulated cameras' frames come from the frame cache
     (tracker/sim/cache.py) unless sim_cache is False."""
@@ -105,7 +105,7 @@ def run_service(cfg, settings, *, record: str | None = None, record_frames: bool
                 # live: per-camera 2D overlays, trajectories and triads at every 4th frame set keep Rerun cheap
                 rr_logger = LiveRerun(pipeline.tracker.rig, pipeline.tracker.scene, rerun_mode, rerun_target,
                                       sim_settings=world.sim if world is not None else None, camera_every=4,
-                                      images=rerun_images)
+                                      images=rerun_images, max_bytes=rerun_max_bytes)
                 rr_logger.attach(pipeline)
             from server.schemas import RerunInfo
 

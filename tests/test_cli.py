@@ -244,6 +244,7 @@ def _table_inputs(t: Path, ds: Path) -> dict:
         "serve --port in use": lambda: (["serve", "--config", cfg("c"), "--port", (p := _busy_port())],
                                 [f"--port {p}: already in use on 127.0.0.1"]),
         "demo --port in use": lambda: (["demo", "--port", (p := _busy_port())], [f"--port {p}: already in use on 127.0.0.1"]),
+        "demo --rerun-max-mb": lambda: (["demo", "--rerun-max-mb", 0], ["--rerun-max-mb: expected a positive size in MB"]),
         "serve server.port in use": lambda: (["serve", "--config", cfg("c", server={"port": (p := _busy_port())})],
                                      [f"c.yaml: server.port {p}: already in use"]),
         "serve live.camera_nice": lambda: (["serve", "--config", cfg("c", live={"camera_nice": 30})], ["c.yaml: live.camera_nice:"]),

@@ -90,3 +90,33 @@ def test_live_demo_recording_matches_its_poses_record(tmp_path):
     f = sorted(measured)[len(measured) // 2]
     pos = next(j["position_m"] for j in measured[f]["joints"] if j["name"] == "joint2")
     assert np.allclose(logged[f], pos, atol=1e-6)
+
+
+def test_a_saved_recording_rotates_at_its_size_cap(tmp_path):
+    """--rerun save with a cap (the demo's default 200 MB; it grew ~0.9 GB an hour): once the
+    file reaches the cap it becomes FILE.1.rrd and FILE starts again with the static scene;
+    disk use stays under ~2 caps and the two files hold consecutive frame sets, every one of
+    the newest part."""
+    from tracker.datatypes import JointEstimate
+    from tracker.io.poses import poses_frame
+    from tracker.io.rerun_log import RerunLogger
+    from tracker.sim.scene import SimWorld
+    from tracker.sim.settings import default_sim_settings
+
+    world = SimWorld(default_sim_settings(frames=20))
+    path, cap = tmp_path / "r.rrd", 300_000
+    logger = RerunLogger(world.rig, world.sim.scene_spec(), "save", str(path), max_bytes=cap)
+    for k in range(915):  # not a multiple of 30: the newest part holds frame sets
+        c = world.true_centers(k % 20)
+        est = [JointEstimate(j.name, j.tag_id, c[j.tag_id], ("cam0", "cam1"), 0.1, "nview", np.eye(3) * 1e-8)
+               for j in world.sim.joints]
+        logger.log_frame_set(None, poses_frame(k, k / 30, est))
+    logger.close()
+    older = path.with_suffix(".1.rrd")
+    # measured: 6 rotations; the parts 0.3-0.4 MB (size checked every 30 frame sets, ~3.5 kB each here)
+    assert logger.rotations >= 3 and older.stat().st_size < 2 * cap and path.stat().st_size < 2 * cap
+    new, old = read_rrd(path), read_rrd(older)
+    assert "/world/axes" in new and "/world/cameras/cam0" in new  # the static scene, again
+    f_new = sorted(points_by_frame(new["/world/joints/joint1"]))
+    f_old = sorted(points_by_frame(old["/world/joints/joint1"]))
+    assert f_new[-1] == 914 and f_new == list(range(f_new[0], 915)) and f_old[-1] == f_new[0] - 1

@@ -113,7 +113,10 @@ class RerunLogger:
 
     def __init__(self, rig: CameraRig, scene: SceneSpec, mode: str = "save", target: str | None = None,
                  world_truth=None, trajectory_s: float = 5.0, images: bool = False, image_scale: float = 0.5,
-                 camera_every: int = 1):
+                 camera_every: int = 1, max_bytes: int | None = None):
+        """max_bytes (save): once the file is this large it is rotated, renamed FILE.1.rrd (the
+        one before is dropped) and a new FILE started with the static scene: disk use stays
+        under ~2 x max_bytes however long the session runs."""
         check_target(mode, target)
         self.rig = rig
         self.scene = scene
@@ -127,6 +130,9 @@ class RerunLogger:
         self.rec = rr.RecordingStream("armtrack")
         bp = blueprint(rig.names)
         self.endpoints: dict = {"mode": mode}  # where the stream goes (RerunInfo's fields)
+        self.target = target
+        self.max_bytes = max_bytes if mode == "save" else None
+        self.rotations = 0
         if mode == "save":
             self.rec.save(target, default_blueprint=bp)
         elif mode == "spawn":
@@ -144,12 +150,36 @@ class RerunLogger:
         self._plots: dict[str, list] = {}
         self.plot_batch = 10
         self.logged = 0
+        self._start_scene()
+
+    def _start_scene(self) -> None:
+        """What every recording starts with: the static scene and the arm's URDF."""
         self.log_static()
         self.arm = None
-        if getattr(scene, "arm", None) is not None:  # the URDF at the fitted angles (tracker/arm/rerun.py)
+        if getattr(self.scene, "arm", None) is not None:  # the URDF at the fitted angles (tracker/arm/rerun.py)
             from tracker.arm.rerun import ArmRerun
 
-            self.arm = ArmRerun(self.rec, scene.arm)
+            self.arm = ArmRerun(self.rec, self.scene.arm)
+
+    def _rotate_if_full(self) -> None:
+        """save with max_bytes: FILE -> FILE.1.rrd and a new FILE, once FILE is max_bytes large."""
+        if self.max_bytes is None or self.logged % 30:  # a stat every 30 frame sets
+            return
+        path = Path(self.target)
+        self.flush_plots()
+        self.rec.flush()  # the file sink batches: its size on disk lags what was logged
+        if not path.is_file() or path.stat().st_size < self.max_bytes:
+            return
+        old = self.rec
+        os.replace(path, path.with_suffix(".1.rrd"))  # the old sink keeps its (renamed) file to the end
+        old.disconnect()
+        self.rec = rr.RecordingStream("armtrack")
+        self.rec.save(str(path), default_blueprint=blueprint(self.rig.names))
+        self._traj = {j.name: deque() for j in self.scene.joints}
+        self._start_scene()
+        self.rotations += 1
+        log.info("Rerun recording %s rotated at %.0f MB (the previous part: %s)", path, self.max_bytes / 1e6,
+                 path.with_suffix(".1.rrd"))
 
     # ------------------------------------------------------------------ static
     def log_static(self) -> None:
@@ -221,6 +251,7 @@ class RerunLogger:
         self.logged += 1
         if self.logged % self.plot_batch == 0:
             self.flush_plots()
+        self._rotate_if_full()
 
     def flush_plots(self) -> None:
         for name, rows in self._plots.items():
