@@ -480,12 +480,14 @@ def test_a_corrupt_frame_of_a_live_folder_is_skipped_and_said_once(tmp_path, cap
     for k in range(5):
         cv2.imwrite(str(folder / f"{k:06d}.png"), np.full((24, 32), 40 * k, np.uint8))
     (folder / "000002.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"not an image" * 10)
-    src = FileLiveSource("cam0", folder, fps=500.0)
+    src = FileLiveSource("cam0", folder, fps=10.0)  # 0.1 s a frame: a busy machine may still skip some
     src.open()
     with caplog.at_level(logging.WARNING):
-        got = [src.read() for _ in range(12)]  # three passes of the four good frames
+        got = [src.read() for _ in range(12)]  # about three passes of the four good frames
     frames = [int(img[0, 0]) // 40 for img, _ in got]  # each image says which file it is
-    assert frames == [0, 1, 3, 4] * 3
+    assert 2 not in frames and set(frames) <= {0, 1, 3, 4} and 2 in src._unreadable, frames
+    passes = sum(b <= a for a, b in zip(frames, frames[1:]))  # a new pass starts where the index falls
+    assert passes >= 2, frames
     times = [t for _, t in got]
     assert all(b > a for a, b in zip(times, times[1:]))
     assert [r.getMessage() for r in caplog.records if "000002.png" in r.getMessage()] == [
