@@ -175,10 +175,12 @@ class TimeAligner:
         if f.camera == ref and t > self.last_emitted_t + EXACT_S:
             self.pending.append((t, now))
 
-    def _complete(self, t: float, live: set[str]) -> bool:
+    def _waiting_for(self, t: float, live: set[str]) -> list[str]:
+        """The live cameras the instant still waits for: none in predict mode, else those
+        without a frame at or after it."""
         if self.mode == "predict":
-            return True
-        return all(self.cameras[c].has_frame_at_or_after(t) for c in live if c in self.cameras)
+            return []
+        return [c for c in live if c in self.cameras and not self.cameras[c].has_frame_at_or_after(t)]
 
     def _timeout_s(self, live: set[str]) -> float:
         """How long an instant waits for its cameras: timeout_s, but at least 1.2 periods of
@@ -197,13 +199,11 @@ class TimeAligner:
             if t <= self.last_emitted_t + EXACT_S:
                 self.pending.popleft()
                 continue
-            complete = self._complete(t, live)
-            if not (complete or now - arrived >= self._timeout_s(live)):
+            waiting = self._waiting_for(t, live)
+            if waiting and now - arrived < self._timeout_s(live):
                 break
-            if not complete:
-                for c in live:
-                    if c in self.cameras and not self.cameras[c].has_frame_at_or_after(t):
-                        self.cameras[c].waited_for += 1
+            for c in waiting:  # timed out
+                self.cameras[c].waited_for += 1
             self.pending.popleft()
             out.append(self._emit(t))
         return out

@@ -45,10 +45,14 @@ class CommandedPose:
 
 
 def frame_clock(poses: list[PosesFrame]) -> tuple[np.ndarray, np.ndarray]:
-    """(frames, timestamps s) of the poses, by frame: the data set's frame number (source_frame)
-    where the poses carry one, else the frame-set counter; what `frames:` holds are read against."""
-    pairs = sorted({(p.source_frame if p.source_frame is not None else p.frame, p.timestamp) for p in poses})
-    return np.array([f for f, _ in pairs], dtype=np.float64), np.array([t for _, t in pairs], dtype=np.float64)
+    """(frames, timestamps s) of the poses in time order, what `frames:` holds are read against:
+    the data set's frame numbers (source_frame) where every pose has one and they rise with
+    time, else the frame-set counter (a looped live source repeats its frame numbers)."""
+    ps = sorted(poses, key=lambda p: p.timestamp)
+    src = [p.source_frame for p in ps]
+    numbered = all(f is not None for f in src) and all(b > a for a, b in zip(src, src[1:]))
+    frames = src if numbered else [p.frame for p in ps]
+    return np.array(frames, dtype=np.float64), np.array([p.timestamp for p in ps], dtype=np.float64)
 
 
 def read_commanded(path: str | Path, clock: tuple[np.ndarray, np.ndarray] | None = None
